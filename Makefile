@@ -1,0 +1,42 @@
+# `make test` and `make run` create or refresh .venv from the pinned requirements, build the
+# interface package into it, install mace_ros, then test or run. Stamps make a second call a no-op.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.stamp
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 100 + 100 )))
+export PYTHONDONTWRITEBYTECODE := 1
+
+PACKAGE_FILES := $(shell find mace_ros config scenes scripts -type f -not -name '*.pyc' 2>/dev/null) setup.py setup.cfg package.xml resource/mace_ros
+INTERFACE_FILES := $(shell find srv_defs -type f)
+
+.PHONY: test run bench venv clean
+
+venv: $(STAMP).package
+
+$(STAMP).deps: requirements.txt constraints.txt
+	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.txt -c constraints.txt
+	touch $@
+
+$(STAMP).interfaces: $(STAMP).deps $(INTERFACE_FILES) tools/build_interfaces.sh
+	tools/build_interfaces.sh $(VENV)
+	touch $@
+
+$(STAMP).package: $(STAMP).interfaces $(PACKAGE_FILES)
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation --force-reinstall .
+	rm -rf build/lib build/bdist* *.egg-info
+	touch $@
+
+test: $(STAMP).package
+	$(VENV)/bin/python -m pytest -q test
+
+run: $(STAMP).package
+	$(VENV)/bin/ik_server --ros-args --params-file $(VENV)/share/mace_ros/config/ik_server.yaml
+
+bench: $(STAMP).package
+	$(VENV)/bin/mace-ros bench
+
+clean:
+	rm -rf $(VENV) build

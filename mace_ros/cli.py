@@ -1,0 +1,75 @@
+"""`mace-ros`: the project's command line (data generation, prior training, benchmarks, a client)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _gen_data(args: argparse.Namespace) -> int:
+    from mace_ros.prior.dataset import generate
+
+    data = generate(args.n, seed=args.seed, workers=args.workers, robot_config=args.robot_config)
+    data.save(args.out)
+    print(f"wrote {len(data.q)} configurations to {args.out} in {data.meta['seconds']} s")
+    return 0
+
+
+def _train_prior(args: argparse.Namespace) -> int:
+    from mace_ros.prior.train import TrainConfig, train
+
+    config = TrainConfig(
+        data=args.data,
+        out=args.out,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        val_fraction=args.val_fraction,
+        seed=args.seed,
+        threads=args.threads,
+        max_minutes=args.max_minutes,
+        device=args.device,
+        robot_config=args.robot_config,
+    )
+    train(config, resume=args.resume)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
+
+    parser = argparse.ArgumentParser(prog="mace-ros", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    gen = sub.add_parser("gen-data", help="sample self-collision-free configurations and their tip positions")
+    gen.add_argument("--n", type=int, default=5_000_000)
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    gen.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
+    gen.add_argument("--out", required=True, help="output .npz")
+    gen.set_defaults(func=_gen_data)
+
+    tr = sub.add_parser("train-prior", help="train the autoregressive GMM prior on a gen-data file")
+    tr.add_argument("--data", required=True)
+    tr.add_argument("--out", required=True, help="checkpoint path (.pt); a '.last.pt' beside it allows --resume")
+    tr.add_argument("--epochs", type=int, default=10)
+    tr.add_argument("--batch-size", type=int, default=2048)
+    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--val-fraction", type=float, default=0.01)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--threads", type=int, default=None)
+    tr.add_argument("--max-minutes", type=float, default=None, help="stop (and save) after this wall time")
+    tr.add_argument("--device", default="cpu")
+    tr.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
+    tr.add_argument("--resume", action="store_true")
+    tr.set_defaults(func=_train_prior)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,189 @@
+"""The paper's autoregressive IK prior: p(q | p_tip) = prod_i p(q_i | p_tip, q_1..q_{i-1}).
+
+Each joint has its own 5 x 200 LeakyReLU net that outputs a 2-component 1-D Gaussian mixture,
+truncated to the joint's limits so that every sample is valid and `log_prob` is the density the
+samples were drawn from (the IS baseline needs that). The 7 nets are stored as stacked weight
+tensors: `log_prob` evaluates all of them in one batched matmul per layer, `sample` runs them in
+sequence (joint i needs joint i-1) but still batches over every sample and target.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from mace_ros.errors import InvalidInputError
+
+LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+
+
+@dataclass(frozen=True)
+class PriorConfig:
+    dof: int = 7
+    hidden: int = 200
+    layers: int = 5
+    components: int = 2
+    min_std: float = 0.0025  # radians: keeps the likelihood bounded on near-duplicate data
+    mean_range: float = 1.1  # mixture means live within 1.1 x the joint half-range around its centre
+    leaky_slope: float = 0.01
+
+    def to_dict(self) -> dict[str, float | int]:
+        return asdict(self)
+
+
+def log_normal_mass(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """log(Phi(b) - Phi(a)) for a < b, accurate in both tails (mirrors to the lower tail)."""
+    flip = a > 0
+    lo, hi = torch.where(flip, -b, a), torch.where(flip, -a, b)
+    log_hi, log_lo = torch.special.log_ndtr(hi), torch.special.log_ndtr(lo)
+    return log_hi + torch.log1p(-torch.exp(log_lo - log_hi).clamp(max=1 - 1e-7))
+
+
+class AutoregressiveGMM(nn.Module):
+    """Joint configurations given tip positions; batched over targets and samples."""
+
+    def __init__(
+        self,
+        lower: torch.Tensor,
+        upper: torch.Tensor,
+        position_mean: torch.Tensor,
+        position_std: torch.Tensor,
+        config: PriorConfig = PriorConfig(),
+    ):
+        super().__init__()
+        d, h, k = config.dof, config.hidden, config.components
+        if lower.shape != (d,) or upper.shape != (d,):
+            raise InvalidInputError(f"limits must have shape ({d},)")
+        self.config = config
+        in_dim = 3 + d - 1
+        self.register_buffer("lower", lower.float().clone())
+        self.register_buffer("upper", upper.float().clone())
+        self.register_buffer("position_mean", position_mean.float().clone())
+        self.register_buffer("position_std", position_std.float().clone())
+        # Net i sees the target and joints 1..i-1 only.
+        mask = torch.zeros(d, in_dim, 1)
+        for i in range(d):
+            mask[i, : 3 + i] = 1
+        self.register_buffer("input_mask", mask)
+        self.w_in = nn.Parameter(self._init(d, in_dim, h))
+        self.b_in = nn.Parameter(torch.zeros(d, 1, h))
+        self.w_hidden = nn.Parameter(torch.stack([self._init(d, h, h) for _ in range(config.layers - 1)]))
+        self.b_hidden = nn.Parameter(torch.zeros(config.layers - 1, d, 1, h))
+        self.w_out = nn.Parameter(self._init(d, h, 3 * k) * 0.1)
+        self.b_out = nn.Parameter(torch.zeros(d, 1, 3 * k))
+
+    @staticmethod
+    def _init(d: int, fan_in: int, fan_out: int) -> torch.Tensor:
+        bound = 1 / math.sqrt(fan_in)
+        return torch.empty(d, fan_in, fan_out).uniform_(-bound, bound)
+
+    @property
+    def dof(self) -> int:
+        return self.config.dof
+
+    @property
+    def half_range(self) -> torch.Tensor:
+        return (self.upper - self.lower) / 2
+
+    @property
+    def centre(self) -> torch.Tensor:
+        return (self.upper + self.lower) / 2
+
+    # ---- input handling ----------------------------------------------------------------------
+    def check_targets(self, target: torch.Tensor) -> torch.Tensor:
+        target = torch.as_tensor(target, dtype=torch.float32, device=self.lower.device)
+        if target.ndim == 1:
+            target = target.unsqueeze(0)
+        if target.ndim != 2 or target.shape[1] != 3:
+            raise InvalidInputError(f"targets must have shape (T, 3), got {tuple(target.shape)}")
+        if not torch.isfinite(target).all():
+            raise InvalidInputError("targets contain NaN or inf")
+        return target
+
+    def _normalise(self, target: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        pos = (target - self.position_mean) / self.position_std
+        joints = (q[:, : self.dof - 1] - self.centre[: self.dof - 1]) / self.half_range[: self.dof - 1]
+        return torch.cat([pos, joints], dim=1)
+
+    def _mixture(self, out: torch.Tensor, joint: slice) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Raw net outputs (J, B, 3K) → log-weights, means, stds (each (J, B, K)) in radians."""
+        k = self.config.components
+        half = self.half_range[joint].view(-1, 1, 1)
+        log_w = torch.log_softmax(out[..., :k], dim=-1)
+        mean = self.centre[joint].view(-1, 1, 1) + half * self.config.mean_range * torch.tanh(out[..., k : 2 * k])
+        std = self.config.min_std + half * F.softplus(out[..., 2 * k :] - 2.0)
+        return log_w, mean, std
+
+    def _hidden(self, x: torch.Tensor, joint: slice) -> torch.Tensor:
+        slope = self.config.leaky_slope
+        w_in = (self.w_in * self.input_mask)[joint]
+        h = F.leaky_relu(torch.baddbmm(self.b_in[joint], x, w_in), slope)
+        for layer in range(self.config.layers - 1):
+            h = F.leaky_relu(torch.baddbmm(self.b_hidden[layer, joint], h, self.w_hidden[layer, joint]), slope)
+        return torch.baddbmm(self.b_out[joint], h, self.w_out[joint])
+
+    # ---- density -----------------------------------------------------------------------------
+    def log_prob(self, q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """log p(q | target) for q (B, dof) and target (B, 3) or (3,) broadcast; returns (B,)."""
+        q = torch.as_tensor(q, dtype=torch.float32, device=self.lower.device)
+        if q.ndim != 2 or q.shape[1] != self.dof:
+            raise InvalidInputError(f"configurations must have shape (B, {self.dof}), got {tuple(q.shape)}")
+        target = self.check_targets(target).expand(q.shape[0], 3)
+        x = self._normalise(target, q).unsqueeze(0).expand(self.dof, -1, -1)
+        out = self._hidden(x, slice(None))
+        return self._joint_log_prob(out, q.T, slice(None)).sum(dim=0)
+
+    def _joint_log_prob(self, out: torch.Tensor, qj: torch.Tensor, joint: slice) -> torch.Tensor:
+        """Truncated-mixture log density of qj (J, B) under raw outputs (J, B, 3K)."""
+        log_w, mean, std = self._mixture(out, joint)
+        lo, hi = self.lower[joint].view(-1, 1, 1), self.upper[joint].view(-1, 1, 1)
+        z = (qj.unsqueeze(-1) - mean) / std
+        log_component = -0.5 * z * z - torch.log(std) - LOG_SQRT_2PI - log_normal_mass((lo - mean) / std, (hi - mean) / std)
+        return torch.logsumexp(log_w + log_component, dim=-1)
+
+    # ---- sampling ----------------------------------------------------------------------------
+    def sample(self, target: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """n samples per target: (T, 3) → (T, n, dof); a single (3,) target gives (n, dof)."""
+        single = torch.as_tensor(target).ndim == 1
+        target = self.check_targets(target)
+        if n < 1:
+            raise InvalidInputError(f"number of samples must be positive, got {n}")
+        t = target.shape[0]
+        flat_target = target.repeat_interleave(n, dim=0)
+        q = torch.zeros(t * n, self.dof, device=self.lower.device)
+        pos = ((flat_target - self.position_mean) / self.position_std).unsqueeze(0)
+        x = torch.zeros(1, t * n, 3 + self.dof - 1, device=self.lower.device)
+        x[..., :3] = pos
+        for i in range(self.dof):
+            joint = slice(i, i + 1)
+            out = self._hidden(x, joint)
+            q[:, i] = self._sample_joint(out, joint, generator)[0]
+            if i < self.dof - 1:
+                x[0, :, 3 + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
+        q = q.view(t, n, self.dof)
+        return q[0] if single else q
+
+    def _sample_joint(self, out: torch.Tensor, joint: slice, generator: torch.Generator | None) -> torch.Tensor:
+        log_w, mean, std = self._mixture(out, joint)
+        b = out.shape[1]
+        device = out.device
+        component = torch.multinomial(log_w[0].exp(), 1, generator=generator).view(1, b, 1)
+        mean = mean.gather(-1, component)[..., 0].double()
+        std = std.gather(-1, component)[..., 0].double()
+        lo, hi = self.lower[joint].double().view(-1, 1), self.upper[joint].double().view(-1, 1)
+        cdf_lo, cdf_hi = torch.special.ndtr((lo - mean) / std), torch.special.ndtr((hi - mean) / std)
+        u = torch.rand(mean.shape, generator=generator, dtype=torch.float64, device=device)
+        x = mean + std * torch.special.ndtri(cdf_lo + u * (cdf_hi - cdf_lo))
+        # Far in a tail the CDF underflows; the truncated mass then sits at the nearest limit.
+        x = torch.where(torch.isfinite(x), x, torch.minimum(torch.maximum(mean, lo), hi))
+        return torch.minimum(torch.maximum(x, lo), hi).float()
+
+    def copy(self) -> "AutoregressiveGMM":
+        """An independent copy, so tuning never touches the prior's parameters."""
+        clone = AutoregressiveGMM(self.lower, self.upper, self.position_mean, self.position_std, self.config)
+        clone.load_state_dict(self.state_dict())
+        return clone.to(self.lower.device)

@@ -1,0 +1,153 @@
+"""An independent collision check with python-fcl, used to verify final answers.
+
+It shares nothing with the PyBullet world but the URDF and the obstacle data: link poses come from
+pytorch-kinematics, meshes are read with yourdfpy + trimesh (each OBJ part as its convex hull, as
+PyBullet treats them), and every pair is tested with FCL's own narrow phase.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import fcl
+import numpy as np
+import pytorch_kinematics as pk
+import torch
+import trimesh
+import yourdfpy
+
+from mace_ros.world.robot import RobotModel
+from mace_ros.world.shapes import Obstacle, Pose, Primitive, TriangleMesh, cone_mesh
+
+
+def _convex(mesh: trimesh.Trimesh) -> fcl.Convex:
+    hull = mesh.convex_hull
+    faces = np.hstack([np.full((len(hull.faces), 1), 3), hull.faces]).reshape(-1)
+    return fcl.Convex(np.asarray(hull.vertices, dtype=np.float64), len(hull.faces), faces)
+
+
+def _bvh(vertices: np.ndarray, triangles: np.ndarray) -> fcl.BVHModel:
+    model = fcl.BVHModel()
+    model.beginModel(len(vertices), len(triangles))
+    model.addSubModel(vertices, triangles)
+    model.endModel()
+    return model
+
+
+def _transform(m: np.ndarray) -> fcl.Transform:
+    return fcl.Transform(m[:3, :3], m[:3, 3])
+
+
+def _resolve_mesh(filename: str, urdf_dir: Path) -> Path:
+    """`package://meshes/x.obj` (pybullet's Panda) and relative paths both resolve beside the URDF."""
+    if filename.startswith("package://"):
+        rest = filename[len("package://") :]
+        candidate = urdf_dir / rest
+        return candidate if candidate.exists() else urdf_dir / rest.split("/", 1)[1]
+    return urdf_dir / filename
+
+
+def obstacle_geometry(obstacle: Obstacle) -> list[fcl.CollisionObject]:
+    objects = []
+    for shape, pose in obstacle.shapes_in_base():
+        if isinstance(shape, TriangleMesh):
+            geom = _bvh(shape.vertices, shape.triangles)
+        else:
+            geom = _primitive(shape)
+        objects.append(fcl.CollisionObject(geom, _transform(pose.matrix())))
+    return objects
+
+
+def _primitive(shape: Primitive) -> fcl.CollisionGeometry:
+    d = shape.dimensions
+    if shape.kind == "box":
+        return fcl.Box(*d)
+    if shape.kind == "sphere":
+        return fcl.Sphere(d[0])
+    if shape.kind == "cylinder":
+        return fcl.Cylinder(d[1], d[0])
+    vertices, _ = cone_mesh(d[0], d[1])
+    return _convex(trimesh.Trimesh(vertices))
+
+
+class ExactChecker:
+    """Self- and world-collision of configurations, by FCL on the URDF's collision meshes."""
+
+    def __init__(self, robot: RobotModel, padding: float = 0.0):
+        self.robot = robot
+        self.padding = float(padding)
+        self._lock = threading.Lock()
+        urdf_path = robot.spec.urdf_path
+        urdf = yourdfpy.URDF.load(str(urdf_path), load_meshes=False, build_scene_graph=False)
+        self._chain = pk.build_chain_from_urdf(urdf_path.read_bytes()).to(dtype=torch.float64)
+        self._chain_joints = self._chain.get_joint_parameter_names()
+        self._links: dict[str, list[tuple[fcl.CollisionObject, np.ndarray]]] = {}
+        for link in urdf.robot.links:
+            parts = []
+            for collision in link.collisions:
+                origin = collision.origin if collision.origin is not None else np.eye(4)
+                for geom in self._link_geometry(collision.geometry, urdf_path.parent):
+                    parts.append((fcl.CollisionObject(geom), origin))
+            if parts:
+                self._links[link.name] = parts
+        self._all_parts = [o for parts in self._links.values() for o, _ in parts]
+        self._self_pairs = [(a, b) for a, b in robot.spec.self_collision_pairs if a in self._links and b in self._links]
+        self._obstacles: list[fcl.CollisionObject] = []
+
+    @staticmethod
+    def _link_geometry(geometry: yourdfpy.Geometry, urdf_dir: Path) -> list[fcl.CollisionGeometry]:
+        if geometry.mesh is not None:
+            loaded = trimesh.load(str(_resolve_mesh(geometry.mesh.filename, urdf_dir)))
+            meshes = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
+            scale = geometry.mesh.scale if geometry.mesh.scale is not None else 1.0
+            return [_convex(m.copy().apply_scale(scale)) for m in meshes if len(m.vertices) >= 4]
+        if geometry.box is not None:
+            return [fcl.Box(*geometry.box.size)]
+        if geometry.cylinder is not None:
+            return [fcl.Cylinder(geometry.cylinder.radius, geometry.cylinder.length)]
+        if geometry.sphere is not None:
+            return [fcl.Sphere(geometry.sphere.radius)]
+        return []
+
+    def set_obstacles(self, obstacles: dict[str, Obstacle] | list[Obstacle]) -> None:
+        items = obstacles.values() if isinstance(obstacles, dict) else obstacles
+        with self._lock:
+            self._obstacles = [o for obstacle in items for o in obstacle_geometry(obstacle)]
+
+    def _place(self, config: np.ndarray) -> None:
+        values = dict(self.robot.spec.fixed_joints)
+        values.update(zip(self.robot.spec.joint_names, config))
+        th = torch.tensor([[values.get(name, 0.0) for name in self._chain_joints]], dtype=torch.float64)
+        poses = self._chain.forward_kinematics(th)
+        for name, parts in self._links.items():
+            link_pose = poses[name].get_matrix()[0].numpy()
+            for obj, origin in parts:
+                obj.setTransform(_transform(link_pose @ origin))
+
+    def _pair_distance(self, a: list, b: list) -> float:
+        best = np.inf
+        for obj_a in a:
+            for obj_b in b:
+                result = fcl.DistanceResult()
+                best = min(best, fcl.distance(obj_a, obj_b, fcl.DistanceRequest(enable_signed_distance=True), result))
+        return best
+
+    def clearances(self, q: torch.Tensor | np.ndarray, include_world: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(B, dof) → (self clearance, world clearance) per configuration, metres (negative = penetration)."""
+        configs = self.robot.as_batch(q).detach().cpu().double().numpy()
+        self_d = np.full(len(configs), np.inf)
+        world_d = np.full(len(configs), np.inf)
+        with self._lock:
+            for i, config in enumerate(configs):
+                self._place(config)
+                for a, b in self._self_pairs:
+                    self_d[i] = min(self_d[i], self._pair_distance([o for o, _ in self._links[a]], [o for o, _ in self._links[b]]))
+                if include_world and self._obstacles:
+                    world_d[i] = self._pair_distance(self._all_parts, self._obstacles)
+        return self_d, world_d
+
+    def collides(self, q: torch.Tensor | np.ndarray, include_world: bool = True, self_margin: float = 0.0) -> np.ndarray:
+        """(B,) bool: a checked self pair closer than `self_margin`, or an obstacle closer than `padding`."""
+        self_d, world_d = self.clearances(q, include_world)
+        return (self_d < self_margin) | (world_d < self.padding)

@@ -1,0 +1,157 @@
+"""Obstacle geometry as plain data, validated once on construction.
+
+Semantics follow shape_msgs/SolidPrimitive and moveit_msgs/CollisionObject: box dimensions are full
+sizes (x, y, z), a sphere has (radius,), cylinders and cones (height, radius) along their z axis, and
+every shape's pose is relative to its object's pose.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from mace_ros.errors import InvalidInputError
+
+PrimitiveKind = Literal["box", "sphere", "cylinder", "cone"]
+PRIMITIVE_DIMENSIONS: dict[str, int] = {"box": 3, "sphere": 1, "cylinder": 2, "cone": 2}
+
+
+def _finite(values: tuple[float, ...], what: str) -> tuple[float, ...]:
+    out = tuple(float(v) for v in values)
+    if not all(math.isfinite(v) for v in out):
+        raise InvalidInputError(f"{what} contains NaN or inf: {out}")
+    return out
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A rigid transform: position (x, y, z) and unit quaternion (x, y, z, w)."""
+
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+
+    def __post_init__(self) -> None:
+        position = _finite(tuple(self.position), "pose position")
+        orientation = _finite(tuple(self.orientation), "pose orientation")
+        if len(position) != 3 or len(orientation) != 4:
+            raise InvalidInputError("a pose needs 3 position and 4 quaternion values")
+        norm = math.sqrt(sum(v * v for v in orientation))
+        if norm < 1e-6:
+            raise InvalidInputError("pose orientation is a zero quaternion")
+        object.__setattr__(self, "position", position)
+        object.__setattr__(self, "orientation", tuple(v / norm for v in orientation))
+
+    def matrix(self) -> np.ndarray:
+        x, y, z, w = self.orientation
+        m = np.eye(4)
+        m[:3, :3] = [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+        m[:3, 3] = self.position
+        return m
+
+    @staticmethod
+    def from_matrix(m: np.ndarray) -> "Pose":
+        r = m[:3, :3]
+        w = math.sqrt(max(0.0, 1 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
+        x = math.copysign(math.sqrt(max(0.0, 1 + r[0, 0] - r[1, 1] - r[2, 2])) / 2, r[2, 1] - r[1, 2])
+        y = math.copysign(math.sqrt(max(0.0, 1 - r[0, 0] + r[1, 1] - r[2, 2])) / 2, r[0, 2] - r[2, 0])
+        z = math.copysign(math.sqrt(max(0.0, 1 - r[0, 0] - r[1, 1] + r[2, 2])) / 2, r[1, 0] - r[0, 1])
+        return Pose(tuple(m[:3, 3]), (x, y, z, w))
+
+    def compose(self, child: "Pose") -> "Pose":
+        return Pose.from_matrix(self.matrix() @ child.matrix())
+
+
+@dataclass(frozen=True)
+class Primitive:
+    kind: PrimitiveKind
+    dimensions: tuple[float, ...]
+    pose: Pose = field(default_factory=Pose)
+
+    def __post_init__(self) -> None:
+        if self.kind not in PRIMITIVE_DIMENSIONS:
+            raise InvalidInputError(f"unknown primitive type {self.kind!r}; expected one of {sorted(PRIMITIVE_DIMENSIONS)}")
+        dims = _finite(tuple(self.dimensions), f"{self.kind} dimensions")
+        if len(dims) != PRIMITIVE_DIMENSIONS[self.kind]:
+            raise InvalidInputError(
+                f"a {self.kind} needs {PRIMITIVE_DIMENSIONS[self.kind]} dimensions, got {len(dims)}"
+            )
+        if any(d <= 0 for d in dims):
+            raise InvalidInputError(f"{self.kind} dimensions must be positive, got {dims}")
+        object.__setattr__(self, "dimensions", dims)
+
+
+@dataclass(frozen=True, eq=False)
+class TriangleMesh:
+    vertices: np.ndarray  # (V, 3) metres, in the shape frame
+    triangles: np.ndarray  # (T, 3) vertex indices
+    pose: Pose = field(default_factory=Pose)
+
+    def __post_init__(self) -> None:
+        vertices = np.asarray(self.vertices, dtype=np.float64)
+        triangles = np.asarray(self.triangles)
+        if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) < 3:
+            raise InvalidInputError(f"mesh vertices must have shape (V>=3, 3), got {vertices.shape}")
+        if triangles.ndim != 2 or triangles.shape[1] != 3 or len(triangles) < 1:
+            raise InvalidInputError(f"mesh triangles must have shape (T>=1, 3), got {triangles.shape}")
+        if not np.isfinite(vertices).all():
+            raise InvalidInputError("mesh vertices contain NaN or inf")
+        if not np.issubdtype(triangles.dtype, np.integer) or triangles.min() < 0 or triangles.max() >= len(vertices):
+            raise InvalidInputError("mesh triangle indices must be integers indexing the vertices")
+        object.__setattr__(self, "vertices", vertices)
+        object.__setattr__(self, "triangles", triangles.astype(np.int64))
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One collision object: several shapes rigidly attached to a pose in the base frame."""
+
+    id: str
+    pose: Pose = field(default_factory=Pose)
+    primitives: tuple[Primitive, ...] = ()
+    meshes: tuple[TriangleMesh, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.id, str) or not self.id:
+            raise InvalidInputError("an obstacle needs a non-empty string id")
+        object.__setattr__(self, "primitives", tuple(self.primitives))
+        object.__setattr__(self, "meshes", tuple(self.meshes))
+        if not self.primitives and not self.meshes:
+            raise InvalidInputError(f"obstacle {self.id!r} has no shapes")
+
+    def shapes_in_base(self) -> list[tuple[Primitive | TriangleMesh, Pose]]:
+        """Every shape with its pose composed into the base frame."""
+        return [(s, self.pose.compose(s.pose)) for s in (*self.primitives, *self.meshes)]
+
+    def moved(self, pose: Pose) -> "Obstacle":
+        return Obstacle(self.id, pose, self.primitives, self.meshes)
+
+    def appended(self, other: "Obstacle") -> "Obstacle":
+        """MoveIt's APPEND: add `other`'s shapes (given relative to its pose) to this object."""
+        rel = Pose.from_matrix(np.linalg.inv(self.pose.matrix()) @ other.pose.matrix())
+        prims = tuple(Primitive(p.kind, p.dimensions, rel.compose(p.pose)) for p in other.primitives)
+        meshes = tuple(TriangleMesh(m.vertices, m.triangles, rel.compose(m.pose)) for m in other.meshes)
+        return Obstacle(self.id, self.pose, self.primitives + prims, self.meshes + meshes)
+
+
+def box(id: str, size: tuple[float, float, float], position: tuple[float, float, float], orientation=(0, 0, 0, 1)) -> Obstacle:
+    """Shorthand for the common case: one box at a pose."""
+    return Obstacle(id, Pose(position, orientation), (Primitive("box", size),))
+
+
+def cone_mesh(height: float, radius: float, segments: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """A closed cone along z centred on its mid-height, as SolidPrimitive defines it."""
+    angles = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    ring = np.stack([radius * np.cos(angles), radius * np.sin(angles), np.full(segments, -height / 2)], axis=1)
+    vertices = np.vstack([ring, [[0, 0, height / 2]], [[0, 0, -height / 2]]])
+    apex, centre = segments, segments + 1
+    idx = np.arange(segments)
+    side = np.stack([idx, (idx + 1) % segments, np.full(segments, apex)], axis=1)
+    base = np.stack([(idx + 1) % segments, idx, np.full(segments, centre)], axis=1)
+    return vertices, np.vstack([side, base])
