@@ -118,9 +118,10 @@ class AutoregressiveGMM(nn.Module):
         std = self.config.min_std + half * F.softplus(out[..., 2 * k :] - 2.0)
         return log_w, mean, std
 
-    def _hidden(self, x: torch.Tensor, joint: slice) -> torch.Tensor:
+    def _hidden(self, x: torch.Tensor, joint: slice, w_in: torch.Tensor | None = None) -> torch.Tensor:
+        """Run the nets of `joint` on x (J, B, in) → raw mixture outputs (J, B, 3K)."""
         slope = self.config.leaky_slope
-        w_in = (self.w_in * self.input_mask)[joint]
+        w_in = (self.w_in * self.input_mask)[joint] if w_in is None else w_in
         h = F.leaky_relu(torch.baddbmm(self.b_in[joint], x, w_in), slope)
         for layer in range(self.config.layers - 1):
             h = F.leaky_relu(torch.baddbmm(self.b_hidden[layer, joint], h, self.w_hidden[layer, joint]), slope)
@@ -146,41 +147,39 @@ class AutoregressiveGMM(nn.Module):
         return torch.logsumexp(log_w + log_component, dim=-1)
 
     # ---- sampling ----------------------------------------------------------------------------
+    @torch.no_grad()
     def sample(self, target: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """n samples per target: (T, 3) → (T, n, dof); a single (3,) target gives (n, dof)."""
         single = torch.as_tensor(target).ndim == 1
         target = self.check_targets(target)
         if n < 1:
             raise InvalidInputError(f"number of samples must be positive, got {n}")
-        t = target.shape[0]
-        flat_target = target.repeat_interleave(n, dim=0)
-        q = torch.zeros(t * n, self.dof, device=self.lower.device)
-        pos = ((flat_target - self.position_mean) / self.position_std).unsqueeze(0)
-        x = torch.zeros(1, t * n, 3 + self.dof - 1, device=self.lower.device)
-        x[..., :3] = pos
+        t, device = target.shape[0], self.lower.device
+        x = torch.zeros(1, t * n, 3 + self.dof - 1, device=device)
+        x[0, :, :3] = ((target - self.position_mean) / self.position_std).repeat_interleave(n, dim=0)
+        w_in = self.w_in * self.input_mask
+        q = torch.empty(t * n, self.dof, device=device)
         for i in range(self.dof):
             joint = slice(i, i + 1)
-            out = self._hidden(x, joint)
-            q[:, i] = self._sample_joint(out, joint, generator)[0]
+            q[:, i] = self._sample_joint(self._hidden(x, joint, w_in[joint]), i, generator)
             if i < self.dof - 1:
                 x[0, :, 3 + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
         q = q.view(t, n, self.dof)
         return q[0] if single else q
 
-    def _sample_joint(self, out: torch.Tensor, joint: slice, generator: torch.Generator | None) -> torch.Tensor:
-        log_w, mean, std = self._mixture(out, joint)
-        b = out.shape[1]
-        device = out.device
-        component = torch.multinomial(log_w[0].exp(), 1, generator=generator).view(1, b, 1)
-        mean = mean.gather(-1, component)[..., 0].double()
-        std = std.gather(-1, component)[..., 0].double()
-        lo, hi = self.lower[joint].double().view(-1, 1), self.upper[joint].double().view(-1, 1)
+    def _sample_joint(self, out: torch.Tensor, i: int, generator: torch.Generator | None) -> torch.Tensor:
+        """Draw joint i from its truncated mixture, by inverse CDF of the chosen component."""
+        log_w, mean, std = (v[0] for v in self._mixture(out, slice(i, i + 1)))
+        u = torch.rand(mean.shape[0], 2, generator=generator, dtype=torch.float64, device=out.device)
+        component = (u[:, :1] > log_w.exp().cumsum(-1)[:, :-1].double()).sum(-1, keepdim=True)
+        mean = mean.gather(-1, component)[:, 0].double()
+        std = std.gather(-1, component)[:, 0].double()
+        lo, hi = float(self.lower[i]), float(self.upper[i])
         cdf_lo, cdf_hi = torch.special.ndtr((lo - mean) / std), torch.special.ndtr((hi - mean) / std)
-        u = torch.rand(mean.shape, generator=generator, dtype=torch.float64, device=device)
-        x = mean + std * torch.special.ndtri(cdf_lo + u * (cdf_hi - cdf_lo))
+        x = mean + std * torch.special.ndtri(cdf_lo + u[:, 1] * (cdf_hi - cdf_lo))
         # Far in a tail the CDF underflows; the truncated mass then sits at the nearest limit.
-        x = torch.where(torch.isfinite(x), x, torch.minimum(torch.maximum(mean, lo), hi))
-        return torch.minimum(torch.maximum(x, lo), hi).float()
+        x = torch.where(torch.isfinite(x), x, mean)
+        return x.clamp(lo, hi).float()
 
     def copy(self) -> "AutoregressiveGMM":
         """An independent copy, so tuning never touches the prior's parameters."""

@@ -56,7 +56,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     model = AutoregressiveGMM(
         torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0).cpu(), tip_train.std(0).cpu(), PriorConfig()
     ).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     steps_per_epoch = math.ceil(len(q_train) / config.batch_size)
     total_steps = steps_per_epoch * config.epochs
     scheduler = torch.optim.lr_scheduler.LambdaLR(

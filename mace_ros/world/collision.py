@@ -72,15 +72,13 @@ def plan_edits(current: dict[str, Obstacle], edits: Iterable[Edit]) -> dict[str,
 class CollisionWorld:
     """Robot + obstacles; `collides(q)` answers self- and world-collision for a batch of configurations."""
 
-    def __init__(self, robot: RobotModel, padding: float = 0.01, self_margin: float = 0.0):
+    def __init__(self, robot: RobotModel, padding: float = 0.01):
         if not padding >= 0 or not np.isfinite(padding):
             raise InvalidInputError(f"padding must be a finite non-negative distance, got {padding}")
         self.robot = robot
         self.padding = float(padding)
-        self.self_margin = float(self_margin)
         self._lock = threading.RLock()
         self._client = pb.connect(pb.DIRECT)
-        pb.setPhysicsEngineParameter(contactBreakingThreshold=max(0.02, self.padding + 0.005), physicsClientId=self._client)
         self._robot_id = pb.loadURDF(
             str(robot.spec.urdf_path), useFixedBase=False, flags=pb.URDF_USE_SELF_COLLISION, physicsClientId=self._client
         )
@@ -199,16 +197,25 @@ class CollisionWorld:
         return torch.from_numpy(out).to(self.robot.device)
 
     def _collides_one(self, config: np.ndarray, include_world: bool) -> bool:
+        """Self: penetration of a checked pair. World: any obstacle closer than `padding`.
+
+        Contact points only report penetration, so a padded world query asks for closest points per
+        obstacle body, and only once the cheap contact pass found nothing.
+        """
         c, robot = self._client, self._robot_id
         pb.resetJointStatesMultiDof(robot, self._joint_ids, [[v] for v in config], physicsClientId=c)
         pb.performCollisionDetection(physicsClientId=c)
         for contact in pb.getContactPoints(bodyA=robot, physicsClientId=c):
             body_b, link_a, link_b, distance = contact[2], contact[3], contact[4], contact[8]
             if body_b == robot:
-                if (link_a, link_b) in self._checked_self_pairs and distance < self.self_margin:
+                if (link_a, link_b) in self._checked_self_pairs and distance < 0:
                     return True
             elif include_world and distance < self.padding:
                 return True
+        if include_world and self.padding > 0:
+            for body in self._body_owner:
+                if pb.getClosestPoints(robot, body, self.padding, physicsClientId=c):
+                    return True
         return False
 
     def close(self) -> None:

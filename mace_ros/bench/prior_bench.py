@@ -1,0 +1,124 @@
+"""Quality and speed of an IK prior on held-out targets (issue 'core' targets).
+
+Held-out targets are tip positions of random self-collision-free configurations drawn with a seed
+the training data never used.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from mace_ros.paths import DEFAULT_PRIOR
+from mace_ros.prior.checkpoint import load_prior
+from mace_ros.prior.dataset import generate
+from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.robot import RobotModel
+
+TARGETS = {
+    "single-sample median tip error": ("<= 4 cm", lambda r: r["single_median_error_m"] <= 0.04),
+    "best-of-256 median tip error": ("<= 5 mm", lambda r: r["best256_median_error_m"] <= 0.005),
+    "samples free of self-collision": (">= 97 %", lambda r: r["self_collision_free"] >= 0.97),
+    "samples within official limits": ("100 %", lambda r: r["within_limits"] == 1.0),
+    "sample 1,024 configurations": ("<= 15 ms", lambda r: r["sample_1024_ms"] <= 15),
+    "Adam step on log_prob of 64": ("<= 5 ms", lambda r: r["adam_step_64_ms"] <= 5),
+}
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1e3
+
+
+def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000, seed: int = 987_654, threads: int = 2) -> dict:
+    torch.set_num_threads(threads)
+    robot = RobotModel.from_config()
+    prior = load_prior(checkpoint, robot.spec)
+    held_out = generate(n_targets, seed=seed, progress=False)
+    targets = torch.from_numpy(held_out.tip)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        single = prior.sample(targets, 1, generator=gen)[:, 0]
+        single_err = (robot.tip_position(single) - targets).norm(dim=1)
+        best = []
+        in_limits = []
+        for chunk in targets.split(100):
+            q = prior.sample(chunk, 256, generator=gen)
+            err = (robot.tip_position(q.reshape(-1, robot.dof)).view(len(chunk), 256, 3) - chunk[:, None]).norm(dim=2)
+            best.append(err.min(dim=1).values)
+            in_limits.append(robot.within_limits(q.reshape(-1, robot.dof)))
+        best_err = torch.cat(best)
+        within = torch.cat(in_limits).float().mean().item()
+        world = CollisionWorld(robot, padding=0.0)
+        checked = prior.sample(targets, 10, generator=gen).reshape(-1, robot.dof)
+        self_free = 1 - world.collides(checked, include_world=False).float().mean().item()
+        world.close()
+
+    target = targets[0]
+    sample_ms = _median_ms(lambda: prior.sample(target, 1024), 30)
+    tuned = prior.copy().train()
+    optimizer = torch.optim.Adam(tuned.parameters(), lr=1e-5)
+    batch = single[:64]
+
+    def adam_step() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        (-tuned.log_prob(batch, targets[:64]).mean()).backward()
+        optimizer.step()
+
+    adam_ms = _median_ms(adam_step, 30)
+    return {
+        "checkpoint": str(checkpoint),
+        "n_targets": n_targets,
+        "single_median_error_m": single_err.median().item(),
+        "single_mean_error_m": single_err.mean().item(),
+        "best256_median_error_m": best_err.median().item(),
+        "best256_p90_error_m": best_err.quantile(0.9).item(),
+        "self_collision_free": self_free,
+        "within_limits": within,
+        "sample_1024_ms": sample_ms,
+        "adam_step_64_ms": adam_ms,
+        "threads": threads,
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
+        "training": prior.metadata.get("training", {}).get("data", {}).get("n"),
+    }
+
+
+def table(result: dict) -> str:
+    values = {
+        "single-sample median tip error": f"{result['single_median_error_m'] * 100:.2f} cm",
+        "best-of-256 median tip error": f"{result['best256_median_error_m'] * 1000:.2f} mm",
+        "samples free of self-collision": f"{result['self_collision_free'] * 100:.1f} %",
+        "samples within official limits": f"{result['within_limits'] * 100:.1f} %",
+        "sample 1,024 configurations": f"{result['sample_1024_ms']:.1f} ms",
+        "Adam step on log_prob of 64": f"{result['adam_step_64_ms']:.1f} ms",
+    }
+    lines = ["| metric | measured | target | met |", "|---|---|---|---|"]
+    for name, (goal, check) in TARGETS.items():
+        lines.append(f"| {name} | {values[name]} | {goal} | {'yes' if check(result) else 'NO'} |")
+    return "\n".join(lines)
+
+
+def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.PathLike = "bench/reports", n_targets: int = 1000) -> dict:
+    result = measure(checkpoint, n_targets)
+    text = table(result)
+    print(text)
+    out = Path(report_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "prior.json").write_text(json.dumps(result, indent=2))
+    (out / "prior.md").write_text(
+        f"# Prior benchmark\n\n`mace-ros bench prior` on {result['machine']}, {result['threads']} threads, "
+        f"{n_targets} held-out targets.\n\n{text}\n\nbest-of-256 p90 error: {result['best256_p90_error_m'] * 1000:.2f} mm; "
+        f"single-sample mean error: {result['single_mean_error_m'] * 100:.2f} cm.\n"
+    )
+    return result

@@ -1,0 +1,28 @@
+"""Shared fixtures: one robot model per session (loading the URDF is the slow part)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.robot import RobotModel
+
+HOME = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+
+
+@pytest.fixture(scope="session")
+def robot() -> RobotModel:
+    return RobotModel.from_config()
+
+
+@pytest.fixture()
+def world(robot: RobotModel):
+    w = CollisionWorld(robot, padding=0.01)
+    yield w
+    w.close()
+
+
+@pytest.fixture()
+def home() -> torch.Tensor:
+    return torch.tensor(HOME)

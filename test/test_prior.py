@@ -1,0 +1,101 @@
+import math
+
+import pytest
+import torch
+
+from mace_ros.errors import CheckpointMismatchError, InvalidInputError
+from mace_ros.prior.checkpoint import load_prior, save_prior
+from mace_ros.prior.model import AutoregressiveGMM
+from mace_ros.world.robot import RobotSpec
+
+
+@pytest.fixture()
+def model(robot):
+    torch.manual_seed(0)
+    return AutoregressiveGMM(robot.lower, robot.upper, torch.tensor([0.0, 0.0, 0.5]), torch.tensor([0.4, 0.4, 0.3]))
+
+
+def test_architecture_is_the_papers(model):
+    assert model.config.layers == 5 and model.config.hidden == 200 and model.config.components == 2
+    n_params = sum(p.numel() for p in model.parameters())
+    assert 1.0e6 < n_params < 1.2e6
+
+
+def test_samples_are_inside_the_limits_and_batched_over_targets(model, robot):
+    targets = torch.tensor([[0.5, 0.0, 0.5], [0.3, 0.3, 0.2], [5.0, 5.0, 5.0]])
+    q = model.sample(targets, 500, generator=torch.Generator().manual_seed(0))
+    assert q.shape == (3, 500, 7)
+    assert robot.within_limits(q.reshape(-1, 7)).all()
+    assert model.sample(targets[0], 4).shape == (4, 7)
+
+
+def test_sampling_is_deterministic_under_a_seed(model):
+    t = torch.tensor([0.4, 0.1, 0.4])
+    a = model.sample(t, 16, generator=torch.Generator().manual_seed(5))
+    b = model.sample(t, 16, generator=torch.Generator().manual_seed(5))
+    torch.testing.assert_close(a, b)
+
+
+def test_log_prob_batches_like_one_target_at_a_time(model):
+    targets = torch.tensor([[0.5, 0.0, 0.5], [0.3, 0.3, 0.2]])
+    q = model.sample(targets, 8).reshape(-1, 7)
+    batched = model.log_prob(q, targets.repeat_interleave(8, 0))
+    one = torch.cat([model.log_prob(q[i * 8 : (i + 1) * 8], targets[i]) for i in range(2)])
+    torch.testing.assert_close(batched, one, rtol=1e-4, atol=1e-4)
+
+
+def test_each_conditional_is_a_normalised_truncated_density(model, robot):
+    """Integrate p(q_j | target, q_<j) over joint j's range: the truncation must make it 1."""
+    target = torch.tensor([0.4, -0.2, 0.6])
+    base = model.sample(target, 1)[0]
+    for j in (0, 3, 6):
+        grid = torch.linspace(float(robot.lower[j]), float(robot.upper[j]), 20001)
+        q = base.repeat(len(grid), 1)
+        q[:, j] = grid
+        # Only joint j's factor varies along the grid (later joints' factors change too, so isolate j).
+        x = model._normalise(target.expand(len(grid), 3), q).unsqueeze(0)
+        out = model._hidden(x, slice(j, j + 1))
+        density = model._joint_log_prob(out, grid.unsqueeze(0), slice(j, j + 1)).exp()[0]
+        integral = torch.trapezoid(density, grid).item()
+        assert integral == pytest.approx(1.0, abs=0.02)
+
+
+def test_log_prob_is_differentiable(model):
+    t = torch.tensor([0.5, 0.0, 0.5])
+    q = model.sample(t, 32)
+    loss = -model.log_prob(q, t).mean()
+    loss.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
+    assert math.isfinite(loss.item())
+
+
+@pytest.mark.parametrize("bad", [torch.zeros(2), torch.tensor([float("nan"), 0.0, 0.0]), torch.zeros(2, 4)])
+def test_bad_targets_raise(model, bad):
+    with pytest.raises(InvalidInputError):
+        model.sample(bad, 4)
+
+
+def test_copy_is_independent(model):
+    clone = model.copy()
+    with torch.no_grad():
+        clone.w_out.add_(1.0)
+    assert not torch.equal(clone.w_out, model.w_out)
+
+
+def test_checkpoint_round_trip_and_robot_mismatch(tmp_path, model, robot):
+    path = tmp_path / "p.pt"
+    save_prior(path, model, robot.spec, training={"data": {"n": 10}}, metrics={"val_nll": 1.0})
+    loaded = load_prior(path, robot.spec)
+    t = torch.tensor([0.5, 0.0, 0.5])
+    q = model.sample(t, 4)
+    torch.testing.assert_close(loaded.log_prob(q, t), model.log_prob(q, t))
+    assert loaded.metadata["robot"]["tip_link"] == "panda_hand"
+    assert loaded.metadata["metrics"]["val_nll"] == 1.0
+    with pytest.raises(CheckpointMismatchError, match="tip_link"):
+        load_prior(path, RobotSpec.from_yaml(tip_link="panda_link7"))
+    narrower = RobotSpec.from_yaml(upper=[2.0, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
+    with pytest.raises(CheckpointMismatchError, match="upper limits"):
+        load_prior(path, narrower)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(Exception):
+        load_prior(tmp_path / "junk.pt")
