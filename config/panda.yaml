@@ -36,3 +36,7 @@ robot:
     - [panda_link2, panda_link5]
     - [panda_link2, panda_link6]
     - [panda_link2, panda_link7]
+  # The tip stays inside this sphere (max distance over 5 M random configurations: 0.858 m).
+  # A target outside it is reported unreachable without sampling.
+  reach_center: [0.0, 0.0, 0.333]
+  reach_radius: 0.86

@@ -35,7 +35,26 @@ def _train_prior(args: argparse.Namespace) -> int:
     return 0
 
 
+def _scene_targets(args: argparse.Namespace) -> int:
+    from mace_ros.ik.scenes import SCENE_NAMES, find_targets, load_scene, write_targets
+    from mace_ros.prior.checkpoint import load_prior
+    from mace_ros.world.collision import CollisionWorld
+    from mace_ros.world.robot import RobotModel
+
+    robot = RobotModel.from_config(args.robot_config)
+    world = CollisionWorld(robot, padding=args.padding)
+    prior = load_prior(args.prior, robot.spec)
+    for name in args.scenes or SCENE_NAMES:
+        scene = load_scene(name)
+        scene.install(world)
+        targets, witnesses = find_targets(scene, world, prior, args.n, seed=args.seed, budget_s=args.budget)
+        write_targets(scene.path, targets, witnesses, args.seed)
+        print(f"{name}: {len(targets)} targets written to {scene.path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from mace_ros.paths import DEFAULT_PRIOR
     from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
 
     parser = argparse.ArgumentParser(prog="mace-ros", description=__doc__)
@@ -63,6 +82,16 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
     tr.add_argument("--resume", action="store_true")
     tr.set_defaults(func=_train_prior)
+
+    sc = sub.add_parser("scene-targets", help="find verified targets for the benchmark scenes and write them into scenes/*.yaml")
+    sc.add_argument("scenes", nargs="*", help="scene names (default: all)")
+    sc.add_argument("--n", type=int, default=10)
+    sc.add_argument("--seed", type=int, default=0)
+    sc.add_argument("--padding", type=float, default=0.01)
+    sc.add_argument("--budget", type=float, default=3.0, help="seconds of solving per candidate point")
+    sc.add_argument("--prior", default=str(DEFAULT_PRIOR))
+    sc.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
+    sc.set_defaults(func=_scene_targets)
     return parser
 
 

@@ -26,3 +26,11 @@ def world(robot: RobotModel):
 @pytest.fixture()
 def home() -> torch.Tensor:
     return torch.tensor(HOME)
+
+
+@pytest.fixture(scope="session")
+def prior(robot):
+    """The shipped prior: the pipeline's contracts are about its real use."""
+    from mace_ros.prior.checkpoint import load_prior
+
+    return load_prior(robot=robot.spec)

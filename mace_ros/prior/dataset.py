@@ -47,7 +47,7 @@ def _init_worker(robot_config: str) -> None:
 
     robot = RobotModel.from_config(robot_config)
     _worker_state["robot"] = robot
-    _worker_state["world"] = CollisionWorld(robot, padding=0.0)
+    _worker_state["world"] = CollisionWorld(robot, padding=0.0, exact=False)
 
 
 def _chunk(args: tuple[int, int, int]) -> np.ndarray:

@@ -15,6 +15,7 @@ import pybullet as pb
 import torch
 
 from mace_ros.errors import InvalidInputError, UnknownObjectError
+from mace_ros.world.exact import ExactChecker
 from mace_ros.world.robot import RobotModel
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, TriangleMesh, cone_mesh
 
@@ -72,7 +73,8 @@ def plan_edits(current: dict[str, Obstacle], edits: Iterable[Edit]) -> dict[str,
 class CollisionWorld:
     """Robot + obstacles; `collides(q)` answers self- and world-collision for a batch of configurations."""
 
-    def __init__(self, robot: RobotModel, padding: float = 0.01):
+    def __init__(self, robot: RobotModel, padding: float = 0.01, exact: bool = True):
+        """`exact`: also build the FCL checker that `verify` uses (loading meshes takes ~0.5 s)."""
         if not padding >= 0 or not np.isfinite(padding):
             raise InvalidInputError(f"padding must be a finite non-negative distance, got {padding}")
         self.robot = robot
@@ -99,6 +101,8 @@ class CollisionWorld:
         self._bodies: dict[str, list[int]] = {}
         self._body_owner: dict[int, str] = {}
         self._version = 0
+        self._exact = ExactChecker(robot, padding=self.padding) if exact else None
+        self._probe: int | None = None  # a tiny sphere for point-in-obstacle queries, made on first use
 
     def _base_link_name(self) -> str:
         return pb.getBodyInfo(self._robot_id, physicsClientId=self._client)[0].decode()
@@ -127,6 +131,8 @@ class CollisionWorld:
                 if obstacle_id in after:
                     self._create_bodies(after[obstacle_id])
             self._obstacles = after
+            if self._exact is not None:
+                self._exact.set_obstacles(after)
             self._version += 1
             return self._version
 
@@ -210,13 +216,33 @@ class CollisionWorld:
             if body_b == robot:
                 if (link_a, link_b) in self._checked_self_pairs and distance < 0:
                     return True
-            elif include_world and distance < self.padding:
+            elif include_world and body_b in self._body_owner and distance < self.padding:
                 return True
         if include_world and self.padding > 0:
             for body in self._body_owner:
                 if pb.getClosestPoints(robot, body, self.padding, physicsClientId=c):
                     return True
         return False
+
+    def verify(self, q: torch.Tensor | np.ndarray, include_world: bool = True) -> np.ndarray:
+        """(B,) bool: True where python-fcl, independently of PyBullet, finds q collision-free."""
+        with self._lock:
+            if self._exact is None:
+                raise RuntimeError("this world was built with exact=False: it cannot verify")
+            return ~self._exact.collides(q, include_world=include_world)
+
+    def obstacle_at(self, point: tuple[float, float, float]) -> str | None:
+        """The id of an obstacle containing `point` (base frame), if any: such a target has no IK answer."""
+        with self._lock:
+            c = self._client
+            if self._probe is None:
+                shape = pb.createCollisionShape(pb.GEOM_SPHERE, radius=1e-4, physicsClientId=c)
+                self._probe = pb.createMultiBody(0, shape, basePosition=point, physicsClientId=c)
+            pb.resetBasePositionAndOrientation(self._probe, point, (0, 0, 0, 1), physicsClientId=c)
+            for body, owner in self._body_owner.items():
+                if pb.getClosestPoints(self._probe, body, 0.0, physicsClientId=c):
+                    return owner
+            return None
 
     def close(self) -> None:
         with self._lock:

@@ -10,12 +10,16 @@ import numpy as np
 import pytorch_kinematics as pk
 import torch
 import yaml
+from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _urdf_xml
 
 from mace_ros.errors import InvalidInputError
-
 from mace_ros.paths import config_path
 
 DEFAULT_ROBOT_CONFIG = config_path("panda.yaml")
+
+# pytorch-kinematics' URDF parser prints every tag it does not model (material, contact): harmless
+# for kinematics, and noise in every log. Keep it quiet.
+_urdf_xml.on_error = lambda message: None
 
 
 def resolve_urdf(spec: str) -> Path:
@@ -40,6 +44,8 @@ class RobotSpec:
     upper: tuple[float, ...]
     fixed_joints: dict[str, float] = field(default_factory=dict)
     self_collision_pairs: tuple[tuple[str, str], ...] = ()
+    reach_center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    reach_radius: float = float("inf")
 
     @staticmethod
     def from_yaml(path: str | os.PathLike = DEFAULT_ROBOT_CONFIG, **overrides: object) -> "RobotSpec":
@@ -56,6 +62,8 @@ class RobotSpec:
             upper=tuple(float(v) for v in raw["upper"]),
             fixed_joints={str(k): float(v) for k, v in (raw.get("fixed_joints") or {}).items()},
             self_collision_pairs=tuple(tuple(p) for p in raw.get("self_collision_pairs") or ()),
+            reach_center=tuple(float(v) for v in raw.get("reach_center", (0.0, 0.0, 0.0))),
+            reach_radius=float(raw.get("reach_radius", float("inf"))),
         )
         spec.validate()
         return spec
@@ -108,6 +116,29 @@ class RobotModel:
             )
         self.lower = torch.tensor(spec.lower, dtype=dtype, device=self.device)
         self.upper = torch.tensor(spec.upper, dtype=dtype, device=self.device)
+        self._frames = self._serial_frames()
+
+    def _serial_frames(self) -> list[tuple[torch.Tensor, torch.Tensor | None, int]]:
+        """(static offset, unit joint axis or None if fixed, joint index) for each frame base→tip.
+
+        The chain is parsed by pytorch-kinematics; FK and Jacobians below are written out as a few
+        batched matmuls because they sit on the IK hot path (refinement calls them every step).
+        """
+        frames, joint = [], 0
+        for frame in self.chain._serial_frames:
+            offset = torch.eye(4, dtype=self.dtype, device=self.device)
+            if frame.joint.offset is not None:
+                offset = offset @ frame.joint.offset.get_matrix()[0].to(self.dtype)
+            if frame.link.offset is not None:
+                offset = offset @ frame.link.offset.get_matrix()[0].to(self.dtype)
+            if frame.joint.joint_type == "revolute":
+                frames.append((offset, frame.joint.axis.to(self.device, self.dtype), joint))
+                joint += 1
+            elif frame.joint.joint_type == "fixed":
+                frames.append((offset, None, -1))
+            else:
+                raise InvalidInputError(f"joint {frame.joint.name} is {frame.joint.joint_type}: only revolute arms are supported")
+        return frames
 
     @classmethod
     def from_config(cls, path: str | os.PathLike = DEFAULT_ROBOT_CONFIG, device: str = "cpu", **overrides: object):
@@ -139,12 +170,40 @@ class RobotModel:
         u = torch.rand(n, self.dof, generator=generator, dtype=self.dtype, device=generator.device if generator else self.device)
         return (self.lower.to(u.device) + u * (self.upper - self.lower).to(u.device)).to(self.device)
 
+    def _forward(self, q: torch.Tensor) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """Tip transforms (B, 4, 4) and each joint's world (origin, axis)."""
+        b = q.shape[0]
+        transform = torch.eye(4, dtype=q.dtype, device=q.device).expand(b, 4, 4)
+        joints = []
+        for offset, axis, j in self._frames:
+            transform = transform @ offset.to(q.dtype)
+            if axis is None:
+                continue
+            axis = axis.to(q.dtype)
+            joints.append((transform[:, :3, 3], transform[:, :3, :3] @ axis))
+            transform = transform @ _rotation(axis, q[:, j])
+        return transform, joints
+
     def tip_position(self, q: torch.Tensor) -> torch.Tensor:
         """(B, dof) → (B, 3) tip position in the base frame."""
-        return self.chain.forward_kinematics(self.as_batch(q)).get_matrix()[:, :3, 3]
+        return self._forward(self.as_batch(q))[0][:, :3, 3]
 
     def position_jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, dof) → (tip positions (B, 3), positional Jacobians (B, 3, dof))."""
-        q = self.as_batch(q)
-        jac = self.chain.jacobian(q)
-        return self.tip_position(q), jac[:, :3, :]
+        """(B, dof) → (tip positions (B, 3), positional Jacobians (B, 3, dof)): column j = z_j x (p_tip - p_j)."""
+        transform, joints = self._forward(self.as_batch(q))
+        tip = transform[:, :3, 3]
+        columns = [torch.linalg.cross(axis, tip - origin, dim=1) for origin, axis in joints]
+        return tip, torch.stack(columns, dim=2)
+
+
+def _rotation(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Batched homogeneous rotations about a unit axis (Rodrigues)."""
+    x, y, z = axis
+    c, s = torch.cos(angle), torch.sin(angle)
+    t = 1 - c
+    rot = torch.zeros(angle.shape[0], 4, 4, dtype=angle.dtype, device=angle.device)
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 0, 2] = t * x * x + c, t * x * y - s * z, t * x * z + s * y
+    rot[:, 1, 0], rot[:, 1, 1], rot[:, 1, 2] = t * x * y + s * z, t * y * y + c, t * y * z - s * x
+    rot[:, 2, 0], rot[:, 2, 1], rot[:, 2, 2] = t * x * z - s * y, t * y * z + s * x, t * z * z + c
+    rot[:, 3, 3] = 1
+    return rot

@@ -1,0 +1,160 @@
+"""MACE: model adaptation with the cross-entropy method (Algorithm 1 of Krupnik et al., CoRL 2023).
+
+Each iteration samples N from the current model, scores them with a simulator, keeps the top
+floor(qN) (scores >= delta) and takes M Adam steps maximising their log-likelihood. The importance-
+sampling objective of the paper's Eq. 2 is available as the baseline. The tuner works on a deep copy:
+the model it is given is never modified.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import torch
+from torch import nn
+
+from mace_ros.errors import InvalidInputError
+
+
+class SampleModel(Protocol):
+    """What MACE needs of a generative model: sampling, a differentiable density, parameters."""
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor: ...
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor: ...
+    def parameters(self): ...
+
+
+@dataclass(frozen=True)
+class Scores:
+    """A score function's verdict on a batch: score in [0, 1], validity, optional task error."""
+
+    score: torch.Tensor  # (N,)
+    valid: torch.Tensor  # (N,) bool: e.g. collision-free
+    error: torch.Tensor | None = None  # (N,) e.g. tip distance in metres
+
+
+ScoreFn = Callable[[torch.Tensor], Scores]
+
+
+@dataclass(frozen=True)
+class Progress:
+    iteration: int
+    success_rate: float
+    elite_threshold: float
+    best_error: float
+    mean_score: float
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class TunerConfig:
+    n_samples: int = 256  # N
+    quantile: float = 1 / 16  # q
+    steps_per_iteration: int = 4  # M
+    lr: float = 3e-4
+    max_iterations: int = 0  # 0: no cap, the time budget rules
+    time_budget_s: float = 3.0
+    target_success_rate: float = 0.0  # > 0: stop once a batch reaches it (with target_mean_score)
+    target_mean_score: float = 0.0
+    objective: Literal["mace", "is"] = "mace"
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.n_samples < 1 or self.n_samples > 1_000_000:
+            raise InvalidInputError(f"n_samples must be in [1, 1e6], got {self.n_samples}")
+        if not 0 < self.quantile <= 1 or math.floor(self.quantile * self.n_samples) < 1:
+            raise InvalidInputError(f"quantile {self.quantile} keeps no sample out of {self.n_samples}")
+        if self.steps_per_iteration < 1 or not self.lr > 0 or self.max_iterations < 0:
+            raise InvalidInputError("steps_per_iteration and lr must be positive, max_iterations non-negative")
+        if not self.time_budget_s > 0 and self.max_iterations == 0:
+            raise InvalidInputError("a tuning run needs a positive time budget or an iteration cap")
+        if not 0 <= self.target_success_rate <= 1 or self.objective not in ("mace", "is"):
+            raise InvalidInputError("target_success_rate must be in [0, 1] and objective 'mace' or 'is'")
+
+
+@dataclass
+class TuneResult:
+    model: nn.Module
+    iterations: int
+    elapsed_s: float
+    success_rate: float  # of the last batch
+    mean_score: float
+    reached_target: bool
+    cancelled: bool
+    history: list[Progress] = field(default_factory=list)
+
+
+class MaceTuner:
+    """Runs MACE on a copy of a model; `cancel()` may be called from any thread."""
+
+    def __init__(self, config: TunerConfig = TunerConfig()):
+        config.validate()
+        self.config = config
+        self._cancel = threading.Event()
+
+    def cancel(self) -> None:
+        self._cancel.set()
+
+    def tune(self, model: nn.Module, score_fn: ScoreFn, on_progress: Callable[[Progress], None] | None = None) -> TuneResult:
+        cfg = self.config
+        self._cancel.clear()
+        start = time.perf_counter()
+        tuned = copy.deepcopy(model).train()
+        reference = model if cfg.objective == "is" else None  # p(x; theta_0) for the IS weights
+        optimizer = torch.optim.Adam(tuned.parameters(), lr=cfg.lr)
+        gen = torch.Generator(device=next(tuned.parameters()).device).manual_seed(cfg.seed)
+        n_elite = math.floor(cfg.quantile * cfg.n_samples)
+        history: list[Progress] = []
+        iteration, success, mean_score, reached = 0, 0.0, 0.0, False
+        while not self._cancel.is_set():
+            if cfg.max_iterations and iteration >= cfg.max_iterations:
+                break
+            if cfg.time_budget_s > 0 and time.perf_counter() - start >= cfg.time_budget_s:
+                break
+            x = tuned.sample(cfg.n_samples, generator=gen)
+            scores = score_fn(x)
+            iteration += 1
+            success = scores.valid.float().mean().item()
+            mean_score = scores.score.mean().item()
+            order = torch.argsort(scores.score, descending=True, stable=True)
+            delta = scores.score[order[n_elite - 1]].item()
+            best_error = scores.error[scores.valid].min().item() if scores.error is not None and scores.valid.any() else math.inf
+            progress = Progress(iteration, success, delta, best_error, mean_score, time.perf_counter() - start)
+            history.append(progress)
+            if on_progress is not None:
+                on_progress(progress)
+            if cfg.target_success_rate > 0 and success >= cfg.target_success_rate and mean_score >= cfg.target_mean_score:
+                reached = True
+                break
+            if cfg.objective == "mace":
+                self._fit_elite(tuned, optimizer, x[order[:n_elite]])
+            else:
+                self._fit_importance_weighted(tuned, reference, optimizer, x, scores.score)
+        return TuneResult(
+            tuned.eval(), iteration, time.perf_counter() - start, success, mean_score, reached, self._cancel.is_set(), history
+        )
+
+    def _fit_elite(self, tuned: nn.Module, optimizer: torch.optim.Optimizer, elite: torch.Tensor) -> None:
+        """Eq. 3: maximise sum over samples with S >= delta of log p(x; theta), M Adam steps."""
+        for _ in range(self.config.steps_per_iteration):
+            optimizer.zero_grad(set_to_none=True)
+            (-tuned.log_prob(elite).mean()).backward()
+            optimizer.step()
+
+    def _fit_importance_weighted(
+        self, tuned: nn.Module, reference: nn.Module, optimizer: torch.optim.Optimizer, x: torch.Tensor, score: torch.Tensor
+    ) -> None:
+        """Eq. 2: (1/N) sum p(x;theta_0)/p(x;theta_{t-1}) S(x) log p(x;theta), x ~ p(x;theta_{t-1})."""
+        with torch.no_grad():
+            log_w = reference.log_prob(x) - tuned.log_prob(x)
+            weight = torch.exp(log_w.clamp(max=30.0)) * score  # clamp: keep one outlier from overflowing
+        for _ in range(self.config.steps_per_iteration):
+            optimizer.zero_grad(set_to_none=True)
+            (-(weight * tuned.log_prob(x)).mean()).backward()
+            optimizer.step()

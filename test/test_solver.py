@@ -1,0 +1,106 @@
+"""Contracts of the solve pipeline, on a small prior trained in-session (shared across tests)."""
+
+import time
+
+import pytest
+import torch
+
+from mace_ros.errors import InvalidInputError
+from mace_ros.ik.score import IKScore, TargetConditioned
+from mace_ros.ik.solver import SolveOptions, Status, refine, solve
+from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
+
+
+@pytest.fixture(scope="module")
+def target(robot):
+    return robot.tip_position(torch.tensor([0.3, 0.2, -0.2, -2.0, 0.1, 2.2, 0.5]))[0]
+
+
+def test_refinement_converges_to_a_millimetre(robot):
+    gen = torch.Generator().manual_seed(0)
+    q_true = robot.uniform(64, gen)
+    targets = robot.tip_position(q_true)
+    start = robot.clamp(q_true + 0.15 * torch.randn(64, 7, generator=gen))
+    refined, error = refine(robot, start, targets, SolveOptions(refine_iterations=30))
+    assert (error <= 1e-3).float().mean() >= 0.95
+    assert robot.within_limits(refined).all()
+
+
+def test_solutions_are_valid_distinct_and_ranked(world, robot, prior, target):
+    result = solve(target, world, prior, n_solutions=6, budget_s=2.0)
+    assert result.ok and len(result.solutions) == 6
+    q = result.solutions
+    assert robot.within_limits(q).all()
+    errors = (robot.tip_position(q) - target).norm(dim=1)
+    assert (errors <= 1e-3).all()
+    torch.testing.assert_close(errors, result.errors, atol=1e-5, rtol=0)
+    assert not world.collides(q).any() and world.verify(q).all()
+    assert torch.cdist(q, q).add(torch.eye(6) * 10).min() > SolveOptions().distinct_threshold
+    assert (result.errors.diff() >= 0).all()
+
+
+def test_seed_ranks_by_joint_distance(world, prior, target):
+    seed = torch.tensor([0.3, 0.2, -0.2, -2.0, 0.1, 2.2, 0.5])
+    result = solve(target, world, prior, n_solutions=4, budget_s=2.0, seed_q=seed)
+    distances = (result.solutions - seed).norm(dim=1)
+    assert (distances.diff() >= 0).all()
+
+
+def test_obstacles_are_avoided_and_can_be_ignored(world, robot, prior, target):
+    free = solve(target, world, prior, n_solutions=1, budget_s=2.0).solutions[0]
+    # Put a sphere on the elbow of that solution: it must no longer be returned.
+    elbow = robot.chain.forward_kinematics(free.unsqueeze(0), end_only=False)["panda_link4"].get_matrix()[0, :3, 3]
+    world.add(Obstacle("ball", Pose(tuple(elbow.tolist())), (Primitive("sphere", (0.08,)),)))
+    assert world.collides(free).item()
+    avoided = solve(target, world, prior, n_solutions=3, budget_s=2.0)
+    assert avoided.ok and not world.collides(avoided.solutions).any()
+    ignored = solve(target, world, prior, n_solutions=1, budget_s=2.0, options=SolveOptions(avoid_collisions=False))
+    assert ignored.ok and robot.within_limits(ignored.solutions).all()
+
+
+def test_budget_is_respected(world, prior, target):
+    start = time.perf_counter()
+    result = solve(target, world, prior, n_solutions=10_000, budget_s=0.3)
+    assert time.perf_counter() - start < 0.3 + 0.15
+    assert result.ok and 0 < len(result.solutions) < 10_000
+
+
+def test_failure_causes(world, prior):
+    far = solve(torch.tensor([3.0, 0.0, 0.5]), world, prior, budget_s=0.2)
+    assert far.status is Status.UNREACHABLE and "reaches" in far.message
+    world.add(box("block", (0.2, 0.2, 0.2), (0.5, 0.0, 0.4)))
+    inside = solve(torch.tensor([0.5, 0.0, 0.4]), world, prior, budget_s=0.2)
+    assert inside.status is Status.TARGET_IN_OBSTACLE and "block" in inside.message
+    # Enclose the target in a closed cage: candidates reach it but all collide.
+    world.add(Obstacle("cage", Pose((0.45, 0.3, 0.3)), (Primitive("box", (0.3, 0.3, 0.02), Pose((0, 0, 0.15))),
+                                                      Primitive("box", (0.3, 0.3, 0.02), Pose((0, 0, -0.15))),
+                                                      Primitive("box", (0.02, 0.3, 0.3), Pose((0.15, 0, 0))),
+                                                      Primitive("box", (0.02, 0.3, 0.3), Pose((-0.15, 0, 0))),
+                                                      Primitive("box", (0.3, 0.02, 0.3), Pose((0, 0.15, 0))),
+                                                      Primitive("box", (0.3, 0.02, 0.3), Pose((0, -0.15, 0))))))
+    caged = solve(torch.tensor([0.45, 0.3, 0.3]), world, prior, budget_s=0.3)
+    assert caged.status is Status.NO_COLLISION_FREE and not caged.ok and len(caged.solutions) == 0
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(target=torch.tensor([float("nan"), 0, 0])), dict(target=torch.zeros(2)), dict(n_solutions=0), dict(budget_s=-1.0)],
+)
+def test_bad_requests_raise(world, prior, kwargs):
+    args = dict(target=torch.tensor([0.4, 0.0, 0.4]), n_solutions=1, budget_s=0.1) | kwargs
+    with pytest.raises(InvalidInputError):
+        solve(args.pop("target"), world, prior, **args)
+
+
+def test_ik_score_matches_the_paper(world, robot, target):
+    # The first reaches the target, the second folds the hand into the base (self-collision).
+    q = torch.tensor([[0.3, 0.2, -0.2, -2.0, 0.1, 2.2, 0.5], [0.0, 1.5, 0.0, -3.0, 0.0, 0.0, 0.0]])
+    scores = IKScore(robot, world, target)(q)
+    assert scores.valid.tolist() == [True, False]
+    assert scores.score[0].item() == pytest.approx(1.0, abs=1e-4) and scores.score[1].item() == 0.0
+
+
+def test_target_conditioned_view(prior, target):
+    view = TargetConditioned(prior, target)
+    q = view.sample(8)
+    torch.testing.assert_close(view.log_prob(q), prior.log_prob(q, target))

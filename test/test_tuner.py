@@ -1,0 +1,92 @@
+import threading
+import time
+
+import pytest
+import torch
+from torch import nn
+
+from mace_ros.errors import InvalidInputError
+from mace_ros.mace import MaceTuner, Scores, TunerConfig
+
+
+class Gaussian(nn.Module):
+    """A 2-D diagonal Gaussian: the smallest model with sample and log_prob."""
+
+    def __init__(self):
+        super().__init__()
+        self.mean = nn.Parameter(torch.zeros(2))
+        self.log_std = nn.Parameter(torch.zeros(2))
+
+    def sample(self, n, generator=None):
+        with torch.no_grad():
+            return self.mean + self.log_std.exp() * torch.randn(n, 2, generator=generator)
+
+    def log_prob(self, x):
+        return torch.distributions.Normal(self.mean, self.log_std.exp()).log_prob(x).sum(-1)
+
+
+def toy_score(x):
+    """Score peaks at (2, -1); points with x0 < 0 are 'in collision'."""
+    distance = (x - torch.tensor([2.0, -1.0])).norm(dim=1)
+    valid = x[:, 0] > 0
+    return Scores(torch.where(valid, torch.exp(-distance), torch.zeros_like(distance)), valid, distance)
+
+
+def mean_score(model, n=4000):
+    return toy_score(model.sample(n, torch.Generator().manual_seed(1))).score.mean().item()
+
+
+@pytest.mark.parametrize("objective, gain", [("mace", 0.8), ("is", 0.1)])  # IS is the paper's weaker baseline
+def test_tuning_raises_the_score_and_leaves_the_prior_untouched(objective, gain):
+    prior = Gaussian()
+    before = {k: v.clone() for k, v in prior.state_dict().items()}
+    config = TunerConfig(n_samples=128, quantile=1 / 8, lr=0.05, max_iterations=150, time_budget_s=30, objective=objective)
+    result = MaceTuner(config).tune(prior, toy_score)
+    assert mean_score(result.model) > mean_score(prior) + gain
+    for k, v in prior.state_dict().items():
+        torch.testing.assert_close(v, before[k])
+    assert result.iterations == 150 and not result.cancelled
+
+
+def test_mace_reaches_a_target_success_rate_and_reports_progress():
+    seen = []
+    config = TunerConfig(n_samples=128, quantile=1 / 8, lr=0.05, time_budget_s=30, target_success_rate=0.99)
+    result = MaceTuner(config).tune(Gaussian(), toy_score, on_progress=seen.append)
+    assert result.reached_target and result.success_rate >= 0.99
+    assert [p.iteration for p in seen] == list(range(1, result.iterations + 1))
+    assert all(0 <= p.elite_threshold <= 1 and p.best_error >= 0 for p in seen)
+
+
+def test_deterministic_under_a_seed():
+    config = TunerConfig(n_samples=64, lr=0.05, max_iterations=20, time_budget_s=30, seed=3)
+    a = MaceTuner(config).tune(Gaussian(), toy_score)
+    b = MaceTuner(config).tune(Gaussian(), toy_score)
+    torch.testing.assert_close(a.model.mean, b.model.mean)
+
+
+def test_respects_the_time_budget():
+    def slow_score(x):
+        time.sleep(0.05)
+        return toy_score(x)
+
+    start = time.perf_counter()
+    result = MaceTuner(TunerConfig(n_samples=64, time_budget_s=0.3)).tune(Gaussian(), slow_score)
+    assert time.perf_counter() - start < 0.3 + 0.2
+    assert 1 <= result.iterations <= 7
+
+
+def test_cancellation_from_another_thread():
+    tuner = MaceTuner(TunerConfig(n_samples=64, time_budget_s=60))
+    threading.Timer(0.2, tuner.cancel).start()
+    start = time.perf_counter()
+    result = tuner.tune(Gaussian(), toy_score)
+    assert result.cancelled and time.perf_counter() - start < 2
+
+
+@pytest.mark.parametrize(
+    "config",
+    [TunerConfig(n_samples=0), TunerConfig(n_samples=8, quantile=0.01), TunerConfig(lr=-1), TunerConfig(time_budget_s=0), TunerConfig(objective="sgd")],
+)
+def test_bad_settings_are_refused(config):
+    with pytest.raises(InvalidInputError):
+        MaceTuner(config)
