@@ -37,19 +37,34 @@ def _train_prior(args: argparse.Namespace) -> int:
 
 def _scene_targets(args: argparse.Namespace) -> int:
     from mace_ros.ik.scenes import SCENE_NAMES, find_targets, load_scene, write_targets
-    from mace_ros.prior.checkpoint import load_prior
     from mace_ros.world.collision import CollisionWorld
     from mace_ros.world.robot import RobotModel
 
     robot = RobotModel.from_config(args.robot_config)
     world = CollisionWorld(robot, padding=args.padding)
-    prior = load_prior(args.prior, robot.spec)
     for name in args.scenes or SCENE_NAMES:
         scene = load_scene(name)
         scene.install(world)
-        targets, witnesses = find_targets(scene, world, prior, args.n, seed=args.seed, budget_s=args.budget)
+        targets, witnesses = find_targets(scene, world, args.n, seed=args.seed)
         write_targets(scene.path, targets, witnesses, args.seed)
         print(f"{name}: {len(targets)} targets written to {scene.path}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    suites = args.suite or ["prior", "ik"]
+    if "prior" in suites:
+        from mace_ros.bench import prior_bench
+
+        prior_bench.run(args.prior, args.report_dir, n_targets=args.targets)
+    if "ik" in suites:
+        from mace_ros.bench import ik_bench
+
+        ik_bench.run(args.prior, args.report_dir)
+    if "node" in suites:
+        from mace_ros.bench import node_bench
+
+        node_bench.run(args.report_dir)
     return 0
 
 
@@ -88,10 +103,15 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--n", type=int, default=10)
     sc.add_argument("--seed", type=int, default=0)
     sc.add_argument("--padding", type=float, default=0.01)
-    sc.add_argument("--budget", type=float, default=3.0, help="seconds of solving per candidate point")
-    sc.add_argument("--prior", default=str(DEFAULT_PRIOR))
     sc.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
     sc.set_defaults(func=_scene_targets)
+
+    be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node"])
+    be.add_argument("--prior", default=str(DEFAULT_PRIOR))
+    be.add_argument("--report-dir", default="bench/reports")
+    be.add_argument("--targets", type=int, default=1000, help="held-out targets for the prior suite")
+    be.set_defaults(func=_bench)
     return parser
 
 

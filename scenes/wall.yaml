@@ -1,10 +1,31 @@
 name: wall
 description: >
-  The paper's wall: a vertical plate 0.45 m in front of the robot, 0.8 m wide and 0.65 m tall;
+  The paper's wall: a vertical plate 0.4 m in front of the robot, 0.8 m wide and 0.4 m tall;
   the targets are behind it, so the arm must reach over the top.
 obstacles:
   - id: wall
-    pose: {position: [0.45, 0.0, 0.325]}
+    pose: {position: [0.4, 0.0, 0.2]}
     primitives:
-      - {type: box, dimensions: [0.02, 0.8, 0.65]}
-target_region: {min: [0.52, -0.25, 0.15], max: [0.72, 0.25, 0.5]}
+      - {type: box, dimensions: [0.02, 0.8, 0.4]}
+target_region: {min: [0.5, -0.2, 0.1], max: [0.7, 0.2, 0.35]}
+targets:  # found by `mace-ros scene-targets` (seed 0); witness = a verified solution
+  - position: [0.55002, 0.19599, 0.30533]
+    witness: [-0.40374, 0.42256, 0.70863, -1.96757, 0.67063, 1.98320, -2.61307]
+  - position: [0.61564, -0.17568, 0.34266]
+    witness: [2.39702, -0.62305, -2.81409, -1.65823, 1.42555, 1.30301, -0.13562]
+  - position: [0.61399, 0.12879, 0.29728]
+    witness: [2.53672, -1.01703, -1.96910, -1.42770, -0.49507, 1.27506, 1.34561]
+  - position: [0.67076, 0.14175, 0.31357]
+    witness: [-2.29414, -0.83031, 2.26834, -1.39717, 0.35187, 1.69641, 1.39882]
+  - position: [0.65963, -0.15864, 0.28885]
+    witness: [2.21296, -0.92715, -2.12470, -1.42063, -0.71894, 1.60201, 1.77984]
+  - position: [0.65402, 0.05806, 0.32616]
+    witness: [-2.23140, -1.17377, 1.66406, -1.51081, 1.46861, 1.12880, -0.73435]
+  - position: [0.54755, 0.12569, 0.34276]
+    witness: [-0.51745, 0.95339, 0.96032, -1.35574, 0.20821, 0.70171, 0.24258]
+  - position: [0.58071, 0.00914, 0.31692]
+    witness: [-2.19727, -0.72141, 2.04594, -1.72767, -2.88070, 3.39806, 2.29395]
+  - position: [0.55515, -0.08825, 0.33870]
+    witness: [2.74296, -0.26930, -2.70115, -2.05086, 1.77863, 3.30895, 0.94471]
+  - position: [0.55535, -0.05306, 0.23075]
+    witness: [-2.54381, -0.66377, 2.46838, -1.81020, 2.87170, 3.33881, 0.95593]

@@ -16,9 +16,7 @@ import torch
 import yaml
 
 from mace_ros.errors import InvalidInputError
-from mace_ros.ik.solver import solve
 from mace_ros.paths import share_dir
-from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import AddObject, CollisionWorld, RemoveObject
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 
@@ -80,26 +78,36 @@ def load_scene(name_or_path: str | os.PathLike) -> Scene:
 
 
 def find_targets(
-    scene: Scene, world: CollisionWorld, model: AutoregressiveGMM, n: int, seed: int = 0, budget_s: float = 3.0, max_tries: int = 400
+    scene: Scene, world: CollisionWorld, n: int, seed: int = 0, batch: int = 200_000, max_draws: int = 20_000_000
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Random points of the region that the solve pipeline, given `budget_s`, answers with a verified solution."""
+    """Uniform joint draws until `n` spread-out ones put the tip in the region and pass both checkers.
+
+    Uniform draws keep the targets unbiased: they are not chosen by what the prior finds easy.
+    """
+    robot = world.robot
     gen = torch.Generator().manual_seed(seed)
     lo, hi = torch.tensor(scene.region_min), torch.tensor(scene.region_max)
     targets: list[torch.Tensor] = []
     witnesses: list[torch.Tensor] = []
     min_spacing = 0.25 * (hi - lo).norm().item() / max(1, n) ** (1 / 3)
-    for _ in range(max_tries):
-        if len(targets) == n:
-            break
-        point = lo + torch.rand(3, generator=gen) * (hi - lo)
-        if targets and torch.stack(targets).sub(point).norm(dim=1).min() < min_spacing:
-            continue
-        result = solve(point, world, model, n_solutions=1, budget_s=budget_s, generator=gen)
-        if result.ok:
-            targets.append(point)
-            witnesses.append(result.solutions[0])
+    draws = 0
+    while len(targets) < n and draws < max_draws:
+        q = robot.uniform(batch, gen)
+        draws += batch
+        tip = robot.tip_position(q)
+        inside = ((tip >= lo) & (tip <= hi)).all(dim=1)
+        q, tip = q[inside], tip[inside]
+        free = ~world.collides(q)
+        for config, point in zip(q[free], tip[free]):
+            if len(targets) == n:
+                break
+            if targets and torch.stack(targets).sub(point).norm(dim=1).min() < min_spacing:
+                continue
+            if world.verify(config.unsqueeze(0))[0]:
+                targets.append(point)
+                witnesses.append(config)
     if len(targets) < n:
-        raise InvalidInputError(f"scene {scene.name}: found only {len(targets)} of {n} solvable targets in {max_tries} tries")
+        raise InvalidInputError(f"scene {scene.name}: found only {len(targets)} of {n} targets in {draws} draws")
     return torch.stack(targets), torch.stack(witnesses)
 
 

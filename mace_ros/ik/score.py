@@ -35,6 +35,10 @@ class IKScore:
         self.target = torch.as_tensor(target, dtype=robot.dtype, device=robot.device).reshape(3)
         self.avoid_collisions = avoid_collisions
 
+    def upper_bound(self, q: torch.Tensor) -> torch.Tensor:
+        """exp(-distance): the score if q turns out collision-free; costs FK only."""
+        return torch.exp(-(self.robot.tip_position(q) - self.target).norm(dim=1))
+
     def __call__(self, q: torch.Tensor) -> Scores:
         error = (self.robot.tip_position(q) - self.target).norm(dim=1)
         valid = self.robot.within_limits(q) & ~self.world.collides(q, include_world=self.avoid_collisions)

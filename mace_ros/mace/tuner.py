@@ -42,6 +42,17 @@ class Scores:
 ScoreFn = Callable[[torch.Tensor], Scores]
 
 
+class BoundedScore(Protocol):
+    """A score with a cheap upper bound: the tuner then scores only what can enter the elite.
+
+    The elite is still the top floor(qN) by score; the success rate is estimated on a random
+    subset of the batch (`TunerConfig.success_sample`).
+    """
+
+    def __call__(self, x: torch.Tensor) -> Scores: ...
+    def upper_bound(self, x: torch.Tensor) -> torch.Tensor: ...
+
+
 @dataclass(frozen=True)
 class Progress:
     iteration: int
@@ -64,6 +75,7 @@ class TunerConfig:
     target_mean_score: float = 0.0
     objective: Literal["mace", "is"] = "mace"
     seed: int = 0
+    success_sample: int = 64  # with a BoundedScore: samples scored to estimate the success rate
 
     def validate(self) -> None:
         if self.n_samples < 1 or self.n_samples > 1_000_000:
@@ -118,13 +130,17 @@ class MaceTuner:
             if cfg.time_budget_s > 0 and time.perf_counter() - start >= cfg.time_budget_s:
                 break
             x = tuned.sample(cfg.n_samples, generator=gen)
-            scores = score_fn(x)
             iteration += 1
-            success = scores.valid.float().mean().item()
-            mean_score = scores.score.mean().item()
-            order = torch.argsort(scores.score, descending=True, stable=True)
-            delta = scores.score[order[n_elite - 1]].item()
-            best_error = scores.error[scores.valid].min().item() if scores.error is not None and scores.valid.any() else math.inf
+            if hasattr(score_fn, "upper_bound") and cfg.objective == "mace":
+                elite, delta, success, mean_score, best_error = self._bounded_elite(x, score_fn, n_elite, gen)
+            else:
+                scores = score_fn(x)
+                success = scores.valid.float().mean().item()
+                mean_score = scores.score.mean().item()
+                elite = torch.argsort(scores.score, descending=True, stable=True)[:n_elite]
+                delta = scores.score[elite[-1]].item()
+                has_error = scores.error is not None and scores.valid.any()
+                best_error = scores.error[scores.valid].min().item() if has_error else math.inf
             progress = Progress(iteration, success, delta, best_error, mean_score, time.perf_counter() - start)
             history.append(progress)
             if on_progress is not None:
@@ -133,12 +149,43 @@ class MaceTuner:
                 reached = True
                 break
             if cfg.objective == "mace":
-                self._fit_elite(tuned, optimizer, x[order[:n_elite]])
+                self._fit_elite(tuned, optimizer, x[elite])
             else:
                 self._fit_importance_weighted(tuned, reference, optimizer, x, scores.score)
         return TuneResult(
             tuned.eval(), iteration, time.perf_counter() - start, success, mean_score, reached, self._cancel.is_set(), history
         )
+
+    def _bounded_elite(
+        self, x: torch.Tensor, score_fn: BoundedScore, n_elite: int, gen: torch.Generator
+    ) -> tuple[torch.Tensor, float, float, float, float]:
+        """Top-n_elite indices by score, scoring candidates in order of their upper bound.
+
+        Once n_elite valid samples are found, no unscored sample can beat them (its bound is lower).
+        """
+        bound = score_fn.upper_bound(x)
+        order = torch.argsort(bound, descending=True, stable=True)
+        valid_idx: list[torch.Tensor] = []
+        found, start, chunk = 0, 0, max(2 * n_elite, 16)
+        best_error = math.inf
+        while found < n_elite and start < len(order):
+            idx = order[start : start + chunk]
+            scores = score_fn(x[idx])
+            valid_idx.append(idx[scores.valid])
+            found += int(scores.valid.sum())
+            if scores.error is not None and scores.valid.any():
+                best_error = min(best_error, scores.error[scores.valid].min().item())
+            start += chunk
+        valid = torch.cat(valid_idx)[:n_elite]
+        if len(valid) < n_elite:  # fewer valid than the quantile: delta is 0, fill with the closest
+            rest = order[~torch.isin(order, valid)][: n_elite - len(valid)]
+            elite, delta = torch.cat([valid, rest]), 0.0
+        else:
+            elite, delta = valid, score_fn(x[valid[-1:]]).score.item()
+        m = min(self.config.success_sample or len(x), len(x))
+        subset = torch.randperm(len(x), generator=gen, device=x.device)[:m]
+        check = score_fn(x[subset])
+        return elite, delta, check.valid.float().mean().item(), check.score.mean().item(), best_error
 
     def _fit_elite(self, tuned: nn.Module, optimizer: torch.optim.Optimizer, elite: torch.Tensor) -> None:
         """Eq. 3: maximise sum over samples with S >= delta of log p(x; theta), M Adam steps."""
