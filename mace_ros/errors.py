@@ -18,3 +18,7 @@ class UnknownObjectError(MaceError, KeyError):
 
 class CheckpointMismatchError(MaceError):
     """A checkpoint was trained for another robot, tip link or joint limits."""
+
+
+class UnknownFrameError(InvalidInputError):
+    """A header named a frame the server cannot express in its base frame."""

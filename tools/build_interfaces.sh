@@ -8,7 +8,7 @@ py="$venv/bin/python3"
 include=$("$py" -c 'import sysconfig; print(sysconfig.get_paths()["include"])')
 numpy_include=$("$py" -c 'import numpy; print(numpy.get_include())')
 # The wheels' exported CMake files carry their builder's Python paths: point them at this venv.
-grep -rlE "/opt/python/cp311-cp311/(include|lib)" "$venv/share" --include='*_rosidl_generator_pyExport*.cmake' 2>/dev/null |
+{ grep -rlE "/opt/python/cp311-cp311/(include|lib)" "$venv/share" --include='*_rosidl_generator_pyExport*.cmake' 2>/dev/null || true; } |
   xargs -r sed -i \
     -e "s#/opt/python/cp311-cp311/include/python3.11#${include}#g" \
     -e "s#/opt/python/cp311-cp311/lib/python3.11/site-packages/numpy/_core/include#${numpy_include}#g"

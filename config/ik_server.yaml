@@ -1,0 +1,25 @@
+# Parameters of the mace_ros IK server (`ik_server`). Every one has the same default in code;
+# empty strings mean "the shipped one".
+mace_ik_server:
+  ros__parameters:
+    robot_config: ""            # robot description extras (config/panda.yaml)
+    base_link: panda_link0
+    tip_link: panda_hand
+    group_name: panda_arm       # accepted PositionIKRequest.group_name ("" too)
+    prior_checkpoint: ""        # mace_ros/models/panda_prior.pt
+    device: cpu                 # or cuda
+    torch_threads: 2
+    position_tolerance: 0.001   # m
+    collision_padding: 0.01     # m, clearance every answer keeps from obstacles
+    default_timeout: 0.1        # s, used when a request's timeout is zero
+    max_solutions: 256
+    cache_size: 16              # tuned posteriors kept (LRU), keyed by (scene version, target)
+    static_frames: [""]         # "name x y z": a frame whose origin is at (x, y, z) in the base frame
+    mace:
+      n_samples: 256
+      quantile: 0.0625
+      steps_per_iteration: 4
+      learning_rate: 0.001
+      default_time_budget: 3.0  # s, for ~/goal and a tune goal with a zero budget
+      default_target_success_rate: 0.95
+    goal_solutions: 8           # verified solutions published on ~/solutions after a goal job

@@ -1,0 +1,151 @@
+"""A small synchronous client of `ik_server`, for scripts, tests and `mace-ros call`.
+
+It owns a private rclpy Context and spins its node in a background thread, so several clients can
+live in one process and none touches the global context.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+
+import rclpy
+from builtin_interfaces.msg import Duration
+from geometry_msgs.msg import Point, PointStamped, Pose
+from rclpy.action import ActionClient
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from shape_msgs.msg import SolidPrimitive
+from std_srvs.srv import Trigger
+
+from mace_ros_interfaces.action import Tune
+from mace_ros_interfaces.msg import CollisionObject, IKSolutions
+from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIK, SampleIK
+
+
+def duration(seconds: float) -> Duration:
+    sec = int(seconds // 1)
+    return Duration(sec=sec, nanosec=int(round((seconds - sec) * 1e9)))
+
+
+def box_object(object_id: str, size: Sequence[float], position: Sequence[float], operation: bytes = CollisionObject.ADD,
+               frame_id: str = "panda_link0") -> CollisionObject:
+    """A CollisionObject holding one box (full sizes) at `position`."""
+    msg = CollisionObject(id=object_id, operation=operation)
+    msg.header.frame_id = frame_id
+    msg.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+    msg.pose.orientation.w = 1.0
+    if operation in (CollisionObject.ADD, CollisionObject.APPEND):
+        msg.primitives = [SolidPrimitive(type=SolidPrimitive.BOX, dimensions=[float(v) for v in size])]
+        pose = Pose()
+        pose.orientation.w = 1.0
+        msg.primitive_poses = [pose]
+    return msg
+
+
+class IKClient:
+    def __init__(self, server: str = "mace_ik_server", timeout: float = 30.0):
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = Node("mace_ik_client", context=self.context)
+        self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
+        self.executor.add_node(self.node)
+        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spin.start()
+        prefix = f"/{server}"
+        self.compute_ik_client = self.node.create_client(GetPositionIK, "/compute_ik")
+        self.sample_ik_client = self.node.create_client(SampleIK, f"{prefix}/sample_ik")
+        self.apply_client = self.node.create_client(ApplyCollisionObjects, f"{prefix}/apply_collision_objects")
+        self.clear_client = self.node.create_client(Trigger, f"{prefix}/clear_scene")
+        self.tune_client = ActionClient(self.node, Tune, f"{prefix}/tune")
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.collision_pub = self.node.create_publisher(CollisionObject, "/collision_object", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        self.goal_pub = self.node.create_publisher(PointStamped, f"{prefix}/goal", 10)
+        self.solutions: list[IKSolutions] = []
+        self.node.create_subscription(IKSolutions, f"{prefix}/solutions", self.solutions.append, latched)
+        self.wait_ready(timeout)
+
+    def wait_ready(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        for client in (self.compute_ik_client, self.sample_ik_client, self.apply_client, self.clear_client):
+            if not client.wait_for_service(timeout_sec=max(0.1, deadline - time.monotonic())):
+                raise TimeoutError(f"service {client.srv_name} not available after {timeout} s")
+        if not self.tune_client.wait_for_server(timeout_sec=max(0.1, deadline - time.monotonic())):
+            raise TimeoutError("tune action server not available")
+
+    def call(self, client, request, timeout: float = 30.0):
+        future = client.call_async(request)
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            client.remove_pending_request(future)
+            raise TimeoutError(f"no answer from {client.srv_name} in {timeout} s")
+        return future.result()
+
+    # ---- convenience wrappers ----------------------------------------------------------------
+    def compute_ik(self, position: Sequence[float], timeout: float = 0.0, frame_id: str = "panda_link0", **fields) -> GetPositionIK.Response:
+        request = GetPositionIK.Request()
+        ik = request.ik_request
+        ik.group_name = fields.pop("group_name", "panda_arm")
+        ik.avoid_collisions = fields.pop("avoid_collisions", True)
+        ik.ik_link_name = fields.pop("ik_link_name", "")
+        ik.pose_stamped.header.frame_id = frame_id
+        ik.pose_stamped.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+        ik.pose_stamped.pose.orientation.w = 1.0
+        ik.timeout = fields.pop("timeout_msg", duration(timeout))
+        seed = fields.pop("seed", None)
+        if seed is not None:
+            ik.robot_state.joint_state.name, ik.robot_state.joint_state.position = list(seed[0]), [float(v) for v in seed[1]]
+        assert not fields, f"unknown fields {fields}"
+        return self.call(self.compute_ik_client, request)
+
+    def sample_ik(self, position: Sequence[float], num_solutions: int = 8, timeout: float = 0.0, use_tuned: bool = True,
+                  avoid_collisions: bool = True, frame_id: str = "panda_link0") -> SampleIK.Response:
+        request = SampleIK.Request(num_solutions=num_solutions, avoid_collisions=avoid_collisions, use_tuned=use_tuned,
+                                   timeout=duration(timeout))
+        request.target.header.frame_id = frame_id
+        request.target.point = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+        return self.call(self.sample_ik_client, request)
+
+    def apply(self, objects: Sequence[CollisionObject]) -> ApplyCollisionObjects.Response:
+        return self.call(self.apply_client, ApplyCollisionObjects.Request(objects=list(objects)))
+
+    def clear(self) -> Trigger.Response:
+        return self.call(self.clear_client, Trigger.Request())
+
+    def scene_version(self) -> int:
+        """An empty apply changes nothing and returns the current version."""
+        return self.apply([]).scene_version
+
+    def tune(self, position: Sequence[float], time_budget: float = 0.0, max_iterations: int = 0, target_success_rate: float = 0.0,
+             feedback: list | None = None, cancel_after: float | None = None, frame_id: str = "panda_link0", timeout: float = 120.0):
+        """Send a tune goal and wait: returns (accepted, status, result)."""
+        goal = Tune.Goal(max_iterations=max_iterations, time_budget=duration(time_budget), target_success_rate=target_success_rate)
+        goal.target.header.frame_id = frame_id
+        goal.target.point = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+        sent = self.tune_client.send_goal_async(goal, feedback_callback=(lambda m: feedback.append(m.feedback)) if feedback is not None else None)
+        handle = self._wait(sent, timeout)
+        if not handle.accepted:
+            return False, None, None
+        if cancel_after is not None:
+            time.sleep(cancel_after)
+            self._wait(handle.cancel_goal_async(), timeout)
+        outcome = self._wait(handle.get_result_async(), timeout)
+        return True, outcome.status, outcome.result
+
+    @staticmethod
+    def _wait(future, timeout: float):
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            raise TimeoutError("action did not answer in time")
+        return future.result()
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self._spin.join(timeout=5)
