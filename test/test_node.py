@@ -1,0 +1,296 @@
+"""End to end: `ik_server` as a real subprocess, driven through real rclpy clients.
+
+Every answer is judged independently: FK for the error, python-fcl (not PyBullet) for collisions,
+the official limits for the joints.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from geometry_msgs.msg import Point, PointStamped
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from shape_msgs.msg import SolidPrimitive
+
+from mace_ros.ik.scenes import load_scene
+from mace_ros.ros.client import IKClient, box_object
+from mace_ros.world.exact import ExactChecker
+from mace_ros.world.shapes import Obstacle, Pose, Primitive
+from mace_ros_interfaces.msg import CollisionObject, MoveItErrorCodes
+
+pytestmark = pytest.mark.timeout(300)
+PADDING = 0.01
+SUCCEEDED, CANCELED = 4, 5
+FREE_TARGET = (0.5, 0.1, 0.4)
+
+
+def _server_command() -> list[str]:
+    exe = Path(sys.prefix) / "bin" / "ik_server"
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "mace_ros.ros.node"]
+
+
+@pytest.fixture(scope="module")
+def server():
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
+    args = ["--ros-args", "-p", "mace.default_time_budget:=2.0", "-p", "default_timeout:=0.2", "-p", "static_frames:=['table 0.5 0.0 0.2']"]
+    proc = subprocess.Popen(_server_command() + args, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        client = IKClient(timeout=90)
+    except Exception:
+        proc.kill()
+        print(proc.stdout.read())
+        raise
+    yield proc, client
+    client.close()
+    os.killpg(proc.pid, signal.SIGINT)
+    try:
+        proc.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+@pytest.fixture()
+def client(server):
+    proc, client = server
+    assert client.clear().success
+    yield client
+    assert proc.poll() is None, "the node died"
+
+
+@pytest.fixture(scope="module")
+def judge(robot):
+    return ExactChecker(robot, padding=0.0)
+
+
+def check_valid(robot, judge, names, positions, target, obstacles=()):
+    """The independent verdict on one answer: limits, FK error, FCL collisions."""
+    assert list(names) == list(robot.spec.joint_names)
+    q = torch.tensor(list(positions), dtype=torch.float32)
+    assert robot.within_limits(q).all()
+    assert (robot.tip_position(q)[0] - torch.tensor(target)).norm() <= 1e-3
+    judge.set_obstacles(list(obstacles))
+    assert not judge.collides(q)[0]
+    return q
+
+
+def test_ros2_run_layout():
+    prefix = Path(sys.prefix)
+    exe = prefix / "lib" / "mace_ros" / "ik_server"
+    assert exe.is_file() and os.access(exe, os.X_OK)
+    index = prefix / "share" / "ament_index" / "resource_index" / "packages"
+    assert (index / "mace_ros").is_file() and (index / "mace_ros_interfaces").is_file()
+
+
+def test_free_space_answers_are_valid(client, robot, judge):
+    r = client.compute_ik(FREE_TARGET, timeout=0.5)
+    assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
+    check_valid(robot, judge, r.solution.joint_state.name, r.solution.joint_state.position, FREE_TARGET)
+    s = client.sample_ik(FREE_TARGET, num_solutions=8, timeout=0.5)
+    assert s.error_code.val == MoveItErrorCodes.SUCCESS and len(s.solutions) == 8
+    qs = torch.stack([check_valid(robot, judge, js.name, js.position, FREE_TARGET) for js in s.solutions])
+    assert torch.cdist(qs, qs).add(torch.eye(8) * 10).min() > 0.05
+    assert len(s.position_errors) == 8 and max(s.position_errors) <= 1e-3
+
+
+def test_timeout_is_honoured(client):
+    start = time.perf_counter()
+    r = client.sample_ik(FREE_TARGET, num_solutions=200, timeout=0.15)
+    elapsed = time.perf_counter() - start
+    assert r.error_code.val == MoveItErrorCodes.SUCCESS and 0 < len(r.solutions) < 200
+    assert "of 200" in r.error_code.message
+    assert elapsed < 0.15 + 0.25
+
+
+def test_scene_from_topic_messages_and_answers_follow_edits(client, robot, judge):
+    # Both a volatile and a transient-local publisher reach the node.
+    latched = client.node.create_publisher(CollisionObject, "/collision_object",
+                                           QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    v0 = client.scene_version()
+    free = client.compute_ik(FREE_TARGET, timeout=0.5)
+    q_free = torch.tensor(list(free.solution.joint_state.position))
+    elbow = robot.chain.forward_kinematics(q_free.unsqueeze(0), end_only=False)["panda_link4"].get_matrix()[0, :3, 3].tolist()
+    client.collision_pub.publish(box_object("block", [0.12, 0.12, 0.12], elbow))
+    latched.publish(box_object("plate", [0.3, 0.3, 0.02], [-0.5, -0.5, 0.05]))
+    wait_for(lambda: client.scene_version() == v0 + 2)
+    obstacles = [Obstacle("block", Pose(tuple(elbow)), (Primitive("box", (0.12, 0.12, 0.12)),)),
+                 Obstacle("plate", Pose((-0.5, -0.5, 0.05)), (Primitive("box", (0.3, 0.3, 0.02)),))]
+    judge.set_obstacles(obstacles)
+    assert judge.collides(q_free)[0], "the block must sit on the old answer's elbow"
+    around = client.sample_ik(FREE_TARGET, num_solutions=4, timeout=1.0)
+    assert around.error_code.val == MoveItErrorCodes.SUCCESS, around.error_code.message
+    for js in around.solutions:
+        check_valid(robot, judge, js.name, js.position, FREE_TARGET, obstacles)
+    # Move the block onto the target: no answer, and the message says why.
+    client.collision_pub.publish(box_object("block", [], FREE_TARGET, operation=CollisionObject.MOVE))
+    wait_for(lambda: client.scene_version() == v0 + 3)
+    blocked = client.compute_ik(FREE_TARGET, timeout=0.3)
+    assert blocked.error_code.val == MoveItErrorCodes.NO_IK_SOLUTION and "inside obstacle 'block'" in blocked.error_code.message
+    client.collision_pub.publish(box_object("block", [], [0, 0, 0], operation=CollisionObject.REMOVE))
+    wait_for(lambda: client.scene_version() == v0 + 4)
+    assert client.compute_ik(FREE_TARGET, timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS
+    client.node.destroy_publisher(latched)
+
+
+def test_apply_service_is_atomic(client):
+    v0 = client.scene_version()
+    good, bad = box_object("a", [0.1, 0.1, 0.1], [0.5, 0.4, 0.3]), box_object("b", [0.1, -0.1, 0.1], [0.5, -0.4, 0.3])
+    r = client.apply([good, bad])
+    assert not r.success and "positive" in r.message
+    assert r.scene_version == v0 and client.scene_version() == v0
+    ok = client.apply([good, box_object("c", [0.1, 0.1, 0.1], [0.5, -0.4, 0.3])])
+    assert ok.success and ok.scene_version == v0 + 1
+
+
+def test_tune_action_feedback_cancel_and_tuned_sampling(client, robot, judge):
+    scene = load_scene("wall")
+    objects = []
+    for o in scene.obstacles:
+        for p in o.primitives:
+            position = [a + b for a, b in zip(o.pose.position, p.pose.position)]
+            objects.append(box_object(f"{o.id}", p.dimensions, position))
+    assert client.apply(objects).success
+    target = scene.targets[1].tolist()
+    before = client.sample_ik(target, num_solutions=1, timeout=0.5, use_tuned=True)
+    assert "from the prior" in before.error_code.message
+    feedback = []
+    accepted, status, result = client.tune(target, time_budget=3.0, feedback=feedback)
+    assert accepted and status == SUCCEEDED
+    assert result.error_code.val in (MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT)
+    assert result.iterations == len(feedback) >= 3 and result.elapsed_s > 0
+    assert [f.iteration for f in feedback] == list(range(1, len(feedback) + 1))
+    tuned = client.sample_ik(target, num_solutions=8, timeout=0.5, use_tuned=True)
+    prior = client.sample_ik(target, num_solutions=8, timeout=0.5, use_tuned=False)
+    assert "tuned posterior" in tuned.error_code.message and "from the prior" in prior.error_code.message
+
+    def free_rate(message):
+        c, f = map(int, re.search(r"converged (\d+), collision-free (\d+)", message).groups())
+        return f / max(c, 1)
+
+    assert free_rate(tuned.error_code.message) > free_rate(prior.error_code.message)
+    wall = [Obstacle("wall", scene.obstacles[0].pose, scene.obstacles[0].primitives)]
+    for js in tuned.solutions:
+        check_valid(robot, judge, js.name, js.position, target, wall)
+    accepted, status, result = client.tune(target, time_budget=20.0, cancel_after=1.0)
+    assert accepted and status == CANCELED and result.error_code.val == MoveItErrorCodes.PREEMPTED
+
+
+def test_services_answer_while_tuning(client):
+    import threading
+
+    outcome = {}
+    worker = threading.Thread(target=lambda: outcome.update(r=client.tune((0.4, -0.3, 0.3), time_budget=4.0)))
+    worker.start()
+    time.sleep(1.0)
+    pings = []
+    for _ in range(5):
+        start = time.perf_counter()
+        client.scene_version()
+        pings.append(time.perf_counter() - start)
+    start = time.perf_counter()
+    answer = client.compute_ik(FREE_TARGET, timeout=0.1)
+    ik_time = time.perf_counter() - start
+    worker.join()
+    assert sorted(pings)[2] < 0.1, pings
+    assert answer.error_code.val in (MoveItErrorCodes.SUCCESS, MoveItErrorCodes.NO_IK_SOLUTION) and ik_time < 0.1 + 0.3
+    assert outcome["r"][1] == SUCCEEDED
+
+
+def test_goal_topic_publishes_verified_solutions(client, robot, judge):
+    n_before = len(client.solutions)
+    goal = PointStamped()
+    goal.header.frame_id = "panda_link0"
+    goal.point = Point(x=0.45, y=-0.2, z=0.35)
+    client.goal_pub.publish(goal)
+    wait_for(lambda: len(client.solutions) > n_before, timeout=30)
+    msg = client.solutions[-1]
+    assert (msg.target.x, msg.target.y, msg.target.z) == pytest.approx((0.45, -0.2, 0.35))
+    assert len(msg.solutions) >= 1 and 0 <= msg.success_rate <= 1 and msg.scene_version == client.scene_version()
+    for js in msg.solutions:
+        check_valid(robot, judge, js.name, js.position, (0.45, -0.2, 0.35))
+
+
+def _primitive(kind, dims):
+    o = box_object("bad", [0.1, 0.1, 0.1], [0.5, 0.5, 0.5])
+    o.primitives = [SolidPrimitive(type=kind, dimensions=dims)]
+    return o
+
+
+BAD_OBJECTS = {
+    "wrong dimension count": lambda: _primitive(SolidPrimitive.BOX, [0.1, 0.1]),
+    "negative size": lambda: _primitive(SolidPrimitive.SPHERE, [-0.1]),
+    "nan size": lambda: _primitive(SolidPrimitive.CYLINDER, [float("nan"), 0.1]),
+    "mismatched arrays": lambda: (lambda o: (o.primitive_poses.append(o.primitive_poses[0]), o)[1])(box_object("bad", [0.1] * 3, [0.5, 0.5, 0.5])),
+    "remove unknown": lambda: box_object("ghost", [], [0, 0, 0], operation=CollisionObject.REMOVE),
+    "move unknown": lambda: box_object("ghost", [], [0, 0, 0], operation=CollisionObject.MOVE),
+    "unknown frame": lambda: box_object("bad", [0.1] * 3, [0.5, 0.5, 0.5], frame_id="map"),
+    "empty id": lambda: box_object("", [0.1] * 3, [0.5, 0.5, 0.5]),
+}
+
+
+@pytest.mark.parametrize("name", BAD_OBJECTS)
+def test_malformed_objects_change_nothing(client, server, name):
+    v0 = client.scene_version()
+    r = client.apply([BAD_OBJECTS[name]()])
+    assert not r.success and r.message and r.scene_version == v0
+    client.collision_pub.publish(BAD_OBJECTS[name]())
+    time.sleep(0.3)
+    assert client.scene_version() == v0 and server[0].poll() is None
+
+
+BAD_IK = {
+    "nan": (dict(position=(float("nan"), 0, 0.4)), MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS),
+    "inf": (dict(position=(0.5, float("inf"), 0.4)), MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS),
+    "unknown frame": (dict(frame_id="map"), MoveItErrorCodes.FRAME_TRANSFORM_FAILURE),
+    "unknown group": (dict(group_name="left_arm"), MoveItErrorCodes.INVALID_GROUP_NAME),
+    "unknown link": (dict(ik_link_name="panda_link3"), MoveItErrorCodes.INVALID_LINK_NAME),
+    "negative timeout": (dict(timeout_msg=__import__("builtin_interfaces.msg").msg.Duration(sec=-1)), MoveItErrorCodes.FAILURE),
+    "unreachable": (dict(position=(2.0, 0.0, 0.5)), MoveItErrorCodes.NO_IK_SOLUTION),
+    "bad seed": (dict(seed=(["panda_joint1"], [0.0])), MoveItErrorCodes.INVALID_ROBOT_STATE),
+}
+
+
+@pytest.mark.parametrize("name", BAD_IK)
+def test_bad_ik_requests_get_the_right_code(client, server, name):
+    fields, code = BAD_IK[name]
+    position = fields.pop("position", FREE_TARGET)
+    r = client.compute_ik(position, **fields)
+    assert r.error_code.val == code and r.error_code.message, r.error_code
+    fields["position"] = position
+    assert server[0].poll() is None
+
+
+def test_static_frame_offset_and_sample_ik_limits(client, robot, judge):
+    # 'table' is configured at (0.5, 0, 0.2) in the base frame.
+    r = client.compute_ik((0.0, 0.1, 0.2), frame_id="table", timeout=0.5)
+    assert r.error_code.val == MoveItErrorCodes.SUCCESS
+    check_valid(robot, judge, r.solution.joint_state.name, r.solution.joint_state.position, (0.5, 0.1, 0.4))
+    assert client.sample_ik(FREE_TARGET, num_solutions=257).error_code.val == MoveItErrorCodes.FAILURE
+    assert client.sample_ik(FREE_TARGET, num_solutions=0).error_code.val == MoveItErrorCodes.FAILURE
+    inside = client.apply([box_object("b", [0.2] * 3, FREE_TARGET)])
+    assert inside.success
+    r = client.sample_ik(FREE_TARGET, num_solutions=2)
+    assert r.error_code.val == MoveItErrorCodes.NO_IK_SOLUTION and "inside obstacle" in r.error_code.message
+    # Collisions may be ignored, the limits never.
+    ignored = client.sample_ik(FREE_TARGET, num_solutions=2, avoid_collisions=False, timeout=0.5)
+    assert ignored.error_code.val == MoveItErrorCodes.SUCCESS
+    for js in ignored.solutions:
+        assert robot.within_limits(torch.tensor(list(js.position))).all()
+
+
+def wait_for(predicate, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError("condition not met in time")
