@@ -68,6 +68,44 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _call(args: argparse.Namespace) -> int:
+    """A bare-machine stand-in for `ros2 service call` / `ros2 action send_goal` against ik_server."""
+    from mace_ros.ros.client import IKClient, box_object
+
+    client = IKClient(server=args.server, timeout=args.wait)
+    try:
+        if args.what == "compute_ik":
+            r = client.compute_ik(args.values[:3], timeout=args.timeout)
+            print(r.error_code.val, r.error_code.message)
+            print(dict(zip(r.solution.joint_state.name, r.solution.joint_state.position)))
+            ok = r.error_code.val == 1
+        elif args.what == "sample_ik":
+            r = client.sample_ik(args.values[:3], num_solutions=args.n, timeout=args.timeout, use_tuned=True)
+            print(r.error_code.val, r.error_code.message)
+            for js, e in zip(r.solutions, r.position_errors):
+                print(f"  error {e * 1000:.3f} mm: {[round(v, 4) for v in js.position]}")
+            ok = r.error_code.val == 1
+        elif args.what == "tune":
+            feedback: list = []
+            accepted, status, result = client.tune(args.values[:3], time_budget=args.timeout, feedback=feedback)
+            print("accepted" if accepted else "rejected", status, result.error_code.message if result else "")
+            if result:
+                print(f"  success rate {result.success_rate:.3f}, mean score {result.mean_score:.3f}, {result.iterations} iterations")
+            ok = accepted
+        elif args.what == "add_box":
+            size, position = args.values[:3], args.values[3:6]
+            r = client.apply([box_object(args.id, size, position)])
+            print(r.success, r.message, "scene version", r.scene_version)
+            ok = r.success
+        else:
+            r = client.clear()
+            print(r.message)
+            ok = r.success
+    finally:
+        client.close()
+    return 0 if ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mace_ros.paths import DEFAULT_PRIOR
     from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
@@ -112,6 +150,16 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--report-dir", default="bench/reports")
     be.add_argument("--targets", type=int, default=1000, help="held-out targets for the prior suite")
     be.set_defaults(func=_bench)
+
+    ca = sub.add_parser("call", help="call a running ik_server (compute_ik/sample_ik/tune X Y Z, add_box SX SY SZ X Y Z, clear)")
+    ca.add_argument("what", choices=["compute_ik", "sample_ik", "tune", "add_box", "clear"])
+    ca.add_argument("values", nargs="*", type=float)
+    ca.add_argument("--n", type=int, default=8, help="solutions for sample_ik")
+    ca.add_argument("--timeout", type=float, default=0.0, help="request timeout / tuning budget, s (0: the node's default)")
+    ca.add_argument("--id", default="box", help="object id for add_box")
+    ca.add_argument("--server", default="mace_ik_server")
+    ca.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the server")
+    ca.set_defaults(func=_call)
     return parser
 
 

@@ -294,3 +294,12 @@ def wait_for(predicate, timeout: float = 10.0) -> None:
             return
         time.sleep(0.05)
     raise AssertionError("condition not met in time")
+
+
+def test_bare_machine_client_command(client):
+    exe = Path(sys.prefix) / "bin" / "mace-ros"
+    command = [str(exe)] if exe.exists() else [sys.executable, "-m", "mace_ros.cli"]
+    out = subprocess.run(command + ["call", "compute_ik", *map(str, FREE_TARGET), "--timeout", "0.5"],
+                         capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "panda_joint7" in out.stdout

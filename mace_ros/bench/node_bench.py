@@ -1,0 +1,86 @@
+"""Service round-trip latency of a running `ik_server` subprocess, seen by a real rclpy client."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mace_ros.ik.scenes import load_scene
+from mace_ros.ros.client import IKClient, box_object
+
+
+def _scene_objects(name: str):
+    scene = load_scene(name)
+    objects = []
+    for obstacle in scene.obstacles:
+        for k, p in enumerate(obstacle.primitives):
+            if p.kind != "box":
+                continue
+            position = [a + b for a, b in zip(obstacle.pose.position, p.pose.position)]
+            objects.append(box_object(f"{obstacle.id}_{k}", p.dimensions, position))
+    return scene, objects
+
+
+def _latencies(fn, n: int) -> tuple[list[float], int]:
+    times, ok = [], 0
+    for i in range(n):
+        start = time.perf_counter()
+        ok += fn(i)
+        times.append(time.perf_counter() - start)
+    return times, ok
+
+
+def run(report_dir: str | os.PathLike = "bench/reports", calls: int = 40) -> dict:
+    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 101))
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
+    exe = Path(sys.prefix) / "bin" / "ik_server"
+    command = [str(exe)] if exe.exists() else [sys.executable, "-m", "mace_ros.ros.node"]
+    proc = subprocess.Popen(command, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    results = {}
+    try:
+        client = IKClient(timeout=120)
+        for scene_name in ("free", "shelf"):
+            scene, objects = _scene_objects(scene_name)
+            client.clear()
+            client.apply(objects)
+            targets = scene.targets.tolist()
+            rows = {}
+            rows["ping (empty apply)"] = _latencies(lambda i: client.apply([]).success, calls)
+            rows["compute_ik (timeout 0.1 s)"] = _latencies(
+                lambda i: client.compute_ik(targets[i % len(targets)], timeout=0.1).error_code.val == 1, calls)
+            rows["sample_ik 8 (timeout 0.1 s)"] = _latencies(
+                lambda i: client.sample_ik(targets[i % len(targets)], num_solutions=8, timeout=0.1).error_code.val == 1, calls)
+            results[scene_name] = {
+                name: {"median_ms": statistics.median(t) * 1e3, "p95_ms": float(np.percentile(t, 95)) * 1e3, "success": ok / calls}
+                for name, (t, ok) in rows.items()
+            }
+        client.close()
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+    lines = ["| scene | call | median ms | p95 ms | SUCCESS rate |", "|---|---|---|---|---|"]
+    for scene_name, rows in results.items():
+        for name, r in rows.items():
+            lines.append(f"| {scene_name} | {name} | {r['median_ms']:.1f} | {r['p95_ms']:.1f} | {r['success']:.2f} |")
+    text = "\n".join(lines)
+    print(text)
+    out = Path(report_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "node.json").write_text(json.dumps(results, indent=2))
+    (out / "node.md").write_text(
+        f"# Node round-trip latency\n\n`mace-ros bench node`: `ik_server` as a subprocess, {calls} calls each from one rclpy "
+        f"client over loopback Fast DDS, {os.cpu_count()} cores. The shelf scene is sent as CollisionObjects first.\n\n{text}\n"
+    )
+    return results
