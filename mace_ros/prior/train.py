@@ -59,8 +59,9 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     steps_per_epoch = math.ceil(len(q_train) / config.batch_size)
     total_steps = steps_per_epoch * config.epochs
+    warmup = max(1, min(500, total_steps // 10))
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: min(1.0, (s + 1) / 500) * 0.5 * (1 + math.cos(math.pi * min(s, total_steps) / total_steps))
+        optimizer, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, total_steps) / total_steps))
     )
     last_path = Path(str(config.out).removesuffix(".pt") + ".last.pt")
     history: list[dict] = []
