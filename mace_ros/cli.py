@@ -56,7 +56,9 @@ def _bench(args: argparse.Namespace) -> int:
     if "prior" in suites:
         from mace_ros.bench import prior_bench
 
-        prior_bench.run(args.prior, args.report_dir, n_targets=args.targets)
+        result = prior_bench.run(args.prior, args.report_dir, n_targets=args.targets)
+        if args.model_card:
+            print(f"model card: {prior_bench.write_model_card(args.prior, result, args.model_card)}")
     if "ik" in suites:
         from mace_ros.bench import ik_bench
 
@@ -149,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--prior", default=str(DEFAULT_PRIOR))
     be.add_argument("--report-dir", default="bench/reports")
     be.add_argument("--targets", type=int, default=1000, help="held-out targets for the prior suite")
+    be.add_argument("--model-card", metavar="TRAIN_COMMAND", default="",
+                    help="also write <prior>.md from the checkpoint's metadata, this run and the training command given")
     be.set_defaults(func=_bench)
 
     ca = sub.add_parser("call", help="call a running ik_server (compute_ik/sample_ik/tune X Y Z, add_box SX SY SZ X Y Z, clear)")

@@ -173,7 +173,7 @@ def test_tune_action_feedback_cancel_and_tuned_sampling(client, robot, judge):
     assert "tuned posterior" in tuned.error_code.message and "from the prior" in prior.error_code.message
 
     def free_rate(message):
-        c, f = map(int, re.search(r"converged (\d+), collision-free (\d+)", message).groups())
+        c, f = map(int, re.search(r"checked (\d+), collision-free (\d+)", message).groups())
         return f / max(c, 1)
 
     assert free_rate(tuned.error_code.message) > free_rate(prior.error_code.message)

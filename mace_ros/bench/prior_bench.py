@@ -68,7 +68,7 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
     target = targets[0]
     sample_ms = _median_ms(lambda: prior.sample(target, 1024), 30)
     tuned = prior.copy().train()
-    optimizer = torch.optim.Adam(tuned.parameters(), lr=1e-5)
+    optimizer = torch.optim.Adam(tuned.parameters(), lr=1e-5, fused=True)
     batch = single[:64]
 
     def adam_step() -> None:
@@ -122,3 +122,45 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
         f"single-sample mean error: {result['single_mean_error_m'] * 100:.2f} cm.\n"
     )
     return result
+
+
+def write_model_card(checkpoint: str | os.PathLike, result: dict, command: str) -> Path:
+    """`<checkpoint>.md`: how the prior was made and what `mace-ros bench prior` measured on it."""
+    payload = load_prior(checkpoint).metadata
+    training, data = payload["training"], payload["training"]["data"]
+    config = training["config"]
+    history = "\n".join(
+        f"| {h['epoch']} | {h['train_nll']:.4f} | {h['val_nll']:.4f} | {h['seconds'] / 60:.1f} |" for h in training["history"]
+    )
+    card = f"""# Panda IK prior — model card
+
+The autoregressive IK prior of MACE (Krupnik et al., CoRL 2023, appendix B): joint *i* of the Panda
+from a 2-component 1-D Gaussian mixture, truncated to the official limits, whose parameters come from
+a 5 x 200 LeakyReLU net fed the target position of `{payload['robot']['tip_link']}` (in
+`{payload['robot']['base_link']}`) and joints 1..i-1. {sum(v.numel() for v in load_prior(checkpoint).parameters()):,} parameters.
+
+## How it was made
+```bash
+mace-ros gen-data --n {data['n']} --seed {data['seed']} --out data/panda_{data['n'] // 1_000_000}m.npz
+{command}
+```
+- data: {data['n']:,} uniform random configurations within the official limits, free of self-collision
+  (the 20 checked pairs of `config/panda.yaml`, fingers open), PyBullet; generated in {data['seconds']:.0f} s
+  on {data['workers']} workers; {training['n_train']:,} train / {training['n_val']:,} validation.
+- training: Adam, lr {config['lr']} with warm-up and cosine decay over {config['epochs']} epochs, batch
+  {config['batch_size']}, seed {config['seed']}, {training['epochs_done']} epochs done in
+  {training['seconds'] / 60:.1f} min wall time on 2 CPU cores{' (stopped at the --max-minutes limit)' if training['stopped_early'] else ''}.
+
+| epoch | train NLL | val NLL | minutes |
+|---|---|---|---|
+{history}
+
+## Quality (`mace-ros bench prior`, {result['n_targets']} held-out targets)
+{table(result)}
+
+best-of-256 p90 error {result['best256_p90_error_m'] * 1000:.2f} mm; single-sample mean error
+{result['single_mean_error_m'] * 100:.2f} cm. Machine: {result['machine']}, {result['threads']} threads.
+"""
+    path = Path(str(checkpoint).removesuffix(".pt") + ".md")
+    path.write_text(card)
+    return path

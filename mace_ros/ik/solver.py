@@ -111,7 +111,7 @@ def solve(
     seed = robot.as_batch(seed_q)[0] if seed_q is not None else None
     deadline = start + budget_s
     empty = torch.empty(0, robot.dof, device=robot.device)
-    stats = {"rounds": 0, "sampled": 0, "converged": 0, "collision_free": 0, "verified": 0}
+    stats = {"rounds": 0, "sampled": 0, "converged": 0, "checked": 0, "collision_free": 0, "verified": 0}
 
     def result(status: Status, message: str, found: list[torch.Tensor] = (), errors: list[float] = (), first: float = math.nan):
         q = torch.stack(list(found)) if found else empty
@@ -142,23 +142,30 @@ def solve(
         refined, refined_error = refined[converged], refined_error[converged]
         if len(refined) == 0:
             continue
-        free = ~world.collides(refined, include_world=options.avoid_collisions)
-        stats["collision_free"] += int(free.sum())
-        refined, refined_error = refined[free], refined_error[free]
         rank = (refined - seed).norm(dim=1) if seed is not None else refined_error
-        for i in torch.argsort(rank).tolist():
-            if len(found) >= n_solutions or time.perf_counter() > deadline:
-                break
-            q = refined[i]
-            if found and torch.stack(found).sub(q).norm(dim=1).min() <= options.distinct_threshold:
-                continue
-            if not world.verify(q.unsqueeze(0), include_world=options.avoid_collisions)[0]:
-                continue
-            stats["verified"] += 1
-            found.append(q)
-            found_errors.append(float(refined_error[i]))
-            if len(found) == 1:
-                time_to_first = time.perf_counter() - start
+        order = torch.argsort(rank)
+        # Check collisions lazily, best-ranked first, in chunks: a request for a few answers
+        # pays for a few checks, not for the whole batch.
+        position = 0
+        while position < len(order) and len(found) < n_solutions and time.perf_counter() < deadline:
+            chunk = order[position : position + max(8, 2 * (n_solutions - len(found)))]
+            position += len(chunk)
+            free = ~world.collides(refined[chunk], include_world=options.avoid_collisions)
+            stats["checked"] += len(chunk)
+            stats["collision_free"] += int(free.sum())
+            for i in chunk[free].tolist():
+                if len(found) >= n_solutions or time.perf_counter() > deadline:
+                    break
+                q = refined[i]
+                if found and torch.stack(found).sub(q).norm(dim=1).min() <= options.distinct_threshold:
+                    continue
+                if not world.verify(q.unsqueeze(0), include_world=options.avoid_collisions)[0]:
+                    continue
+                stats["verified"] += 1
+                found.append(q)
+                found_errors.append(float(refined_error[i]))
+                if len(found) == 1:
+                    time_to_first = time.perf_counter() - start
     if found:
         order = torch.argsort(torch.stack(found).sub(seed).norm(dim=1) if seed is not None else torch.tensor(found_errors))
         return result(

@@ -103,7 +103,8 @@ class TuneResult:
 
 
 class MaceTuner:
-    """Runs MACE on a copy of a model; `cancel()` may be called from any thread."""
+    """Runs MACE on a copy of a model; `cancel()` may be called from any thread, even before `tune`
+    starts (a cancelled tuner stays cancelled: use one per run)."""
 
     def __init__(self, config: TunerConfig = TunerConfig()):
         config.validate()
@@ -115,11 +116,12 @@ class MaceTuner:
 
     def tune(self, model: nn.Module, score_fn: ScoreFn, on_progress: Callable[[Progress], None] | None = None) -> TuneResult:
         cfg = self.config
-        self._cancel.clear()
-        start = time.perf_counter()
         tuned = copy.deepcopy(model).train()
         reference = model if cfg.objective == "is" else None  # p(x; theta_0) for the IS weights
-        optimizer = torch.optim.Adam(tuned.parameters(), lr=cfg.lr)
+        optimizer = torch.optim.Adam(tuned.parameters(), lr=cfg.lr, fused=True)
+        # The budget counts from here: a process's first optimiser pays a one-off import cost
+        # (seconds) that would otherwise eat a short budget whole.
+        start = time.perf_counter()
         gen = torch.Generator(device=next(tuned.parameters()).device).manual_seed(cfg.seed)
         n_elite = math.floor(cfg.quantile * cfg.n_samples)
         history: list[Progress] = []

@@ -233,7 +233,8 @@ class IKServerNode(Node):
             response.position_errors = [float(e) for e in result.errors]
             code = self._solve_code(result, source)
             s = result.stats
-            code.message += f" [sampled {s.get('sampled', 0)}, converged {s.get('converged', 0)}, collision-free {s.get('collision_free', 0)}]"
+            code.message += (f" [sampled {s.get('sampled', 0)}, converged {s.get('converged', 0)}, "
+                             f"checked {s.get('checked', 0)}, collision-free {s.get('collision_free', 0)}]")
             response.error_code = code
         except RequestError as error:
             response.error_code = error_code(error.code, str(error))
