@@ -7,6 +7,7 @@ mace_ik_server:
     tip_link: panda_hand
     group_name: panda_arm       # accepted PositionIKRequest.group_name ("" too)
     prior_checkpoint: ""        # mace_ros/models/panda_prior.pt
+    prior_precision: auto       # float32 | bfloat16 (hidden layers) | auto: bfloat16 where the CPU/GPU has it natively
     device: cpu                 # or cuda
     torch_threads: 2
     position_tolerance: 0.001   # m

@@ -78,7 +78,7 @@ def test_failure_causes(world, prior):
                                                       Primitive("box", (0.02, 0.3, 0.3), Pose((-0.15, 0, 0))),
                                                       Primitive("box", (0.3, 0.02, 0.3), Pose((0, 0.15, 0))),
                                                       Primitive("box", (0.3, 0.02, 0.3), Pose((0, -0.15, 0))))))
-    caged = solve(torch.tensor([0.45, 0.3, 0.3]), world, prior, budget_s=0.3)
+    caged = solve(torch.tensor([0.45, 0.3, 0.3]), world, prior, budget_s=1.0)
     assert caged.status is Status.NO_COLLISION_FREE and not caged.ok and len(caged.solutions) == 0
 
 

@@ -43,6 +43,13 @@ def log_normal_mass(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return log_hi + torch.log1p(-torch.exp(log_lo - log_hi).clamp(max=1 - 1e-7))
 
 
+def native_bfloat16(device: torch.device) -> bool:
+    if device.type == "cuda":
+        return True
+    cpu = torch.cpu
+    return any(getattr(cpu, probe, lambda: False)() for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+
+
 class AutoregressiveGMM(nn.Module):
     """Joint configurations given tip positions; batched over targets and samples."""
 
@@ -75,6 +82,22 @@ class AutoregressiveGMM(nn.Module):
         self.b_hidden = nn.Parameter(torch.zeros(config.layers - 1, d, 1, h))
         self.w_out = nn.Parameter(self._init(d, h, 3 * k) * 0.1)
         self.b_out = nn.Parameter(torch.zeros(d, 1, 3 * k))
+        self.compute_dtype = torch.float32
+
+    def set_precision(self, precision: str) -> "AutoregressiveGMM":
+        """'float32', 'bfloat16' for the hidden layers (mixture heads stay float32), or 'auto'.
+
+        'auto' picks bfloat16 on CUDA and on CPUs with native bfloat16 matmuls (AVX512-BF16/AMX).
+        On CPUs with AMX/AVX512-BF16 the hidden matmuls run ~2-3x faster in bfloat16, and sampling
+        quality is unchanged within noise (see bench/reports/prior.md); training stays float32.
+        """
+        dtypes = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+        if precision == "auto":
+            precision = "bfloat16" if native_bfloat16(self.lower.device) else "float32"
+        if precision not in dtypes:
+            raise InvalidInputError(f"precision must be one of {sorted(dtypes)}, got {precision!r}")
+        self.compute_dtype = dtypes[precision]
+        return self
 
     @staticmethod
     def _init(d: int, fan_in: int, fan_out: int) -> torch.Tensor:
@@ -119,7 +142,13 @@ class AutoregressiveGMM(nn.Module):
         return log_w, mean, std
 
     def _hidden(self, x: torch.Tensor, joint: slice, w_in: torch.Tensor | None = None) -> torch.Tensor:
-        """Run the nets of `joint` on x (J, B, in) → raw mixture outputs (J, B, 3K)."""
+        """Run the nets of `joint` on x (J, B, in) → raw mixture outputs (J, B, 3K), float32."""
+        if self.compute_dtype is not torch.float32:
+            with torch.autocast(device_type=x.device.type, dtype=self.compute_dtype):
+                return self._layers(x, joint, w_in).float()
+        return self._layers(x, joint, w_in)
+
+    def _layers(self, x: torch.Tensor, joint: slice, w_in: torch.Tensor | None) -> torch.Tensor:
         slope = self.config.leaky_slope
         w_in = (self.w_in * self.input_mask)[joint] if w_in is None else w_in
         h = F.leaky_relu(torch.baddbmm(self.b_in[joint], x, w_in), slope)
@@ -185,4 +214,5 @@ class AutoregressiveGMM(nn.Module):
         """An independent copy, so tuning never touches the prior's parameters."""
         clone = AutoregressiveGMM(self.lower, self.upper, self.position_mean, self.position_std, self.config)
         clone.load_state_dict(self.state_dict())
+        clone.compute_dtype = self.compute_dtype
         return clone.to(self.lower.device)

@@ -58,7 +58,7 @@ class IKServerNode(Node):
         torch.set_num_threads(max(1, int(p["torch_threads"])))
         robot_config = p["robot_config"] or str(DEFAULT_ROBOT_CONFIG)
         self.robot = RobotModel.from_config(robot_config, device=p["device"], base_link=p["base_link"], tip_link=p["tip_link"])
-        prior = load_prior(p["prior_checkpoint"] or DEFAULT_PRIOR, self.robot.spec, device=p["device"])
+        prior = load_prior(p["prior_checkpoint"] or DEFAULT_PRIOR, self.robot.spec, device=p["device"]).set_precision(p["prior_precision"])
         world = CollisionWorld(self.robot, padding=p["collision_padding"])
         tuner = TunerConfig(
             n_samples=p["mace.n_samples"], quantile=p["mace.quantile"], steps_per_iteration=p["mace.steps_per_iteration"],
@@ -102,14 +102,14 @@ class IKServerNode(Node):
         self._publish_markers()
         self.get_logger().info(
             f"ready: {self.robot.spec.name} {self.robot.spec.base_link}->{self.robot.spec.tip_link}, prior "
-            f"{p['prior_checkpoint'] or DEFAULT_PRIOR}, device {p['device']}"
+            f"{p['prior_checkpoint'] or DEFAULT_PRIOR} ({prior.compute_dtype}), device {p['device']}"
         )
 
     # ---- parameters --------------------------------------------------------------------------
     def _declare_parameters(self) -> None:
         defaults = {
             "robot_config": "", "base_link": "panda_link0", "tip_link": "panda_hand", "group_name": "panda_arm",
-            "prior_checkpoint": "", "device": "cpu", "torch_threads": 2, "position_tolerance": 0.001,
+            "prior_checkpoint": "", "prior_precision": "auto", "device": "cpu", "torch_threads": 2, "position_tolerance": 0.001,
             "collision_padding": 0.01, "default_timeout": 0.1, "max_solutions": 256, "cache_size": 16,
             "static_frames": [""], "mace.n_samples": 256, "mace.quantile": 0.0625, "mace.steps_per_iteration": 4,
             "mace.learning_rate": 0.001, "mace.default_time_budget": 3.0, "mace.default_target_success_rate": 0.95,
@@ -129,6 +129,7 @@ class IKServerNode(Node):
             (p["mace.default_time_budget"] > 0, "mace.default_time_budget must be > 0"),
             (0 <= p["mace.default_target_success_rate"] <= 1, "mace.default_target_success_rate must be in [0, 1]"),
             (p["device"] == "cpu" or p["device"].startswith("cuda"), "device must be 'cpu' or 'cuda[:N]'"),
+            (p["prior_precision"] in ("auto", "float32", "bfloat16"), "prior_precision must be auto, float32 or bfloat16"),
         ]
         for ok, message in checks:
             if not ok:
