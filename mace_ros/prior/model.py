@@ -149,12 +149,18 @@ class AutoregressiveGMM(nn.Module):
         return self._layers(x, joint, w_in)
 
     def _layers(self, x: torch.Tensor, joint: slice, w_in: torch.Tensor | None) -> torch.Tensor:
-        slope = self.config.leaky_slope
-        w_in = (self.w_in * self.input_mask)[joint] if w_in is None else w_in
-        h = F.leaky_relu(torch.baddbmm(self.b_in[joint], x, w_in), slope)
-        for layer in range(self.config.layers - 1):
-            h = F.leaky_relu(torch.baddbmm(self.b_hidden[layer, joint], h, self.w_hidden[layer, joint]), slope)
-        return torch.baddbmm(self.b_out[joint], h, self.w_out[joint])
+        # unbind() instead of indexing per layer: one gradient buffer for the stacked weights in
+        # backward, not one full-size zero tensor per layer (that was half an Adam step's time).
+        slope, full = self.config.leaky_slope, joint == slice(None)
+
+        def pick(t: torch.Tensor) -> torch.Tensor:
+            return t if full else t[joint]
+
+        w_in = pick(self.w_in * self.input_mask) if w_in is None else w_in
+        h = F.leaky_relu(torch.baddbmm(pick(self.b_in), x, w_in), slope)
+        for w, b in zip(self.w_hidden.unbind(0), self.b_hidden.unbind(0)):
+            h = F.leaky_relu(torch.baddbmm(pick(b), h, pick(w)), slope)
+        return torch.baddbmm(pick(self.b_out), h, pick(self.w_out))
 
     # ---- density -----------------------------------------------------------------------------
     def log_prob(self, q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
