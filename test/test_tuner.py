@@ -90,3 +90,34 @@ def test_cancellation_from_another_thread():
 def test_bad_settings_are_refused(config):
     with pytest.raises(InvalidInputError):
         MaceTuner(config)
+
+
+class BoundedToy:
+    """toy_score with its cheap upper bound: the tuner then scores only what can enter the elite."""
+
+    def __init__(self):
+        self.scored = 0
+
+    def upper_bound(self, x):
+        return torch.exp(-(x - torch.tensor([2.0, -1.0])).norm(dim=1))
+
+    def __call__(self, x):
+        self.scored += len(x)
+        return toy_score(x)
+
+
+def test_bounded_scoring_picks_the_same_elite_with_fewer_evaluations():
+    x = torch.randn(512, 2, generator=torch.Generator().manual_seed(0)) + torch.tensor([1.0, 0.0])
+    full = toy_score(x)
+    expected = set(torch.argsort(full.score, descending=True)[:32].tolist())
+    score = BoundedToy()
+    tuner = MaceTuner(TunerConfig(n_samples=512, quantile=1 / 16, success_sample=64))
+    elite, delta, success, _, _ = tuner._bounded_elite(x, score, 32, torch.Generator().manual_seed(1))
+    assert set(elite.tolist()) == expected
+    assert delta == pytest.approx(full.score[elite].min().item())
+    assert score.scored < 512 and 0 < success <= 1
+
+
+def test_bounded_tuning_improves_the_toy_model():
+    result = MaceTuner(TunerConfig(n_samples=128, quantile=1 / 8, lr=0.05, max_iterations=150, time_budget_s=30)).tune(Gaussian(), BoundedToy())
+    assert mean_score(result.model) > mean_score(Gaussian()) + 0.8

@@ -167,27 +167,34 @@ class MaceTuner:
         """
         bound = score_fn.upper_bound(x)
         order = torch.argsort(bound, descending=True, stable=True)
-        valid_idx: list[torch.Tensor] = []
-        found, start, chunk = 0, 0, max(2 * n_elite, 16)
+        valid = torch.zeros(len(x), dtype=torch.bool, device=x.device)
+        score = torch.zeros(len(x), device=x.device)
+        scored = torch.zeros(len(x), dtype=torch.bool, device=x.device)
         best_error = math.inf
-        while found < n_elite and start < len(order):
-            idx = order[start : start + chunk]
-            scores = score_fn(x[idx])
-            valid_idx.append(idx[scores.valid])
-            found += int(scores.valid.sum())
-            if scores.error is not None and scores.valid.any():
-                best_error = min(best_error, scores.error[scores.valid].min().item())
+
+        def evaluate(idx: torch.Tensor) -> None:
+            nonlocal best_error
+            result = score_fn(x[idx])
+            valid[idx], score[idx], scored[idx] = result.valid, result.score, True
+            if result.error is not None and result.valid.any():
+                best_error = min(best_error, result.error[result.valid].min().item())
+
+        start, chunk = 0, max(2 * n_elite, 16)
+        while int(valid.sum()) < n_elite and start < len(order):
+            evaluate(order[start : start + chunk])
             start += chunk
-        valid = torch.cat(valid_idx)[:n_elite]
-        if len(valid) < n_elite:  # fewer valid than the quantile: delta is 0, fill with the closest
-            rest = order[~torch.isin(order, valid)][: n_elite - len(valid)]
-            elite, delta = torch.cat([valid, rest]), 0.0
+        ranked_valid = order[valid[order]][:n_elite]
+        if len(ranked_valid) < n_elite:  # fewer valid than the quantile: delta is 0, fill with the closest
+            rest = order[~valid[order]][: n_elite - len(ranked_valid)]
+            elite, delta = torch.cat([ranked_valid, rest]), 0.0
         else:
-            elite, delta = valid, score_fn(x[valid[-1:]]).score.item()
+            elite, delta = ranked_valid, score[ranked_valid[-1]].item()
         m = min(self.config.success_sample or len(x), len(x))
         subset = torch.randperm(len(x), generator=gen, device=x.device)[:m]
-        check = score_fn(x[subset])
-        return elite, delta, check.valid.float().mean().item(), check.score.mean().item(), best_error
+        missing = subset[~scored[subset]]
+        if len(missing):
+            evaluate(missing)
+        return elite, delta, valid[subset].float().mean().item(), score[subset].mean().item(), best_error
 
     def _fit_elite(self, tuned: nn.Module, optimizer: torch.optim.Optimizer, elite: torch.Tensor) -> None:
         """Eq. 3: maximise sum over samples with S >= delta of log p(x; theta), M Adam steps."""

@@ -189,14 +189,21 @@ class AutoregressiveGMM(nn.Module):
         target = self.check_targets(target)
         if n < 1:
             raise InvalidInputError(f"number of samples must be positive, got {n}")
-        t, device = target.shape[0], self.lower.device
-        x = torch.zeros(1, t * n, 3 + self.dof - 1, device=device)
+        t, device, dtype = target.shape[0], self.lower.device, self.compute_dtype
+        x = torch.zeros(1, t * n, 3 + self.dof - 1, device=device, dtype=dtype)
         x[0, :, :3] = ((target - self.position_mean) / self.position_std).repeat_interleave(n, dim=0)
-        w_in = self.w_in * self.input_mask
+        # Cast the weights once per call (not once per matmul, as autocast would) and reuse buffers.
+        w_in, b_in, w_out, b_out = (v.to(dtype) for v in (self.w_in * self.input_mask, self.b_in, self.w_out, self.b_out))
+        w_hidden, b_hidden = self.w_hidden.to(dtype), self.b_hidden.to(dtype)
+        slope = self.config.leaky_slope
         q = torch.empty(t * n, self.dof, device=device)
         for i in range(self.dof):
-            joint = slice(i, i + 1)
-            q[:, i] = self._sample_joint(self._hidden(x, joint, w_in[joint]), i, generator)
+            j = slice(i, i + 1)
+            h = F.leaky_relu_(torch.baddbmm(b_in[j], x, w_in[j]), slope)
+            for layer in range(self.config.layers - 1):
+                h = F.leaky_relu_(torch.baddbmm(b_hidden[layer, j], h, w_hidden[layer, j]), slope)
+            out = torch.baddbmm(b_out[j], h, w_out[j]).float()
+            q[:, i] = self._sample_joint(out, i, generator)
             if i < self.dof - 1:
                 x[0, :, 3 + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
         q = q.view(t, n, self.dof)
