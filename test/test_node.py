@@ -303,3 +303,29 @@ def test_bare_machine_client_command(client):
                          capture_output=True, text=True, timeout=120, env=dict(os.environ))
     assert out.returncode == 0, out.stdout + out.stderr
     assert "panda_joint7" in out.stdout
+
+
+def test_markers_show_the_obstacles(client):
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    received = []
+    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    sub = client.node.create_subscription(MarkerArray, "/mace_ik_server/markers", received.append, latched)
+    assert client.apply([box_object("crate", [0.2, 0.3, 0.4], [0.6, -0.3, 0.2])]).success
+    wait_for(lambda: any(m.ns == "crate" for msg in received for m in msg.markers))
+    crate = next(m for msg in reversed(received) for m in msg.markers if m.ns == "crate")
+    assert crate.type == Marker.CUBE and (crate.scale.x, crate.scale.y, crate.scale.z) == pytest.approx((0.2, 0.3, 0.4))
+    assert (crate.pose.position.x, crate.pose.position.y, crate.pose.position.z) == pytest.approx((0.6, -0.3, 0.2))
+    client.node.destroy_subscription(sub)
+
+
+def test_bad_goal_messages_are_rejected_and_the_node_lives(client, server):
+    goal = PointStamped()
+    goal.header.frame_id = "map"
+    client.goal_pub.publish(goal)
+    goal.header.frame_id = "panda_link0"
+    goal.point = Point(x=float("nan"), y=0.0, z=0.3)
+    client.goal_pub.publish(goal)
+    time.sleep(0.5)
+    assert server[0].poll() is None
+    assert client.compute_ik(FREE_TARGET, timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS

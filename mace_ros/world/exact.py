@@ -79,11 +79,10 @@ class ExactChecker:
         self.padding = float(padding)
         self._lock = threading.Lock()
         urdf_path = robot.spec.urdf_path
-        urdf = yourdfpy.URDF.load(str(urdf_path), load_meshes=False, build_scene_graph=False)
         self._chain = pk.build_chain_from_urdf(urdf_path.read_bytes()).to(dtype=torch.float64)
         self._chain_joints = self._chain.get_joint_parameter_names()
         self._links: dict[str, list[tuple[fcl.CollisionObject, np.ndarray]]] = {}
-        for link in urdf.robot.links:
+        for link in robot.urdf.robot.links:
             parts = []
             for collision in link.collisions:
                 origin = collision.origin if collision.origin is not None else np.eye(4)

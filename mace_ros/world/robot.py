@@ -10,6 +10,7 @@ import numpy as np
 import pytorch_kinematics as pk
 import torch
 import yaml
+import yourdfpy
 from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _urdf_xml
 
 from mace_ros.errors import InvalidInputError
@@ -100,9 +101,10 @@ class RobotModel:
         self.spec = spec
         self.device = torch.device(device)
         self.dtype = dtype
+        # yourdfpy holds the description (links, collision geometry); pytorch-kinematics the chain.
+        self.urdf = yourdfpy.URDF.load(str(spec.urdf_path), load_meshes=False, build_scene_graph=False)
         urdf_bytes = spec.urdf_path.read_bytes()
-        full = pk.build_chain_from_urdf(urdf_bytes)
-        self.link_names: tuple[str, ...] = tuple(full.get_link_names())
+        self.link_names: tuple[str, ...] = tuple(link.name for link in self.urdf.robot.links)
         for link in (spec.base_link, spec.tip_link):
             if link not in self.link_names:
                 raise InvalidInputError(f"unknown link name {link!r}; the URDF has {', '.join(self.link_names)}")
