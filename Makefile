@@ -15,7 +15,7 @@ INTERFACE_FILES := $(shell find srv_defs -type f)
 
 venv: $(STAMP).package
 
-$(STAMP).deps: requirements.txt constraints.txt
+$(STAMP).deps: requirements.txt requirements-core.txt constraints.txt
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.txt -c constraints.txt
 	touch $@
