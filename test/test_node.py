@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -21,7 +20,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import SolidPrimitive
 
 from mace_ros.ik.scenes import load_scene
-from mace_ros.ros.client import IKClient, box_object
+from mace_ros.ros.client import IKClient, ServerProcess, box_object, scene_objects
 from mace_ros.world.exact import ExactChecker
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 from mace_ros_interfaces.msg import CollisionObject, MoveItErrorCodes
@@ -32,31 +31,18 @@ SUCCEEDED, CANCELED = 4, 5
 FREE_TARGET = (0.5, 0.1, 0.4)
 
 
-def _server_command() -> list[str]:
-    exe = Path(sys.prefix) / "bin" / "ik_server"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "mace_ros.ros.node"]
-
-
 @pytest.fixture(scope="module")
 def server():
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
     args = ["--ros-args", "-p", "mace.default_time_budget:=2.0", "-p", "default_timeout:=0.2", "-p", "static_frames:=['table 0.5 0.0 0.2']"]
-    proc = subprocess.Popen(_server_command() + args, env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = ServerProcess(args)
     try:
         client = IKClient(timeout=90)
     except Exception:
-        proc.kill()
-        print(proc.stdout.read())
+        print(proc.stop())
         raise
     yield proc, client
     client.close()
-    os.killpg(proc.pid, signal.SIGINT)
-    try:
-        proc.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
+    proc.stop()
 
 
 @pytest.fixture()
@@ -64,7 +50,7 @@ def client(server):
     proc, client = server
     assert client.clear().success
     yield client
-    assert proc.poll() is None, "the node died"
+    assert proc.alive(), "the node died"
 
 
 @pytest.fixture(scope="module")
@@ -153,12 +139,7 @@ def test_apply_service_is_atomic(client):
 
 def test_tune_action_feedback_cancel_and_tuned_sampling(client, robot, judge):
     scene = load_scene("wall")
-    objects = []
-    for o in scene.obstacles:
-        for p in o.primitives:
-            position = [a + b for a, b in zip(o.pose.position, p.pose.position)]
-            objects.append(box_object(f"{o.id}", p.dimensions, position))
-    assert client.apply(objects).success
+    assert client.apply(scene_objects(scene.obstacles)).success
     target = scene.targets[1].tolist()
     before = client.sample_ik(target, num_solutions=1, timeout=0.5, use_tuned=True)
     assert "from the prior" in before.error_code.message
@@ -244,7 +225,7 @@ def test_malformed_objects_change_nothing(client, server, name):
     assert not r.success and r.message and r.scene_version == v0
     client.collision_pub.publish(BAD_OBJECTS[name]())
     time.sleep(0.3)
-    assert client.scene_version() == v0 and server[0].poll() is None
+    assert client.scene_version() == v0 and server[0].alive()
 
 
 BAD_IK = {
@@ -266,7 +247,7 @@ def test_bad_ik_requests_get_the_right_code(client, server, name):
     r = client.compute_ik(position, **fields)
     assert r.error_code.val == code and r.error_code.message, r.error_code
     fields["position"] = position
-    assert server[0].poll() is None
+    assert server[0].alive()
 
 
 def test_static_frame_offset_and_sample_ik_limits(client, robot, judge):
@@ -327,5 +308,5 @@ def test_bad_goal_messages_are_rejected_and_the_node_lives(client, server):
     goal.point = Point(x=float("nan"), y=0.0, z=0.3)
     client.goal_pub.publish(goal)
     time.sleep(0.5)
-    assert server[0].poll() is None
+    assert server[0].alive()
     assert client.compute_ik(FREE_TARGET, timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS

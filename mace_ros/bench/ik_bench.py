@@ -204,38 +204,34 @@ def tables(table1: dict, service: dict) -> str:
     return "\n".join(lines)
 
 
-def plots(table1: dict, service: dict, out: Path) -> list[str]:
+def _bar_chart(path: Path, groups: list[str], series: dict[str, list[float]], ylabel: str, title: str) -> None:
+    """Grouped bars: one group per scene, one bar per method."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    labels, width = ["prior", "mace", "is"], 0.25
-    for k, label in enumerate(labels):
-        values = [statistics.mean(r[label][0] for r in rows) for rows in table1.values()]
-        ax.bar(np.arange(len(table1)) + (k - 1) * width, values, width, label=label)
-    ax.set_xticks(range(len(table1)), list(table1))
-    ax.set_ylabel("collision-free rate")
-    ax.set_ylim(0, 1)
-    ax.legend()
-    ax.set_title("Paper Table 1: prior vs posteriors")
-    fig.tight_layout()
-    fig.savefig(out / "table1.png", dpi=120)
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    methods = ["prior", "posterior", "pybullet"]
-    for k, method in enumerate(methods):
-        ax.bar(np.arange(len(service)) + (k - 1) * width, [service[s][method]["success_0.1s"] for s in service], width, label=method)
-    ax.set_xticks(range(len(service)), list(service))
-    ax.set_ylabel("success within 0.1 s")
+    fig, ax = plt.subplots(figsize=(max(5, 1.2 * len(groups) + 2), 3.5))
+    width = 0.8 / len(series)
+    for k, (label, values) in enumerate(series.items()):
+        ax.bar(np.arange(len(groups)) + (k - (len(series) - 1) / 2) * width, values, width, label=label)
+    ax.set_xticks(range(len(groups)), groups)
+    ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1.05)
     ax.legend()
-    ax.set_title("IK service per scene")
+    ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(out / "ik_service.png", dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plots(table1: dict, service: dict, out: Path) -> list[str]:
+    _bar_chart(out / "table1.png", list(table1),
+               {m: [statistics.mean(r[m][0] for r in rows) for rows in table1.values()] for m in ("prior", "mace", "is")},
+               "collision-free rate", "Paper Table 1: prior vs posteriors")
+    _bar_chart(out / "ik_service.png", list(service),
+               {m: [service[s][m]["success_0.1s"] for s in service] for m in ("prior", "posterior", "pybullet")},
+               "success within 0.1 s", "IK service per scene")
     return ["table1.png", "ik_service.png"]
 
 

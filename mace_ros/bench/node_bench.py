@@ -4,29 +4,14 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import statistics
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from mace_ros.ik.scenes import load_scene
-from mace_ros.ros.client import IKClient, box_object
-
-
-def _scene_objects(name: str):
-    scene = load_scene(name)
-    objects = []
-    for obstacle in scene.obstacles:
-        for k, p in enumerate(obstacle.primitives):
-            if p.kind != "box":
-                continue
-            position = [a + b for a, b in zip(obstacle.pose.position, p.pose.position)]
-            objects.append(box_object(f"{obstacle.id}_{k}", p.dimensions, position))
-    return scene, objects
+from mace_ros.ros.client import IKClient, ServerProcess, scene_objects
 
 
 def _latencies(fn, n: int) -> tuple[list[float], int]:
@@ -39,19 +24,14 @@ def _latencies(fn, n: int) -> tuple[list[float], int]:
 
 
 def run(report_dir: str | os.PathLike = "bench/reports", calls: int = 40) -> dict:
-    env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 101))
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
-    exe = Path(sys.prefix) / "bin" / "ik_server"
-    command = [str(exe)] if exe.exists() else [sys.executable, "-m", "mace_ros.ros.node"]
-    proc = subprocess.Popen(command, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    server = ServerProcess()
     results = {}
     try:
         client = IKClient(timeout=120)
         for scene_name in ("free", "shelf"):
-            scene, objects = _scene_objects(scene_name)
+            scene = load_scene(scene_name)
             client.clear()
-            client.apply(objects)
+            client.apply(scene_objects(scene.obstacles))
             targets = scene.targets.tolist()
             rows = {}
             rows["ping (empty apply)"] = _latencies(lambda i: client.apply([]).success, calls)
@@ -65,11 +45,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", calls: int = 40) -> dic
             }
         client.close()
     finally:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+        server.stop()
     lines = ["| scene | call | median ms | p95 ms | SUCCESS rate |", "|---|---|---|---|---|"]
     for scene_name, rows in results.items():
         for name, r in rows.items():

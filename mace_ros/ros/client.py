@@ -6,9 +6,15 @@ live in one process and none touches the global context.
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import rclpy
 from builtin_interfaces.msg import Duration
@@ -149,3 +155,54 @@ class IKClient:
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
         self._spin.join(timeout=5)
+
+
+def scene_objects(obstacles) -> list[CollisionObject]:
+    """Core obstacles (boxes, spheres, cylinders, cones) as ADD CollisionObjects, one per obstacle."""
+    kinds = {"box": SolidPrimitive.BOX, "sphere": SolidPrimitive.SPHERE, "cylinder": SolidPrimitive.CYLINDER, "cone": SolidPrimitive.CONE}
+    messages = []
+    for obstacle in obstacles:
+        msg = CollisionObject(id=obstacle.id, operation=CollisionObject.ADD)
+        msg.header.frame_id = "panda_link0"
+        msg.pose = _pose(obstacle.pose)
+        msg.primitives = [SolidPrimitive(type=kinds[p.kind], dimensions=list(p.dimensions)) for p in obstacle.primitives]
+        msg.primitive_poses = [_pose(p.pose) for p in obstacle.primitives]
+        messages.append(msg)
+    return messages
+
+
+def _pose(pose) -> Pose:
+    msg = Pose()
+    msg.position = Point(x=pose.position[0], y=pose.position[1], z=pose.position[2])
+    msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = pose.orientation
+    return msg
+
+
+class ServerProcess:
+    """`ik_server` as a subprocess in its own session, on loopback, stopped with SIGINT to its group."""
+
+    def __init__(self, args: Sequence[str] = (), domain_id: int | None = None):
+        env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+        if domain_id is not None:
+            env["ROS_DOMAIN_ID"] = str(domain_id)
+        env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
+        os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
+        exe = Path(sys.prefix) / "bin" / "ik_server"
+        command = [str(exe)] if exe.exists() else [sys.executable, "-m", "mace_ros.ros.node"]
+        self.log = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a full pipe would block the node
+        self.process = subprocess.Popen(command + list(args), env=env, start_new_session=True,
+                                        stdout=self.log, stderr=subprocess.STDOUT, text=True)
+
+    def alive(self) -> bool:
+        return self.process.poll() is None
+
+    def stop(self) -> str:
+        """Stop the server and return what it printed."""
+        if self.alive():
+            os.killpg(self.process.pid, signal.SIGINT)
+            try:
+                self.process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.process.pid, signal.SIGKILL)
+        self.log.seek(0)
+        return self.log.read()
