@@ -278,8 +278,8 @@ class IKServerNode(Node):
             self.get_logger().warning(f"rejected ~/goal #{self.rejected_messages}: {error}")
 
     def _publish_goal_solutions(self, job: TuneJob) -> None:
-        if job.result is None or job.cancelled:
-            return
+        if job.result is None or job.cancelled or job.scene_version != self.service.scene_version:
+            return  # superseded, or the scene changed meanwhile: the re-tune will publish
         result, _ = self.service.solve(job.target, self.config.goal_solutions, self.config.default_timeout_s * 5)
         msg = IKSolutions()
         msg.header.stamp = self.get_clock().now().to_msg()
