@@ -1,5 +1,4 @@
 import pytest
-import torch
 
 from mace_ros.ik.scenes import SCENE_NAMES, load_scene, region_contains
 

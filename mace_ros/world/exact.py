@@ -18,7 +18,7 @@ import trimesh
 import yourdfpy
 
 from mace_ros.world.robot import RobotModel
-from mace_ros.world.shapes import Obstacle, Pose, Primitive, TriangleMesh, cone_mesh
+from mace_ros.world.shapes import Obstacle, Primitive, TriangleMesh, cone_mesh
 
 
 def _convex(mesh: trimesh.Trimesh) -> fcl.Convex:
