@@ -139,14 +139,16 @@ def ik_service(prior, world: CollisionWorld, peer: PyBulletPeer, settings: Bench
         scene = load_scene(name)
         scene.install(world)
         stats = {m: {"times": [], "errors": [], "distinct": []} for m in ("prior", "posterior", "pybullet")}
-        raw = {"prior": [], "posterior": [], "tune_s": []}
+        raw = {"prior": [], "posterior": [], "prior_near": [], "posterior_near": [], "tune_s": []}
         rng = np.random.default_rng(0)
         for i, target in enumerate(scene.targets):
             score = IKScore(world.robot, world, target)
             tuned = MaceTuner(settings.service_tuning).tune(TargetConditioned(prior, target), score)
             raw["tune_s"].append(tuned.elapsed_s)
-            raw["prior"].append(_raw_quality(TargetConditioned(prior, target), score, settings.eval_samples, i)[0])
-            raw["posterior"].append(_raw_quality(tuned.model, score, settings.eval_samples, i)[0])
+            for label, model in (("prior", TargetConditioned(prior, target)), ("posterior", tuned.model)):
+                free, _, near = _raw_quality(model, score, settings.eval_samples, i)
+                raw[label].append(free)
+                raw[f"{label}_near"].append(near)
             for label, model in (("prior", prior), ("posterior", tuned.model)):
                 for trial in range(settings.trials):
                     gen = torch.Generator().manual_seed(1000 * i + trial)
@@ -164,6 +166,8 @@ def ik_service(prior, world: CollisionWorld, peer: PyBulletPeer, settings: Bench
         out[name] = {m: _summary(v["times"], v["errors"], v["distinct"]) for m, v in stats.items()}
         out[name]["raw_valid_prior"] = statistics.mean(raw["prior"])
         out[name]["raw_valid_posterior"] = statistics.mean(raw["posterior"])
+        out[name]["raw_near_prior"] = statistics.mean(raw["prior_near"])
+        out[name]["raw_near_posterior"] = statistics.mean(raw["posterior_near"])
         out[name]["median_tune_s"] = statistics.median(raw["tune_s"])
         print(f"  ik {name}: prior {out[name]['prior']['success_0.1s']:.2f} @0.1s, posterior "
               f"{out[name]['posterior']['success_0.1s']:.2f}, pybullet {out[name]['pybullet']['success_0.1s']:.2f}")
@@ -196,11 +200,15 @@ def tables(table1: dict, service: dict) -> str:
                 f"| {name} | {method} | {_fmt(r['success_0.1s'])} | {_fmt(r['success_1s'])} | {_fmt(r['median_ttf_ms'], '.1f')} | "
                 f"{_fmt(r['p95_ttf_ms'], '.1f')} | {_fmt(r['median_error_mm'], '.3f')} | {_fmt(r['distinct_0.1s'], '.0f')} |"
             )
-    lines += ["", "## Raw samples: collision-free fraction, prior vs posterior tuned for the target", "",
-              "| scene | prior | posterior | ratio | median tuning s |", "|---|---|---|---|---|"]
+    lines += ["", "## Raw samples (1,000 per target), prior vs posterior tuned for the target", "",
+              "collision-free: no self or world collision; near: collision-free and within 1 cm of the target.", "",
+              "| scene | collision-free prior | posterior | ratio | near prior | posterior | ratio | median tuning s |",
+              "|---|---|---|---|---|---|---|---|"]
     for name, row in service.items():
         ratio = row["raw_valid_posterior"] / max(row["raw_valid_prior"], 1e-9)
-        lines.append(f"| {name} | {row['raw_valid_prior']:.3f} | {row['raw_valid_posterior']:.3f} | {ratio:.1f}x | {row['median_tune_s']:.2f} |")
+        near_ratio = row["raw_near_posterior"] / max(row["raw_near_prior"], 1e-9)
+        lines.append(f"| {name} | {row['raw_valid_prior']:.3f} | {row['raw_valid_posterior']:.3f} | {ratio:.1f}x | "
+                     f"{row['raw_near_prior']:.3f} | {row['raw_near_posterior']:.3f} | {near_ratio:.1f}x | {row['median_tune_s']:.2f} |")
     return "\n".join(lines)
 
 
