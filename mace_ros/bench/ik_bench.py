@@ -247,7 +247,7 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
         threads: int = 2) -> dict:
     torch.set_num_threads(threads)
     robot = RobotModel.from_config()
-    prior = load_prior(checkpoint, robot.spec)
+    prior = load_prior(checkpoint, robot.spec).set_precision("auto")  # as the node runs it
     world = CollisionWorld(robot, padding=0.01)
     peer = PyBulletPeer(robot)
     # Warm up: the first optimiser step and first solve pay one-off imports and allocations.
@@ -262,7 +262,8 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
     images = plots(table1, service, out)
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} threads"
+    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} threads, "
+               f"prior hidden layers in {str(prior.compute_dtype).removeprefix('torch.')}")
     (out / "ik.json").write_text(json.dumps({"table1": table1, "service": service, "machine": machine}, indent=2))
     (out / "ik.md").write_text(
         f"# IK engine benchmark\n\n`mace-ros bench ik` on {machine}; {time.perf_counter() - started:.0f} s.\n"
