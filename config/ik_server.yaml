@@ -20,7 +20,7 @@ mace_ik_server:
       n_samples: 256
       quantile: 0.0625
       steps_per_iteration: 4
-      learning_rate: 0.001
+      learning_rate: 0.0005
       default_time_budget: 3.0  # s, for ~/goal and a tune goal with a zero budget
       default_target_success_rate: 0.95
     goal_solutions: 8           # verified solutions published on ~/solutions after a goal job

@@ -37,11 +37,11 @@ TOLERANCE = 1e-3
 
 @dataclass(frozen=True)
 class BenchSettings:
-    tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=1e-3, time_budget_s=10.0,
-                                      target_success_rate=0.97, target_mean_score=0.95)
-    is_tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=1e-3, time_budget_s=3.0, objective="is")
-    service_tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=1e-3, time_budget_s=3.0,
-                                              target_success_rate=0.97, target_mean_score=0.95)
+    tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=5e-4, time_budget_s=10.0,
+                                      target_success_rate=0.98, target_mean_score=0.96)
+    is_tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=5e-4, time_budget_s=3.0, objective="is")
+    service_tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=5e-4, time_budget_s=3.0,
+                                              target_success_rate=0.98, target_mean_score=0.96)
     eval_samples: int = 1000
     trials: int = 3  # solves per target and method (different seeds)
     distinct_asked: int = 16

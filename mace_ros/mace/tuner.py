@@ -68,7 +68,7 @@ class TunerConfig:
     n_samples: int = 256  # N
     quantile: float = 1 / 16  # q
     steps_per_iteration: int = 4  # M
-    lr: float = 3e-4
+    lr: float = 5e-4
     max_iterations: int = 0  # 0: no cap, the time budget rules
     time_budget_s: float = 3.0
     target_success_rate: float = 0.0  # > 0: stop once a batch reaches it (with target_mean_score)

@@ -112,7 +112,7 @@ class IKServerNode(Node):
             "prior_checkpoint": "", "prior_precision": "auto", "device": "cpu", "torch_threads": 2, "position_tolerance": 0.001,
             "collision_padding": 0.01, "default_timeout": 0.1, "max_solutions": 256, "cache_size": 16,
             "static_frames": [""], "mace.n_samples": 256, "mace.quantile": 0.0625, "mace.steps_per_iteration": 4,
-            "mace.learning_rate": 0.001, "mace.default_time_budget": 3.0, "mace.default_target_success_rate": 0.95,
+            "mace.learning_rate": 0.0005, "mace.default_time_budget": 3.0, "mace.default_target_success_rate": 0.95,
             "goal_solutions": 8,
         }
         for name, value in defaults.items():
