@@ -22,6 +22,8 @@ def test_fcl_and_pybullet_agree_and_disagree_only_near_the_threshold(world, robo
     fast = world.collides(q).numpy()
     self_d, world_d = exact.clearances(q)
     slow = (self_d < 0) | (world_d < PADDING)
+    # The bounding-sphere shortcut of collides() decides exactly as the exhaustive distances do.
+    assert (exact.collides(q) == slow).all()
     assert 0.1 < fast.mean() < 0.9, "the scene must make both answers occur"
     assert (fast == slow).mean() >= 0.98
     for i in np.flatnonzero(fast != slow):

@@ -152,11 +152,12 @@ def ik_service(prior, world: CollisionWorld, peer: PyBulletPeer, settings: Bench
             for label, model in (("prior", prior), ("posterior", tuned.model)):
                 for trial in range(settings.trials):
                     gen = torch.Generator().manual_seed(1000 * i + trial)
-                    res = solve(target, world, model, n_solutions=1, budget_s=1.0, options=options, generator=gen)
+                    fallback = prior if label == "posterior" else None  # as the node solves with a posterior
+                    res = solve(target, world, model, n_solutions=1, budget_s=1.0, options=options, generator=gen, fallback=fallback)
                     stats[label]["times"].append(res.time_to_first_s if res.ok else math.nan)
                     stats[label]["errors"] += res.errors.tolist()
                 many = solve(target, world, model, n_solutions=settings.distinct_asked, budget_s=0.1, options=options,
-                             generator=torch.Generator().manual_seed(i))
+                             generator=torch.Generator().manual_seed(i), fallback=prior if label == "posterior" else None)
                 stats[label]["distinct"].append(len(many.solutions))
             for trial in range(settings.trials):
                 t, e = peer.solve(target, world, 1.0, rng)

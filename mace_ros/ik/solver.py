@@ -41,10 +41,13 @@ class SolveOptions:
     max_step: float = 0.5  # rad, per refinement step
     distinct_threshold: float = 0.1  # rad, joint-space L2 distance between returned solutions
     avoid_collisions: bool = True
+    fallback_fraction: float = 0.25  # share of each batch drawn from the fallback model (the prior), if given
 
     def validate(self) -> None:
         if self.batch_size < 1 or self.refine_top_k < 1 or self.refine_iterations < 0:
             raise InvalidInputError("batch_size and refine_top_k must be positive")
+        if not 0 <= self.fallback_fraction < 1:
+            raise InvalidInputError("fallback_fraction must be in [0, 1)")
         if not self.position_tolerance > 0 or not self.distinct_threshold >= 0:
             raise InvalidInputError("position_tolerance must be positive and distinct_threshold non-negative")
 
@@ -96,8 +99,14 @@ def solve(
     seed_q: torch.Tensor | None = None,
     options: SolveOptions = SolveOptions(),
     generator: torch.Generator | None = None,
+    fallback: AutoregressiveGMM | TargetConditioned | None = None,
 ) -> SolveResult:
-    """Up to `n_solutions` distinct, verified IK solutions for a tip position, within `budget_s` seconds."""
+    """Up to `n_solutions` distinct, verified IK solutions for a tip position, within `budget_s` seconds.
+
+    With a tuned posterior as `model`, pass the prior as `fallback`: a posterior tuned on scores
+    that reward *near* the target can drift from configurations that reach it *exactly* without
+    collision, and a share of prior samples keeps those in play.
+    """
     start = time.perf_counter()
     options.validate()
     robot = world.robot
@@ -127,12 +136,16 @@ def solve(
             return result(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}")
 
     sampler = _as_model(model, target)
+    backup = _as_model(fallback, target) if fallback is not None else None
+    n_backup = round(options.batch_size * options.fallback_fraction) if backup is not None else 0
     found: list[torch.Tensor] = []
     found_errors: list[float] = []
     time_to_first = math.nan
     while len(found) < n_solutions and time.perf_counter() < deadline:
         stats["rounds"] += 1
-        candidates = sampler.sample(options.batch_size, generator=generator)
+        candidates = sampler.sample(options.batch_size - n_backup, generator=generator)
+        if n_backup:
+            candidates = torch.cat([candidates, backup.sample(n_backup, generator=generator)])
         stats["sampled"] += len(candidates)
         error = (robot.tip_position(candidates) - target).norm(dim=1)
         closest = torch.topk(error, min(options.refine_top_k, len(error)), largest=False).indices

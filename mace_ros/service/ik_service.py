@@ -176,7 +176,8 @@ class IKService:
         model = post.model if post is not None else self.prior
         source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
         options = replace(self.config.solve, avoid_collisions=avoid_collisions)
-        return solve(target, self.world, model, n_solutions, budget, seed_q, options), source
+        fallback = self.prior if post is not None else None
+        return solve(target, self.world, model, n_solutions, budget, seed_q, options, fallback=fallback), source
 
     # ---- tuning ------------------------------------------------------------------------------
     def tuner_config(self, time_budget_s: float = 0.0, max_iterations: int = 0, target_success_rate: float = -1.0) -> TunerConfig:
