@@ -36,6 +36,7 @@ class ServiceConfig:
     target_resolution: float = 1e-3  # targets closer than this share a cached posterior
     solve: SolveOptions = SolveOptions()
     goal_solutions: int = 8  # verified solutions published after a ~/goal job
+    response_margin_s: float = 0.01  # of each request's timeout, reserved for sending the answer
 
 
 class JobState(str, Enum):
@@ -171,7 +172,9 @@ class IKService:
             raise InvalidInputError(f"num_solutions must be in [1, {self.config.max_solutions}], got {n_solutions}")
         if not math.isfinite(timeout_s) or timeout_s < 0:
             raise InvalidInputError(f"timeout must be a non-negative number of seconds, got {timeout_s}")
-        budget = timeout_s or self.config.default_timeout_s
+        timeout = timeout_s or self.config.default_timeout_s
+        # Keep a little of the timeout for the answer's trip back (serialisation, DDS).
+        budget = timeout - min(self.config.response_margin_s, 0.1 * timeout)
         post = self.posterior_for(target) if use_tuned and avoid_collisions else None
         model = post.model if post is not None else self.prior
         source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
