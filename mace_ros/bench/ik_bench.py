@@ -10,7 +10,6 @@ MoveIt's /compute_ik retries), all in this one process.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import platform
@@ -23,6 +22,7 @@ import numpy as np
 import pybullet as pb
 import torch
 
+from mace_ros.bench import write_report
 from mace_ros.ik.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.score import IKScore, TargetConditioned
 from mace_ros.ik.solver import SolveOptions, solve
@@ -265,8 +265,8 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
     images = plots(table1, service, out)
     machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} threads, "
                f"prior hidden layers in {str(prior.compute_dtype).removeprefix('torch.')}")
-    (out / "ik.json").write_text(json.dumps({"table1": table1, "service": service, "machine": machine}, indent=2))
-    (out / "ik.md").write_text(
+    write_report(
+        out, "ik", {"table1": table1, "service": service, "machine": machine},
         f"# IK engine benchmark\n\n`mace-ros bench ik` on {machine}; {time.perf_counter() - started:.0f} s.\n"
         f"MACE: N={settings.tuning.n_samples}, q={settings.tuning.quantile:.4f}, M={settings.tuning.steps_per_iteration}, "
         f"lr={settings.tuning.lr}, early stop at an estimated collision-free rate of {settings.tuning.target_success_rate} "

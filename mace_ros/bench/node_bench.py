@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
+from mace_ros.bench import write_report
 from mace_ros.ik.scenes import load_scene
 from mace_ros.ros.client import IKClient, ServerProcess, scene_objects
 
@@ -52,10 +51,8 @@ def run(report_dir: str | os.PathLike = "bench/reports", calls: int = 40) -> dic
             lines.append(f"| {scene_name} | {name} | {r['median_ms']:.1f} | {r['p95_ms']:.1f} | {r['success']:.2f} |")
     text = "\n".join(lines)
     print(text)
-    out = Path(report_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "node.json").write_text(json.dumps(results, indent=2))
-    (out / "node.md").write_text(
+    write_report(
+        report_dir, "node", results,
         f"# Node round-trip latency\n\n`mace-ros bench node`: `ik_server` as a subprocess, {calls} calls each from one rclpy "
         f"client over loopback Fast DDS, {os.cpu_count()} cores. The shelf scene is sent as CollisionObjects first.\n\n{text}\n"
     )

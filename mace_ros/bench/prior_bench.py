@@ -6,7 +6,6 @@ the training data never used.
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import statistics
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from mace_ros.bench import write_report
 from mace_ros.paths import DEFAULT_PRIOR
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.prior.dataset import generate
@@ -120,10 +120,8 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
     result = measure(checkpoint, n_targets)
     text = table(result)
     print(text)
-    out = Path(report_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "prior.json").write_text(json.dumps(result, indent=2))
-    (out / "prior.md").write_text(
+    write_report(
+        report_dir, "prior", result,
         f"# Prior benchmark\n\n`mace-ros bench prior` on {result['machine']}, {result['threads']} threads, "
         f"{n_targets} held-out targets.\n\n{text}\n\nbest-of-256 p90 error: {result['best256_p90_error_m'] * 1000:.2f} mm; "
         f"single-sample mean error: {result['single_mean_error_m'] * 100:.2f} cm. Quality rows use float32; "
