@@ -80,8 +80,9 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
 
         timings[f"adam_step_64_ms_{precision}"] = _median_ms(adam_step, 30)
         with torch.no_grad():
-            q = model.sample(targets[:200], 256, generator=torch.Generator().manual_seed(seed))
-            err = (robot.tip_position(q.reshape(-1, robot.dof)).view(200, 256, 3) - targets[:200, None]).norm(dim=2)
+            k = min(200, len(targets))
+            q = model.sample(targets[:k], 256, generator=torch.Generator().manual_seed(seed))
+            err = (robot.tip_position(q.reshape(-1, robot.dof)).view(k, 256, 3) - targets[:k, None]).norm(dim=2)
             timings[f"best256_median_error_m_{precision}_200"] = err.min(dim=1).values.median().item()
     return {
         "checkpoint": str(checkpoint),
