@@ -78,8 +78,10 @@ class AutoregressiveGMM(nn.Module):
         self.register_buffer("input_mask", mask)
         self.w_in = nn.Parameter(self._init(d, in_dim, h))
         self.b_in = nn.Parameter(torch.zeros(d, 1, h))
-        self.w_hidden = nn.Parameter(torch.stack([self._init(d, h, h) for _ in range(config.layers - 1)]))
-        self.b_hidden = nn.Parameter(torch.zeros(config.layers - 1, d, 1, h))
+        # One parameter per hidden layer (each stacks the 7 joints' nets): a single stacked tensor
+        # would make backward concatenate the layers' gradients, a quarter of an Adam step.
+        self.w_hidden = nn.ParameterList(nn.Parameter(self._init(d, h, h)) for _ in range(config.layers - 1))
+        self.b_hidden = nn.ParameterList(nn.Parameter(torch.zeros(d, 1, h)) for _ in range(config.layers - 1))
         self.w_out = nn.Parameter(self._init(d, h, 3 * k) * 0.1)
         self.b_out = nn.Parameter(torch.zeros(d, 1, 3 * k))
         self.compute_dtype = torch.float32
@@ -149,8 +151,6 @@ class AutoregressiveGMM(nn.Module):
         return self._layers(x, joint, w_in)
 
     def _layers(self, x: torch.Tensor, joint: slice, w_in: torch.Tensor | None) -> torch.Tensor:
-        # unbind() instead of indexing per layer: one gradient buffer for the stacked weights in
-        # backward, not one full-size zero tensor per layer (that was half an Adam step's time).
         slope, full = self.config.leaky_slope, joint == slice(None)
 
         def pick(t: torch.Tensor) -> torch.Tensor:
@@ -158,7 +158,7 @@ class AutoregressiveGMM(nn.Module):
 
         w_in = pick(self.w_in * self.input_mask) if w_in is None else w_in
         h = F.leaky_relu(torch.baddbmm(pick(self.b_in), x, w_in), slope)
-        for w, b in zip(self.w_hidden.unbind(0), self.b_hidden.unbind(0)):
+        for w, b in zip(self.w_hidden, self.b_hidden):
             h = F.leaky_relu(torch.baddbmm(pick(b), h, pick(w)), slope)
         return torch.baddbmm(pick(self.b_out), h, pick(self.w_out))
 
@@ -194,14 +194,14 @@ class AutoregressiveGMM(nn.Module):
         x[0, :, :3] = ((target - self.position_mean) / self.position_std).repeat_interleave(n, dim=0)
         # Cast the weights once per call (not once per matmul, as autocast would) and reuse buffers.
         w_in, b_in, w_out, b_out = (v.to(dtype) for v in (self.w_in * self.input_mask, self.b_in, self.w_out, self.b_out))
-        w_hidden, b_hidden = self.w_hidden.to(dtype), self.b_hidden.to(dtype)
+        w_hidden, b_hidden = [w.to(dtype) for w in self.w_hidden], [b.to(dtype) for b in self.b_hidden]
         slope = self.config.leaky_slope
         q = torch.empty(t * n, self.dof, device=device)
         for i in range(self.dof):
             j = slice(i, i + 1)
             h = F.leaky_relu_(torch.baddbmm(b_in[j], x, w_in[j]), slope)
             for layer in range(self.config.layers - 1):
-                h = F.leaky_relu_(torch.baddbmm(b_hidden[layer, j], h, w_hidden[layer, j]), slope)
+                h = F.leaky_relu_(torch.baddbmm(b_hidden[layer][j], h, w_hidden[layer][j]), slope)
             out = torch.baddbmm(b_out[j], h, w_out[j]).float()
             q[:, i] = self._sample_joint(out, i, generator)
             if i < self.dof - 1:
