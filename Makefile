@@ -5,7 +5,8 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.stamp
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
-export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 100 + 100 )))
+# Domain IDs 1-100: on Linux, higher ones map to ports in the ephemeral range.
+export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 100 + 1 )))
 export PYTHONDONTWRITEBYTECODE := 1
 
 PACKAGE_FILES := $(shell find mace_ros config scenes scripts -type f -not -name '*.pyc' 2>/dev/null) setup.py setup.cfg package.xml resource/mace_ros
