@@ -144,26 +144,26 @@ def test_tune_action_feedback_cancel_and_tuned_sampling(client, robot, judge):
     before = client.sample_ik(target, num_solutions=1, timeout=0.5, use_tuned=True)
     assert "from the prior" in before.error_code.message
     feedback = []
-    accepted, status, result = client.tune(target, time_budget=3.0, feedback=feedback)
+    accepted, status, result = client.tune(target, time_budget=4.0, feedback=feedback)
     assert accepted and status == SUCCEEDED
     assert result.error_code.val in (MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT)
     assert result.iterations == len(feedback) >= 3 and result.elapsed_s > 0
     assert [f.iteration for f in feedback] == list(range(1, len(feedback) + 1))
-    def free_rate(use_tuned):
-        """Collision-free share of the refined candidates the pipeline checked, over a few calls."""
+    def valid_rate(use_tuned):
+        """Collision-free share of the model's raw draws, as sample_ik reports it, over a few calls."""
         checked = free = 0
-        for _ in range(3):
-            r = client.sample_ik(target, num_solutions=32, timeout=1.0, use_tuned=use_tuned)
+        for _ in range(4):
+            r = client.sample_ik(target, num_solutions=8, timeout=0.5, use_tuned=use_tuned)
             assert r.error_code.val == MoveItErrorCodes.SUCCESS
             assert ("tuned posterior" if use_tuned else "from the prior") in r.error_code.message
-            c, f = map(int, re.search(r"checked (\d+), collision-free (\d+)", r.error_code.message).groups())
+            f, c = map(int, re.search(r"raw collision-free (\d+)/(\d+)", r.error_code.message).groups())
             checked, free = checked + c, free + f
         return free / checked, r
 
-    tuned_rate, tuned = free_rate(True)
-    prior_rate, _ = free_rate(False)
-    print(f"collision-free share of checked candidates: tuned {tuned_rate:.2f}, prior {prior_rate:.2f}")
-    assert tuned_rate > prior_rate, (tuned_rate, prior_rate)
+    tuned_rate, tuned = valid_rate(True)
+    prior_rate, _ = valid_rate(False)
+    print(f"raw collision-free rate: tuned {tuned_rate:.2f}, prior {prior_rate:.2f}")
+    assert tuned_rate > prior_rate + 0.1, (tuned_rate, prior_rate)
     wall = [Obstacle("wall", scene.obstacles[0].pose, scene.obstacles[0].primitives)]
     for js in tuned.solutions:
         check_valid(robot, judge, js.name, js.position, target, wall)

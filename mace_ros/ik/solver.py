@@ -42,6 +42,7 @@ class SolveOptions:
     distinct_threshold: float = 0.1  # rad, joint-space L2 distance between returned solutions
     avoid_collisions: bool = True
     fallback_fraction: float = 0.25  # share of each batch drawn from the fallback model (the prior), if given
+    raw_check: int = 0  # first-round samples of the model checked as drawn (its raw collision-free rate)
 
     def validate(self) -> None:
         if self.batch_size < 1 or self.refine_top_k < 1 or self.refine_iterations < 0:
@@ -120,7 +121,8 @@ def solve(
     seed = robot.as_batch(seed_q)[0] if seed_q is not None else None
     deadline = start + budget_s
     empty = torch.empty(0, robot.dof, device=robot.device)
-    stats = {"rounds": 0, "sampled": 0, "converged": 0, "checked": 0, "collision_free": 0, "verified": 0}
+    stats = {"rounds": 0, "sampled": 0, "converged": 0, "checked": 0, "collision_free": 0, "verified": 0,
+             "raw_checked": 0, "raw_collision_free": 0}
 
     def result(status: Status, message: str, found: list[torch.Tensor] = (), errors: list[float] = (), first: float = math.nan):
         q = torch.stack(list(found)) if found else empty
@@ -146,6 +148,11 @@ def solve(
         candidates = sampler.sample(options.batch_size - n_backup, generator=generator)
         if n_backup:
             candidates = torch.cat([candidates, backup.sample(n_backup, generator=generator)])
+        if stats["rounds"] == 1 and options.raw_check:
+            # How good is the model itself? Check some of its draws before any refinement.
+            raw = candidates[: options.raw_check]
+            stats["raw_checked"] = len(raw)
+            stats["raw_collision_free"] = int((~world.collides(raw, include_world=options.avoid_collisions)).sum())
         stats["sampled"] += len(candidates)
         error = (robot.tip_position(candidates) - target).norm(dim=1)
         closest = torch.topk(error, min(options.refine_top_k, len(error)), largest=False).indices

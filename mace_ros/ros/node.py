@@ -227,15 +227,16 @@ class IKServerNode(Node):
                 raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, str(error)) from None
             result, source = self.service.solve(
                 target, n, self._timeout(request.timeout), avoid_collisions=request.avoid_collisions,
-                use_tuned=request.use_tuned, seed_q=seed,
+                use_tuned=request.use_tuned, seed_q=seed, raw_check=16,
             )
             stamp = self.get_clock().now().to_msg()
             response.solutions = [joint_state(self.robot.spec.joint_names, q, stamp) for q in result.solutions]
             response.position_errors = [float(e) for e in result.errors]
             code = self._solve_code(result, source)
             s = result.stats
-            code.message += (f" [sampled {s.get('sampled', 0)}, converged {s.get('converged', 0)}, "
-                             f"checked {s.get('checked', 0)}, collision-free {s.get('collision_free', 0)}]")
+            code.message += (f" [sampled {s.get('sampled', 0)}, raw collision-free {s.get('raw_collision_free', 0)}/"
+                             f"{s.get('raw_checked', 0)}, converged {s.get('converged', 0)}, checked {s.get('checked', 0)}, "
+                             f"collision-free {s.get('collision_free', 0)}]")
             response.error_code = code
         except RequestError as error:
             response.error_code = error_code(error.code, str(error))

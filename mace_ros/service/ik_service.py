@@ -165,6 +165,7 @@ class IKService:
         avoid_collisions: bool = True,
         use_tuned: bool = True,
         seed_q: torch.Tensor | None = None,
+        raw_check: int = 0,
     ) -> tuple[SolveResult, str]:
         """Solve with the best model for (scene, target); returns the result and which model answered."""
         target = self.check_target(target)
@@ -178,7 +179,7 @@ class IKService:
         post = self.posterior_for(target) if use_tuned and avoid_collisions else None
         model = post.model if post is not None else self.prior
         source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
-        options = replace(self.config.solve, avoid_collisions=avoid_collisions)
+        options = replace(self.config.solve, avoid_collisions=avoid_collisions, raw_check=raw_check)
         fallback = self.prior if post is not None else None
         return solve(target, self.world, model, n_solutions, budget, seed_q, options, fallback=fallback), source
 
