@@ -111,9 +111,7 @@ def solve(
     start = time.perf_counter()
     options.validate()
     robot = world.robot
-    target = torch.as_tensor(target, dtype=robot.dtype, device=robot.device).reshape(-1)
-    if target.shape != (3,) or not torch.isfinite(target).all():
-        raise InvalidInputError(f"target must be 3 finite numbers, got {target.tolist()}")
+    target = robot.as_point(target)
     if n_solutions < 1:
         raise InvalidInputError(f"n_solutions must be positive, got {n_solutions}")
     if not budget_s > 0 or not math.isfinite(budget_s):

@@ -143,24 +143,28 @@ class AutoregressiveGMM(nn.Module):
         std = self.config.min_std + half * F.softplus(out[..., 2 * k :] - 2.0)
         return log_w, mean, std
 
-    def _hidden(self, x: torch.Tensor, joint: slice, w_in: torch.Tensor | None = None) -> torch.Tensor:
+    def _hidden(self, x: torch.Tensor, joint: slice) -> torch.Tensor:
         """Run the nets of `joint` on x (J, B, in) → raw mixture outputs (J, B, 3K), float32."""
         if self.compute_dtype is not torch.float32:
             with torch.autocast(device_type=x.device.type, dtype=self.compute_dtype):
-                return self._layers(x, joint, w_in).float()
-        return self._layers(x, joint, w_in)
+                return self._layers(x, joint, self._weights()).float()
+        return self._layers(x, joint, self._weights())
 
-    def _layers(self, x: torch.Tensor, joint: slice, w_in: torch.Tensor | None) -> torch.Tensor:
-        slope, full = self.config.leaky_slope, joint == slice(None)
+    def _weights(self, dtype: torch.dtype | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """(weight, bias) per layer, input to output, optionally cast once to `dtype`."""
+        layers = [(self.w_in * self.input_mask, self.b_in), *zip(self.w_hidden, self.b_hidden), (self.w_out, self.b_out)]
+        return layers if dtype is None else [(w.to(dtype), b.to(dtype)) for w, b in layers]
 
-        def pick(t: torch.Tensor) -> torch.Tensor:
-            return t if full else t[joint]
-
-        w_in = pick(self.w_in * self.input_mask) if w_in is None else w_in
-        h = F.leaky_relu(torch.baddbmm(pick(self.b_in), x, w_in), slope)
-        for w, b in zip(self.w_hidden, self.b_hidden):
-            h = F.leaky_relu(torch.baddbmm(pick(b), h, pick(w)), slope)
-        return torch.baddbmm(pick(self.b_out), h, pick(self.w_out))
+    def _layers(self, x: torch.Tensor, joint: slice, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        # Without autograd the activations can overwrite their inputs.
+        activation = F.leaky_relu if torch.is_grad_enabled() else F.leaky_relu_
+        full = joint == slice(None)
+        h = x
+        for k, (w, b) in enumerate(layers):
+            h = torch.baddbmm(b if full else b[joint], h, w if full else w[joint])
+            if k < len(layers) - 1:
+                h = activation(h, self.config.leaky_slope)
+        return h
 
     # ---- density -----------------------------------------------------------------------------
     def log_prob(self, q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -192,17 +196,11 @@ class AutoregressiveGMM(nn.Module):
         t, device, dtype = target.shape[0], self.lower.device, self.compute_dtype
         x = torch.zeros(1, t * n, 3 + self.dof - 1, device=device, dtype=dtype)
         x[0, :, :3] = ((target - self.position_mean) / self.position_std).repeat_interleave(n, dim=0)
-        # Cast the weights once per call (not once per matmul, as autocast would) and reuse buffers.
-        w_in, b_in, w_out, b_out = (v.to(dtype) for v in (self.w_in * self.input_mask, self.b_in, self.w_out, self.b_out))
-        w_hidden, b_hidden = [w.to(dtype) for w in self.w_hidden], [b.to(dtype) for b in self.b_hidden]
-        slope = self.config.leaky_slope
+        # Cast the weights once per call, not once per matmul as autocast would.
+        layers = self._weights(dtype)
         q = torch.empty(t * n, self.dof, device=device)
         for i in range(self.dof):
-            j = slice(i, i + 1)
-            h = F.leaky_relu_(torch.baddbmm(b_in[j], x, w_in[j]), slope)
-            for layer in range(self.config.layers - 1):
-                h = F.leaky_relu_(torch.baddbmm(b_hidden[layer][j], h, w_hidden[layer][j]), slope)
-            out = torch.baddbmm(b_out[j], h, w_out[j]).float()
+            out = self._layers(x, slice(i, i + 1), layers).float()
             q[:, i] = self._sample_joint(out, i, generator)
             if i < self.dof - 1:
                 x[0, :, 3 + i] = (q[:, i] - self.centre[i]) / self.half_range[i]

@@ -172,6 +172,12 @@ class IKServerNode(Node):
             raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, f"target position contains NaN or inf: {values}")
         return torch.tensor([v + o for v, o in zip(values, offset)], dtype=torch.float32)
 
+    def _seed(self, state) -> torch.Tensor | None:
+        try:
+            return seed_from_joint_state(state, self.robot.spec.joint_names)
+        except InvalidInputError as error:
+            raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, str(error)) from None
+
     @staticmethod
     def _timeout(duration) -> float:
         seconds = duration_to_seconds(duration)
@@ -199,10 +205,7 @@ class IKServerNode(Node):
                 raise RequestError(MoveItErrorCodes.INVALID_LINK_NAME, "only one IK link (the tip) is supported")
             pose = ik.pose_stamped_vector[0] if ik.pose_stamped_vector else ik.pose_stamped
             target = self._target(pose.header.frame_id, pose.pose.position)
-            try:
-                seed = seed_from_joint_state(ik.robot_state.joint_state, self.robot.spec.joint_names)
-            except InvalidInputError as error:
-                raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, str(error)) from None
+            seed = self._seed(ik.robot_state.joint_state)
             result, source = self.service.solve(
                 target, 1, self._timeout(ik.timeout), avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed
             )
@@ -221,10 +224,7 @@ class IKServerNode(Node):
             if n < 1 or n > self.config.max_solutions:
                 raise RequestError(MoveItErrorCodes.FAILURE, f"num_solutions must be in [1, {self.config.max_solutions}] (max_solutions), got {n}")
             target = self._target(request.target.header.frame_id, request.target.point)
-            try:
-                seed = seed_from_joint_state(request.seed.joint_state, self.robot.spec.joint_names)
-            except InvalidInputError as error:
-                raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, str(error)) from None
+            seed = self._seed(request.seed.joint_state)
             result, source = self.service.solve(
                 target, n, self._timeout(request.timeout), avoid_collisions=request.avoid_collisions,
                 use_tuned=request.use_tuned, seed_q=seed, raw_check=16,

@@ -151,12 +151,6 @@ class IKService:
             return len(self._cache)
 
     # ---- IK ----------------------------------------------------------------------------------
-    def check_target(self, target: torch.Tensor) -> torch.Tensor:
-        target = torch.as_tensor(target, dtype=torch.float32).reshape(-1)
-        if target.shape != (3,) or not torch.isfinite(target).all():
-            raise InvalidInputError(f"target must be 3 finite coordinates, got {target.tolist()}")
-        return target
-
     def solve(
         self,
         target: torch.Tensor,
@@ -168,7 +162,7 @@ class IKService:
         raw_check: int = 0,
     ) -> tuple[SolveResult, str]:
         """Solve with the best model for (scene, target); returns the result and which model answered."""
-        target = self.check_target(target)
+        target = self.robot.as_point(target)
         if n_solutions < 1 or n_solutions > self.config.max_solutions:
             raise InvalidInputError(f"num_solutions must be in [1, {self.config.max_solutions}], got {n_solutions}")
         if not math.isfinite(timeout_s) or timeout_s < 0:
@@ -202,14 +196,14 @@ class IKService:
         return config
 
     def submit(self, job: TuneJob) -> TuneJob:
-        job.target = self.check_target(job.target)
+        job.target = self.robot.as_point(job.target)
         self._jobs.put(job)
         return job
 
     def submit_goal(self, target: torch.Tensor, on_done: Callable[[TuneJob], None] | None = None) -> TuneJob:
         """A ~/goal job: default budget and rate; supersedes (cancels) the previous goal job."""
         previous = self._latest_goal
-        job = TuneJob(self.check_target(target), self.tuner_config(), "goal", on_done=on_done)
+        job = TuneJob(self.robot.as_point(target), self.tuner_config(), "goal", on_done=on_done)
         self._latest_goal = job
         if previous is not None and previous.state is not JobState.DONE:
             previous.cancel()

@@ -161,6 +161,13 @@ class RobotModel:
             raise InvalidInputError("joint configurations contain NaN or inf")
         return q
 
+    def as_point(self, target: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Validate one tip target and return it as a (3,) tensor on this model's device."""
+        target = torch.as_tensor(target, dtype=self.dtype, device=self.device).reshape(-1)
+        if target.shape != (3,) or not torch.isfinite(target).all():
+            raise InvalidInputError(f"target must be 3 finite coordinates, got {target.tolist()}")
+        return target
+
     def within_limits(self, q: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
         q = self.as_batch(q)
         return ((q >= self.lower - tol) & (q <= self.upper + tol)).all(dim=1)
