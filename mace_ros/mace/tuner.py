@@ -22,14 +22,6 @@ from torch import nn
 from mace_ros.errors import InvalidInputError
 
 
-class SampleModel(Protocol):
-    """What MACE needs of a generative model: sampling, a differentiable density, parameters."""
-
-    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor: ...
-    def log_prob(self, x: torch.Tensor) -> torch.Tensor: ...
-    def parameters(self): ...
-
-
 @dataclass(frozen=True)
 class Scores:
     """A score function's verdict on a batch: score in [0, 1], validity, optional task error."""
@@ -115,6 +107,7 @@ class MaceTuner:
         self._cancel.set()
 
     def tune(self, model: nn.Module, score_fn: ScoreFn, on_progress: Callable[[Progress], None] | None = None) -> TuneResult:
+        """Tune a copy of `model`: any nn.Module with `sample(n, generator)` and a differentiable `log_prob(x)`."""
         cfg = self.config
         tuned = copy.deepcopy(model).train()
         reference = model if cfg.objective == "is" else None  # p(x; theta_0) for the IS weights

@@ -146,10 +146,6 @@ class IKService:
             while len(self._cache) > self.config.cache_size:
                 self._cache.popitem(last=False)
 
-    def cached_posteriors(self) -> int:
-        with self._cache_lock:
-            return len(self._cache)
-
     # ---- IK ----------------------------------------------------------------------------------
     def solve(
         self,
@@ -208,10 +204,6 @@ class IKService:
         if previous is not None and previous.state is not JobState.DONE:
             previous.cancel()
         return self.submit(job)
-
-    @property
-    def busy(self) -> bool:
-        return self._current is not None
 
     def _run_jobs(self) -> None:
         while True:
