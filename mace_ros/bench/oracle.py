@@ -1,0 +1,167 @@
+"""An independent judge of IK answers: Pinocchio + Coal on the official franka_description Panda.
+
+The bench must not trust the pipeline it measures, so this module shares no code with it: the robot
+comes from example-robot-data's URDF and SRDF through Pinocchio's own loaders (collision meshes as
+Coal BVH triangle models, the SRDF's disabled pairs removed), kinematics are Pinocchio's, and
+obstacles are rebuilt here from their raw numbers (position, quaternion, SolidPrimitive dimensions)
+with Pinocchio's own pose algebra. Zero padding: a configuration collides when any checked pair
+touches or overlaps.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Protocol
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
+FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
+FINGER_OPENING = 0.04  # metres per finger: the node holds the gripper open
+TIP_FRAME = "panda_hand"
+BASE_FRAME = "panda_link0"
+
+
+def description_files() -> tuple[Path, Path, Path]:
+    """(URDF, SRDF, package dir) of the Panda that example-robot-data installs."""
+    share = Path(str(importlib.metadata.distribution("example-robot-data").locate_file("cmeel.prefix/share")))
+    robot = share / "example-robot-data" / "robots" / "panda_description"
+    return robot / "urdf" / "panda.urdf", robot / "srdf" / "panda.srdf", share
+
+
+class _PoseLike(Protocol):
+    position: Sequence[float]
+    orientation: Sequence[float]  # x, y, z, w
+
+
+class _PrimitiveLike(Protocol):
+    kind: str
+    dimensions: Sequence[float]
+    pose: _PoseLike
+
+
+class ObstacleLike(Protocol):
+    """What the oracle reads from an obstacle: plain numbers, in MoveIt CollisionObject semantics."""
+
+    id: str
+    pose: _PoseLike
+    primitives: Sequence[_PrimitiveLike]
+
+
+def _se3(pose: _PoseLike) -> pin.SE3:
+    xyzquat = np.array([*pose.position, *pose.orientation], dtype=float)
+    xyzquat[3:] /= np.linalg.norm(xyzquat[3:])
+    return pin.XYZQUATToSE3(xyzquat)
+
+
+def _solid(kind: str, d: Sequence[float]) -> coal.ShapeBase:
+    """shape_msgs/SolidPrimitive → Coal: box full sizes, sphere (r), cylinder and cone (height, radius) about z."""
+    if kind == "box":
+        return coal.Box(float(d[0]), float(d[1]), float(d[2]))
+    if kind == "sphere":
+        return coal.Sphere(float(d[0]))
+    if kind == "cylinder":
+        return coal.Cylinder(float(d[1]), float(d[0]))
+    if kind == "cone":  # Coal's cone, like SolidPrimitive's, is centred at mid-height with the tip at +z
+        return coal.Cone(float(d[1]), float(d[0]))
+    raise ValueError(f"the oracle knows no primitive {kind!r}")
+
+
+class Oracle:
+    """FK, limits and zero-padding collision checks of the official Panda among obstacles."""
+
+    def __init__(self, obstacles: Iterable[ObstacleLike] = (), finger_opening: float = FINGER_OPENING):
+        urdf, srdf, package_dir = description_files()
+        self.model, self.geom = pin.buildModelsFromUrdf(str(urdf), package_dirs=[str(package_dir)],
+                                                        geometry_types=pin.GeometryType.COLLISION)
+        self.geom.addAllCollisionPairs()
+        pin.removeCollisionPairs(self.model, self.geom, str(srdf))
+        robot_geoms = range(self.geom.ngeoms)
+        self.obstacle_names: list[str] = []
+        for obstacle in obstacles:
+            placement = _se3(obstacle.pose)
+            for k, primitive in enumerate(obstacle.primitives):
+                name = f"obstacle:{obstacle.id}:{k}"
+                gid = self.geom.addGeometryObject(
+                    pin.GeometryObject(name, 0, 0, placement * _se3(primitive.pose), _solid(primitive.kind, primitive.dimensions)))
+                self.obstacle_names.append(name)
+                for rid in robot_geoms:
+                    self.geom.addCollisionPair(pin.CollisionPair(rid, gid))
+        self.data = self.model.createData()
+        self.geom_data = pin.GeometryData(self.geom)
+        self.tip = self.model.getFrameId(TIP_FRAME)
+        self.base = self.model.getFrameId(BASE_FRAME)
+        self._arm_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in ARM_JOINTS])
+        self._q0 = pin.neutral(self.model)
+        for name in FINGER_JOINTS:
+            self._q0[self.model.idx_qs[self.model.getJointId(name)]] = finger_opening
+        self.lower = self.model.lowerPositionLimit[self._arm_idx].copy()
+        self.upper = self.model.upperPositionLimit[self._arm_idx].copy()
+
+    @property
+    def n_collision_pairs(self) -> int:
+        return len(self.geom.collisionPairs)
+
+    def _full(self, q: Sequence[float]) -> np.ndarray:
+        full = self._q0.copy()
+        full[self._arm_idx] = np.asarray(q, dtype=float)
+        return full
+
+    def _tip(self, full: np.ndarray) -> np.ndarray:
+        """panda_hand's origin in panda_link0 (the base frame need not be the world frame)."""
+        pin.framesForwardKinematics(self.model, self.data, full)
+        return (self.data.oMf[self.base].inverse() * self.data.oMf[self.tip]).translation.copy()
+
+    def fk(self, q: Sequence[float] | np.ndarray) -> np.ndarray:
+        """(7,) → (3,), or (B, 7) → (B, 3): tip position in the base frame."""
+        q = np.asarray(q, dtype=float)
+        if q.ndim == 1:
+            return self._tip(self._full(q))
+        return np.stack([self._tip(self._full(c)) for c in q]) if len(q) else np.empty((0, 3))
+
+    def position_jacobian(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """(tip position (3,), d tip / d arm joints (3, 7)) in the base frame, for the certifier's DLS."""
+        full = self._full(q)
+        tip = self._tip(full)
+        jac = pin.computeFrameJacobian(self.model, self.data, full, self.tip, pin.LOCAL_WORLD_ALIGNED)[:3, self._arm_idx]
+        return tip, self.data.oMf[self.base].rotation.T @ jac
+
+    def within_limits(self, q: Sequence[float]) -> bool:
+        q = np.asarray(q, dtype=float)
+        return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
+
+    def _collides_one(self, q: Sequence[float]) -> bool:
+        return bool(pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, self._full(q), True))
+
+    def collides(self, q: Sequence[float] | np.ndarray) -> bool | np.ndarray:
+        """Any checked self pair (SRDF) or robot–obstacle pair in contact; batched over rows."""
+        q = np.asarray(q, dtype=float)
+        if q.ndim == 1:
+            return self._collides_one(q)
+        return np.array([self._collides_one(c) for c in q], dtype=bool)
+
+    def colliding_pairs(self, q: Sequence[float]) -> list[tuple[str, str]]:
+        """Names of the pairs in contact at q (for diagnosing a disagreement)."""
+        pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, self._full(q), False)
+        names = [g.name for g in self.geom.geometryObjects]
+        return [(names[p.first], names[p.second]) for p, r in zip(self.geom.collisionPairs, self.geom_data.collisionResults)
+                if r.isCollision()]
+
+    def valid_one(self, q: Sequence[float], target: Sequence[float], tol: float = 1e-3) -> bool:
+        """Official limits, tip within `tol` of `target`, collision-free: what every answer must be."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (len(ARM_JOINTS),) or not np.all(np.isfinite(q)) or not self.within_limits(q):
+            return False
+        if np.linalg.norm(self._tip(self._full(q)) - np.asarray(target, dtype=float)) > tol:
+            return False
+        return not self._collides_one(q)
+
+    def valid(self, q: Sequence[float] | np.ndarray, target: Sequence[float], tol: float = 1e-3) -> bool | np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.ndim == 1:
+            return self.valid_one(q, target, tol)
+        return np.array([self.valid_one(c, target, tol) for c in q], dtype=bool)
