@@ -36,18 +36,15 @@ def _train_prior(args: argparse.Namespace) -> int:
 
 
 def _scene_targets(args: argparse.Namespace) -> int:
-    from mace_ros.ik.scenes import SCENE_NAMES, find_targets, load_scene, write_targets
-    from mace_ros.world.collision import CollisionWorld
-    from mace_ros.world.robot import RobotModel
+    from mace_ros.bench.certify import CertifyConfig
+    from mace_ros.bench.scenes import SCENE_NAMES, certify_goals, load_scene, write_targets
 
-    robot = RobotModel.from_config(args.robot_config)
-    world = CollisionWorld(robot, padding=args.padding)
+    config = CertifyConfig(max_restarts=args.restarts, budget_s=args.budget)
     for name in args.scenes or SCENE_NAMES:
         scene = load_scene(name)
-        scene.install(world)
-        targets, witnesses = find_targets(scene, world, args.n, seed=args.seed)
-        write_targets(scene.path, targets, witnesses, args.seed)
-        print(f"{name}: {len(targets)} targets written to {scene.path}")
+        goals, witnesses, drawn = certify_goals(scene, args.n, seed=args.seed, max_draws=args.max_draws, config=config)
+        write_targets(scene.path, goals, witnesses, drawn, args.seed, config)
+        print(f"{name}: {len(goals)} of {drawn} drawn goals certified, written to {scene.path}")
     return 0
 
 
@@ -138,12 +135,14 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--resume", action="store_true")
     tr.set_defaults(func=_train_prior)
 
-    sc = sub.add_parser("scene-targets", help="find verified targets for the benchmark scenes and write them into scenes/*.yaml")
+    sc = sub.add_parser("scene-targets", help="draw goals in the benchmark scenes' regions, certify them independently "
+                                              "(Pinocchio + Coal) and write the certified ones into scenes/*.yaml")
     sc.add_argument("scenes", nargs="*", help="scene names (default: all)")
-    sc.add_argument("--n", type=int, default=10)
+    sc.add_argument("--n", type=int, default=30, help="certified goals wanted per scene")
     sc.add_argument("--seed", type=int, default=0)
-    sc.add_argument("--padding", type=float, default=0.01)
-    sc.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
+    sc.add_argument("--max-draws", type=int, default=200, help="stop drawing goals after this many")
+    sc.add_argument("--restarts", type=int, default=400, help="certifier restarts per goal at most")
+    sc.add_argument("--budget", type=float, default=4.0, help="certifier seconds per goal at most")
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")

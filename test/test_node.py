@@ -19,7 +19,7 @@ from geometry_msgs.msg import Point, PointStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import SolidPrimitive
 
-from mace_ros.ik.scenes import load_scene
+from mace_ros.bench.scenes import load_scene
 from mace_ros.ros.client import IKClient, ServerProcess, box_object, scene_objects
 from mace_ros.world.exact import ExactChecker
 from mace_ros.world.shapes import Obstacle, Pose, Primitive

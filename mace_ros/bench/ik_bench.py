@@ -23,7 +23,7 @@ import pybullet as pb
 import torch
 
 from mace_ros.bench import write_report
-from mace_ros.ik.scenes import SCENE_NAMES, load_scene
+from mace_ros.bench.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.score import IKScore, TargetConditioned
 from mace_ros.ik.solver import SolveOptions, solve
 from mace_ros.mace import MaceTuner, TunerConfig

@@ -9,7 +9,7 @@ import time
 import numpy as np
 
 from mace_ros.bench import write_report
-from mace_ros.ik.scenes import load_scene
+from mace_ros.bench.scenes import load_scene
 from mace_ros.ros.client import IKClient, ServerProcess, scene_objects
 
 
