@@ -22,7 +22,8 @@ setup(
     maintainer_email="dev@mace-ros.invalid",
     description="Collision-free IK served by an autoregressive prior fine-tuned with MACE.",
     license="Apache-2.0",
-    tests_require=["pytest"],
+    # colcon picks its test runner from here (`tests_require` is gone from current setuptools).
+    extras_require={"test": ["pytest", "pytest-timeout"]},
     entry_points={
         "console_scripts": [
             "ik_server = mace_ros.ros.node:main",

@@ -20,6 +20,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import SolidPrimitive
 
 from mace_ros.bench.scenes import load_scene
+from mace_ros.paths import executable
 from mace_ros.ros.client import IKClient, ServerProcess, box_object, scene_objects
 from mace_ros.world.exact import ExactChecker
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
@@ -69,12 +70,18 @@ def check_valid(robot, judge, names, positions, target, obstacles=()):
     return q
 
 
-def test_ros2_run_layout():
-    prefix = Path(sys.prefix)
-    exe = prefix / "lib" / "mace_ros" / "ik_server"
+def test_ros2_run_layout(monkeypatch):
+    """What `ros2 run mace_ros ik_server` needs: both packages in the ament index, the executable in lib/.
+
+    A colcon install is on AMENT_PREFIX_PATH; the bare set-up's venv is the prefix to name there.
+    """
+    from ament_index_python.packages import get_package_prefix
+
+    if not os.environ.get("AMENT_PREFIX_PATH"):
+        monkeypatch.setenv("AMENT_PREFIX_PATH", sys.prefix)
+    exe = Path(get_package_prefix("mace_ros")) / "lib" / "mace_ros" / "ik_server"
     assert exe.is_file() and os.access(exe, os.X_OK)
-    index = prefix / "share" / "ament_index" / "resource_index" / "packages"
-    assert (index / "mace_ros").is_file() and (index / "mace_ros_interfaces").is_file()
+    assert (Path(get_package_prefix("mace_ros_interfaces")) / "share" / "mace_ros_interfaces" / "package.xml").is_file()
 
 
 def test_free_space_answers_are_valid(client, robot, judge):
@@ -284,8 +291,8 @@ def wait_for(predicate, timeout: float = 10.0) -> None:
 
 
 def test_bare_machine_client_command(client):
-    exe = Path(sys.prefix) / "bin" / "mace-ros"
-    command = [str(exe)] if exe.exists() else [sys.executable, "-m", "mace_ros.cli"]
+    exe = executable("mace-ros")
+    command = [str(exe)] if exe is not None else [sys.executable, "-m", "mace_ros.cli"]
     out = subprocess.run(command + ["call", "compute_ik", *map(str, FREE_TARGET), "--timeout", "0.5"],
                          capture_output=True, text=True, timeout=120, env=dict(os.environ))
     assert out.returncode == 0, out.stdout + out.stderr

@@ -14,7 +14,6 @@ import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 import rclpy
 from builtin_interfaces.msg import Duration
@@ -27,6 +26,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import SolidPrimitive
 from std_srvs.srv import Trigger
 
+from mace_ros.paths import executable
 from mace_ros_interfaces.action import Tune
 from mace_ros_interfaces.msg import CollisionObject, IKSolutions
 from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIK, SampleIK
@@ -187,8 +187,8 @@ class ServerProcess:
             env["ROS_DOMAIN_ID"] = str(domain_id)
         env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
         os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
-        exe = Path(sys.prefix) / "bin" / "ik_server"
-        command = [str(exe)] if exe.exists() else [sys.executable, "-m", "mace_ros.ros.node"]
+        exe = executable("ik_server")
+        command = [str(exe)] if exe is not None else [sys.executable, "-m", "mace_ros.ros.node"]
         self.log = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a full pipe would block the node
         self.process = subprocess.Popen(command + list(args), env=env, start_new_session=True,
                                         stdout=self.log, stderr=subprocess.STDOUT, text=True)
