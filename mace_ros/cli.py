@@ -141,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--n", type=int, default=30, help="certified goals wanted per scene")
     sc.add_argument("--seed", type=int, default=0)
     sc.add_argument("--max-draws", type=int, default=200, help="stop drawing goals after this many")
-    sc.add_argument("--restarts", type=int, default=400, help="certifier restarts per goal at most")
+    sc.add_argument("--restarts", type=int, default=3000, help="certifier restarts per goal at most")
     sc.add_argument("--budget", type=float, default=4.0, help="certifier seconds per goal at most")
     sc.set_defaults(func=_scene_targets)
 

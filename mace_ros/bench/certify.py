@@ -18,7 +18,7 @@ from mace_ros.bench.oracle import Oracle
 
 @dataclass(frozen=True)
 class CertifyConfig:
-    max_restarts: int = 400
+    max_restarts: int = 3000
     budget_s: float = 4.0
     iterations: int = 200  # DLS steps per restart at most
     damping: float = 0.02  # λ of (J Jᵀ + λ² I): keeps steps bounded near singularities

@@ -19,10 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pybullet as pb
 import torch
 
 from mace_ros.bench import write_report
+from mace_ros.bench.peers import PyBulletPeer
 from mace_ros.bench.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.score import IKScore, TargetConditioned
 from mace_ros.ik.solver import SolveOptions, solve
@@ -77,49 +77,6 @@ def paper_table(prior, world: CollisionWorld, settings: BenchSettings) -> dict:
     return rows
 
 
-class PyBulletPeer:
-    """PyBullet's own IK (damped least squares with null space) restarted from random seeds."""
-
-    def __init__(self, robot: RobotModel):
-        self.robot = robot
-        self.client = pb.connect(pb.DIRECT)
-        self.body = pb.loadURDF(str(robot.spec.urdf_path), useFixedBase=True, physicsClientId=self.client)
-        names = {pb.getJointInfo(self.body, j, physicsClientId=self.client)[1].decode(): j
-                 for j in range(pb.getNumJoints(self.body, physicsClientId=self.client))}
-        links = {pb.getJointInfo(self.body, j, physicsClientId=self.client)[12].decode(): j for j in names.values()}
-        self.joints = [names[n] for n in robot.spec.joint_names]
-        self.tip = links[robot.spec.tip_link]
-        self.movable = [j for j in range(pb.getNumJoints(self.body, physicsClientId=self.client))
-                        if pb.getJointInfo(self.body, j, physicsClientId=self.client)[2] != pb.JOINT_FIXED]
-        self.arm_columns = [self.movable.index(j) for j in self.joints]
-        lower, upper = list(robot.spec.lower), list(robot.spec.upper)
-        extra = len(self.movable) - len(self.joints)
-        self.lower, self.upper = lower + [0.0] * extra, upper + [0.04] * extra
-        self.ranges = [u - lo for lo, u in zip(self.lower, self.upper)]
-
-    def solve(self, target: torch.Tensor, world: CollisionWorld, budget_s: float, gen: np.random.Generator) -> tuple[float, float]:
-        """(time to first valid solution or nan, its error)."""
-        start = time.perf_counter()
-        while time.perf_counter() - start < budget_s:
-            seed = gen.uniform(self.robot.spec.lower, self.robot.spec.upper)
-            for j, v in zip(self.joints, seed):
-                pb.resetJointState(self.body, j, float(v), physicsClientId=self.client)
-            rest = list(seed) + [0.04] * (len(self.movable) - len(self.joints))
-            sol = pb.calculateInverseKinematics(
-                self.body, self.tip, target.tolist(), lowerLimits=self.lower, upperLimits=self.upper,
-                jointRanges=self.ranges, restPoses=rest, maxNumIterations=100, residualThreshold=1e-5,
-                physicsClientId=self.client,
-            )
-            q = torch.tensor([sol[c] for c in self.arm_columns], dtype=torch.float32).unsqueeze(0)
-            if not self.robot.within_limits(q):
-                continue
-            error = (self.robot.tip_position(q)[0] - target).norm().item()
-            if error > TOLERANCE or world.collides(q)[0] or not world.verify(q)[0]:
-                continue
-            return time.perf_counter() - start, error
-        return math.nan, math.nan
-
-
 def _summary(times: list[float], errors: list[float], distinct: list[int]) -> dict:
     ok = [t for t in times if math.isfinite(t)]
     return {
@@ -160,10 +117,9 @@ def ik_service(prior, world: CollisionWorld, peer: PyBulletPeer, settings: Bench
                              generator=torch.Generator().manual_seed(i), fallback=prior if label == "posterior" else None)
                 stats[label]["distinct"].append(len(many.solutions))
             for trial in range(settings.trials):
-                t, e = peer.solve(target, world, 1.0, rng)
-                stats["pybullet"]["times"].append(t)
-                if math.isfinite(e):
-                    stats["pybullet"]["errors"].append(e)
+                found = peer.solve(target, 1.0, rng, first_only=True)
+                stats["pybullet"]["times"].append(found.first_s)
+                stats["pybullet"]["errors"] += found.errors
         out[name] = {m: _summary(v["times"], v["errors"], v["distinct"]) for m, v in stats.items()}
         out[name]["raw_valid_prior"] = statistics.mean(raw["prior"])
         out[name]["raw_valid_posterior"] = statistics.mean(raw["posterior"])
@@ -250,7 +206,7 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
     robot = RobotModel.from_config()
     prior = load_prior(checkpoint, robot.spec).set_precision("auto")  # as the node runs it
     world = CollisionWorld(robot, padding=0.01)
-    peer = PyBulletPeer(robot)
+    peer = PyBulletPeer(world)
     # Warm up: the first optimiser step and first solve pay one-off imports and allocations.
     warm_target = load_scene("free").targets[0]
     MaceTuner(TunerConfig(max_iterations=2)).tune(TargetConditioned(prior, warm_target), IKScore(robot, world, warm_target))

@@ -24,6 +24,9 @@ FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 FINGER_OPENING = 0.04  # metres per finger: the node holds the gripper open
 TIP_FRAME = "panda_hand"
 BASE_FRAME = "panda_link0"
+# Radians of slack on the limits: answers computed in float32 sit on a limit rounded to float32,
+# up to 1.2e-7 rad beyond the float64 value; anything further out is outside the limits.
+LIMIT_SLACK = 1e-6
 
 
 def description_files() -> tuple[Path, Path, Path]:
@@ -132,7 +135,7 @@ class Oracle:
 
     def within_limits(self, q: Sequence[float]) -> bool:
         q = np.asarray(q, dtype=float)
-        return bool(np.all(q >= self.lower) and np.all(q <= self.upper))
+        return bool(np.all(q >= self.lower - LIMIT_SLACK) and np.all(q <= self.upper + LIMIT_SLACK))
 
     def _collides_one(self, q: Sequence[float]) -> bool:
         return bool(pin.computeCollisions(self.model, self.data, self.geom, self.geom_data, self._full(q), True))
