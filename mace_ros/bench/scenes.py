@@ -25,7 +25,8 @@ from mace_ros.paths import share_dir
 from mace_ros.world.collision import AddObject, CollisionWorld, RemoveObject
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 
-SCENE_NAMES = ("free", "wall", "window", "box", "table", "shelf")
+SCENE_NAMES = ("free", "wall", "window", "box", "table", "shelf", "side_box", "low_wall", "shelf3", "slot")
+HARD_SCENES = ("side_box", "low_wall", "shelf3", "slot")  # mm to few-cm clearance; random restarts miss some in 0.1 s
 
 Region = tuple[tuple[float, float, float], tuple[float, float, float]]
 
