@@ -1,0 +1,98 @@
+"""The bench's independent judge: it must agree with the node's exact check and kinematics, and the
+goals it certified must be valid by it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mace_ros.bench.certify import CertifyConfig, certify
+from mace_ros.bench.oracle import Oracle
+from mace_ros.bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene, region_contains
+from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.shapes import Obstacle, Pose, Primitive
+
+# Every primitive kind, rotated and not, around the space the arm sweeps in front of it.
+CLUTTER = [
+    Obstacle("plate", Pose((0.45, 0.0, 0.3), (0.0, 0.2588, 0.0, 0.9659)), (Primitive("box", (0.02, 0.6, 0.4)),)),
+    Obstacle("balls", Pose((0.3, 0.3, 0.5)), (Primitive("sphere", (0.08,)), Primitive("sphere", (0.05,), Pose((0.0, -0.6, -0.2))))),
+    Obstacle("posts", Pose((0.0, 0.0, 0.0)), (
+        Primitive("cylinder", (0.6, 0.04), Pose((-0.35, 0.3, 0.3))),
+        Primitive("cylinder", (0.05, 0.2), Pose((0.35, -0.35, 0.7), (0.3827, 0.0, 0.0, 0.9239))),
+    )),
+    Obstacle("cone", Pose((-0.3, -0.35, 0.4), (0.0, 0.7071, 0.0, 0.7071)), (Primitive("cone", (0.3, 0.1)),)),
+    Obstacle("floor_block", Pose((0.2, -0.5, 0.1)), (Primitive("box", (0.3, 0.2, 0.2)),)),
+]
+
+
+@pytest.fixture(scope="module")
+def exact_world(robot):
+    w = CollisionWorld(robot, padding=0.0)
+    yield w
+    w.close()
+
+
+def test_oracle_and_the_node_exact_check_agree_in_clutter(robot, exact_world):
+    exact_world.clear()
+    for obstacle in CLUTTER:
+        exact_world.add(obstacle)
+    oracle = Oracle(CLUTTER)
+    q = robot.uniform(400, torch.Generator().manual_seed(3))
+    ours = ~np.asarray(exact_world.verify(q), dtype=bool)
+    theirs = oracle.collides(q.double().numpy())
+    assert 0.2 < theirs.mean() < 0.8  # the sample exercises both outcomes
+    disagree = np.flatnonzero(ours != theirs)
+    # The node meshes cones with 24 facets, Coal models them exactly: a sliver of < 1 mm may differ.
+    assert len(disagree) <= 4, [(i, ours[i], oracle.colliding_pairs(q[i].double().numpy())) for i in disagree[:5]]
+
+
+def test_oracle_forward_kinematics_matches_the_robot_model(robot):
+    q = robot.uniform(200, torch.Generator().manual_seed(1)).double()
+    ours = robot.tip_position(q.float()).double().numpy()
+    theirs = Oracle().fk(q.numpy())
+    assert np.abs(ours - theirs).max() < 1e-5
+
+
+def test_oracle_validity_checks_limits_tolerance_and_collisions():
+    scene = load_scene("side_box")
+    oracle = Oracle(scene.obstacles)
+    q, goal = scene.witnesses[0].double().numpy(), scene.targets[0].double().numpy()
+    assert oracle.valid_one(q, goal)
+    assert not oracle.valid_one(q, goal + np.array([0.0, 0.0, 2e-3]))
+    outside = q.copy()
+    outside[3] = oracle.upper[3] + 1e-3
+    assert not oracle.valid_one(outside, oracle.fk(outside))
+    assert Oracle().valid_one(q, goal)  # without the box the same answer stays valid
+    assert not oracle.valid_one(np.array([0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0]), goal)
+
+
+@pytest.mark.parametrize("name", ["wall", "side_box", "slot"])
+def test_certified_witnesses_are_oracle_valid(name):
+    scene = load_scene(name)
+    oracle = Oracle(scene.obstacles)
+    goals, witnesses = scene.targets.double().numpy(), scene.witnesses.double().numpy()
+    assert all(oracle.valid_one(w, g, tol=1e-4) for w, g in zip(witnesses, goals))
+
+
+def test_certifier_finds_a_witness_and_gives_up_on_the_unreachable():
+    oracle = Oracle()
+    rng = np.random.default_rng(0)
+    goal = np.array([0.5, 0.1, 0.4])
+    found = certify(oracle, goal, rng)
+    assert found.witness is not None and oracle.valid_one(found.witness, goal, tol=1e-4)
+    far = certify(oracle, np.array([2.0, 0.0, 0.4]), rng, CertifyConfig(max_restarts=20))
+    assert far.witness is None and far.restarts == 20
+
+
+def test_every_scene_loads_with_enough_certified_goals_in_its_regions():
+    for name in SCENE_NAMES:
+        scene = load_scene(name)
+        assert len(scene.targets) >= 30 and len(scene.witnesses) == len(scene.targets), name
+        assert scene.drawn is not None and scene.drawn >= len(scene.targets), name
+        assert region_contains(scene, scene.targets.numpy()).all(), name
+    shelf = load_scene("shelf3")
+    goals = shelf.targets.numpy()
+    levels = [np.all((goals >= np.array(lo) - 1e-4) & (goals <= np.array(hi) + 1e-4), axis=1).sum() for lo, hi in shelf.regions]
+    assert len(levels) == 3 and min(levels) >= 5
+    assert set(HARD_SCENES) <= set(SCENE_NAMES)
