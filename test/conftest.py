@@ -22,7 +22,7 @@ def robot() -> RobotModel:
 
 @pytest.fixture()
 def world(robot: RobotModel):
-    w = CollisionWorld(robot, padding=0.01)
+    w = CollisionWorld(robot)  # MoveIt's default padding, 0
     yield w
     w.close()
 

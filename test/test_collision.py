@@ -68,7 +68,7 @@ def test_padding_counts_near_misses_as_collisions(robot, home):
     padded = CollisionWorld(robot, padding=0.03)
     try:
         for z in np.arange(0.55, 0.30, -0.005):
-            tight.add(box("plate", (0.1, 0.1, 0.01), (0.307, 0.0, float(z))))
+            tight.add(box("plate", (0.3, 0.3, 0.01), (0.307, 0.0, float(z))))  # too wide to slip between the fingers
             if not tight.collides(home).item():
                 break
         assert z < 0.55, "the plate must start in contact with the hand"

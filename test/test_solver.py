@@ -7,7 +7,8 @@ import torch
 
 from mace_ros.errors import InvalidInputError
 from mace_ros.ik.score import IKScore, TargetConditioned
-from mace_ros.ik.solver import SolveOptions, Status, refine, solve
+from mace_ros.ik.refine import RefineOptions, contact_cost, refine
+from mace_ros.ik.solver import SolveOptions, Status, solve
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
 
 
@@ -21,9 +22,30 @@ def test_refinement_converges_to_a_millimetre(robot):
     q_true = robot.uniform(64, gen)
     targets = robot.tip_position(q_true)
     start = robot.clamp(q_true + 0.15 * torch.randn(64, 7, generator=gen))
-    refined, error = refine(robot, start, targets, SolveOptions(refine_iterations=30))
-    assert (error <= 1e-3).float().mean() >= 0.95
-    assert robot.within_limits(refined).all()
+    refined = refine(robot, start, targets, RefineOptions(iterations=0, polish=30))
+    assert (refined.error <= 1e-3).float().mean() >= 0.95
+    assert robot.within_limits(refined.q).all()
+
+
+def test_obstacle_aware_refinement_moves_candidates_out_of_contact(world, robot, prior):
+    """Behind a wall, position-only refinement leaves most prior candidates in contact; the null-space
+    collision term clears most of them while keeping the tip on the target (judged by the exact check)."""
+    world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
+    field = world.scene.field
+    gen = torch.Generator().manual_seed(0)
+    blind_free = aware_free = converged = 0
+    for target in ([0.55, 0.0, 0.38], [0.6, 0.1, 0.37], [0.55, 0.2, 0.38]):
+        target = torch.tensor(target)
+        q = prior.sample(target, 64, generator=gen)
+        blind = refine(robot, q, target, RefineOptions(iterations=0, polish=12))
+        aware = refine(robot, q, target, RefineOptions(), world.spheres, field)
+        assert (aware.contact.sum() < contact_cost(world.spheres, field, world.spheres.centres(blind.q), 0.005).sum())
+        ok = aware.error <= 1e-3
+        converged += int(ok.sum())
+        blind_free += int(world.verify(blind.q[blind.error <= 1e-3]).sum())
+        aware_free += int(world.verify(aware.q[ok]).sum())
+    assert converged >= 0.9 * 3 * 64
+    assert aware_free >= 2 * blind_free + 20, (blind_free, aware_free)
 
 
 def test_solutions_are_valid_distinct_and_ranked(world, robot, prior, target):
@@ -34,7 +56,7 @@ def test_solutions_are_valid_distinct_and_ranked(world, robot, prior, target):
     errors = (robot.tip_position(q) - target).norm(dim=1)
     assert (errors <= 1e-3).all()
     torch.testing.assert_close(errors, result.errors, atol=1e-5, rtol=0)
-    assert not world.collides(q).any() and world.verify(q).all()
+    assert world.verify(q).all()
     assert torch.cdist(q, q).add(torch.eye(6) * 10).min() > SolveOptions().distinct_threshold
     assert (result.errors.diff() >= 0).all()
 
@@ -53,7 +75,7 @@ def test_obstacles_are_avoided_and_can_be_ignored(world, robot, prior, target):
     world.add(Obstacle("ball", Pose(tuple(elbow.tolist())), (Primitive("sphere", (0.08,)),)))
     assert world.collides(free).item()
     avoided = solve(target, world, prior, n_solutions=3, budget_s=2.0)
-    assert avoided.ok and not world.collides(avoided.solutions).any()
+    assert avoided.ok and world.verify(avoided.solutions).all()
     ignored = solve(target, world, prior, n_solutions=1, budget_s=2.0, options=SolveOptions(avoid_collisions=False))
     assert ignored.ok and robot.within_limits(ignored.solutions).all()
 

@@ -1,8 +1,12 @@
-"""An independent collision check with python-fcl, used to verify final answers.
+"""The exact collision check that decides every answer: python-fcl on the robot's real triangle meshes.
 
-It shares nothing with the PyBullet world but the URDF and the obstacle data: link poses come from
-pytorch-kinematics, meshes are read with yourdfpy + trimesh (each OBJ part as its convex hull, as
-PyBullet treats them), and every pair is tested with FCL's own narrow phase.
+Link meshes are loaded as FCL BVH models (every triangle, no convex hull), primitives as FCL
+primitives, and each pair is tested with FCL's own narrow phase. Link poses come from
+pytorch-kinematics' full chain (fingers included), computed for the whole batch at once; bounding
+spheres rule out most pairs before FCL is asked.
+
+Obstacles live in an immutable `ObstacleSet`: a solve that holds one keeps checking against the same
+scene while an edit builds the next set.
 """
 
 from __future__ import annotations
@@ -18,13 +22,13 @@ import torch
 import trimesh
 import yourdfpy
 
-from mace_ros.world.robot import RobotModel
+from mace_ros.world.robot import RobotModel, resolve_mesh_uri
 from mace_ros.world.shapes import Obstacle, Primitive, TriangleMesh, cone_mesh
 
 
 @dataclass
 class _Part:
-    """One convex piece with a bounding sphere: pairs whose spheres are far apart skip FCL."""
+    """One collision geometry with a bounding sphere: pairs whose spheres are far apart skip FCL."""
 
     obj: fcl.CollisionObject
     origin: np.ndarray  # parent frame → geometry frame
@@ -34,7 +38,7 @@ class _Part:
 
     def place(self, parent: np.ndarray) -> None:
         pose = parent @ self.origin
-        self.obj.setTransform(_transform(pose))
+        self.obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
         self.center = pose[:3, :3] @ self.local_center + pose[:3, 3]
 
 
@@ -43,45 +47,12 @@ def _sphere_of(vertices: np.ndarray) -> tuple[np.ndarray, float]:
     return centre, float(np.linalg.norm(vertices - centre, axis=1).max())
 
 
-def _convex(mesh: trimesh.Trimesh) -> tuple[fcl.Convex, np.ndarray, float]:
-    hull = mesh.convex_hull
-    faces = np.hstack([np.full((len(hull.faces), 1), 3), hull.faces]).reshape(-1)
-    vertices = np.asarray(hull.vertices, dtype=np.float64)
-    return (fcl.Convex(vertices, len(hull.faces), faces), *_sphere_of(vertices))
-
-
-def _bvh(vertices: np.ndarray, triangles: np.ndarray) -> fcl.BVHModel:
+def _bvh(vertices: np.ndarray, triangles: np.ndarray) -> tuple[fcl.BVHModel, np.ndarray, float]:
     model = fcl.BVHModel()
     model.beginModel(len(vertices), len(triangles))
-    model.addSubModel(vertices, triangles)
+    model.addSubModel(np.asarray(vertices, dtype=np.float64), np.asarray(triangles, dtype=np.int32))
     model.endModel()
-    return model
-
-
-def _transform(m: np.ndarray) -> fcl.Transform:
-    return fcl.Transform(m[:3, :3], m[:3, 3])
-
-
-def _resolve_mesh(filename: str, urdf_dir: Path) -> Path:
-    """`package://meshes/x.obj` (pybullet's Panda) and relative paths both resolve beside the URDF."""
-    if filename.startswith("package://"):
-        rest = filename[len("package://") :]
-        candidate = urdf_dir / rest
-        return candidate if candidate.exists() else urdf_dir / rest.split("/", 1)[1]
-    return urdf_dir / filename
-
-
-def obstacle_geometry(obstacle: Obstacle) -> list[_Part]:
-    parts = []
-    for shape, pose in obstacle.shapes_in_base():
-        if isinstance(shape, TriangleMesh):
-            geom, centre, radius = _bvh(shape.vertices, shape.triangles), *_sphere_of(shape.vertices)
-        else:
-            geom, centre, radius = _primitive(shape)
-        part = _Part(fcl.CollisionObject(geom), np.eye(4), centre, radius)
-        part.place(pose.matrix())
-        parts.append(part)
-    return parts
+    return (model, *_sphere_of(np.asarray(vertices)))
 
 
 def _primitive(shape: Primitive) -> tuple[fcl.CollisionGeometry, np.ndarray, float]:
@@ -92,17 +63,54 @@ def _primitive(shape: Primitive) -> tuple[fcl.CollisionGeometry, np.ndarray, flo
         return fcl.Sphere(d[0]), centre, d[0]
     if shape.kind == "cylinder":
         return fcl.Cylinder(d[1], d[0]), centre, float(np.hypot(d[1], d[0] / 2))
-    vertices, _ = cone_mesh(d[0], d[1])
-    return _convex(trimesh.Trimesh(vertices))
+    return _bvh(*cone_mesh(d[0], d[1]))
+
+
+def obstacle_parts(obstacle: Obstacle) -> list[_Part]:
+    parts = []
+    for shape, pose in obstacle.shapes_in_base():
+        geom, centre, radius = _bvh(shape.vertices, shape.triangles) if isinstance(shape, TriangleMesh) else _primitive(shape)
+        part = _Part(fcl.CollisionObject(geom), np.eye(4), centre, radius)
+        part.place(pose.matrix())
+        parts.append(part)
+    return parts
+
+
+@dataclass(frozen=True)
+class ObstacleSet:
+    """The placed FCL geometry of one scene version; never changed once built."""
+
+    version: int
+    parts: tuple[_Part, ...] = ()
+
+    @staticmethod
+    def build(version: int, obstacles: dict[str, Obstacle]) -> "ObstacleSet":
+        return ObstacleSet(version, tuple(p for o in obstacles.values() for p in obstacle_parts(o)))
+
+
+def link_geometry(geometry: yourdfpy.Geometry, urdf_dir: Path) -> list[tuple[fcl.CollisionGeometry, np.ndarray, float]]:
+    """A URDF collision element as FCL geometry: meshes as BVH of their triangles."""
+    if geometry.mesh is not None:
+        mesh = trimesh.load(str(resolve_mesh_uri(geometry.mesh.filename, urdf_dir)), force="mesh")
+        scale = geometry.mesh.scale if geometry.mesh.scale is not None else 1.0
+        mesh.apply_scale(scale)
+        return [_bvh(mesh.vertices, mesh.faces)]
+    if geometry.box is not None:
+        return [_primitive(Primitive("box", tuple(geometry.box.size)))]
+    if geometry.cylinder is not None:
+        return [_primitive(Primitive("cylinder", (geometry.cylinder.length, geometry.cylinder.radius)))]
+    if geometry.sphere is not None:
+        return [_primitive(Primitive("sphere", (geometry.sphere.radius,)))]
+    return []
 
 
 class ExactChecker:
-    """Self- and world-collision of configurations, by FCL on the URDF's collision meshes."""
+    """Self- and world-collision of configurations by FCL on the URDF's collision geometry."""
 
     def __init__(self, robot: RobotModel, padding: float = 0.0):
         self.robot = robot
         self.padding = float(padding)
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the link objects are moved for every configuration
         urdf_path = robot.spec.urdf_path
         self._chain = pk.build_chain_from_urdf(urdf_path.read_bytes()).to(dtype=torch.float64)
         self._chain_joints = self._chain.get_joint_parameter_names()
@@ -111,83 +119,83 @@ class ExactChecker:
             parts = []
             for collision in link.collisions:
                 origin = collision.origin if collision.origin is not None else np.eye(4)
-                for geom, centre, radius in self._link_geometry(collision.geometry, urdf_path.parent):
+                for geom, centre, radius in link_geometry(collision.geometry, urdf_path.parent):
                     parts.append(_Part(fcl.CollisionObject(geom), origin, centre, radius))
             if parts:
                 self._links[link.name] = parts
         self._all_parts = [p for parts in self._links.values() for p in parts]
         self._self_pairs = [(a, b) for a, b in robot.spec.self_collision_pairs if a in self._links and b in self._links]
-        self._obstacles: list[_Part] = []
+        self.obstacles = ObstacleSet(0)
 
-    @staticmethod
-    def _link_geometry(geometry: yourdfpy.Geometry, urdf_dir: Path) -> list[tuple[fcl.CollisionGeometry, np.ndarray, float]]:
-        if geometry.mesh is not None:
-            loaded = trimesh.load(str(_resolve_mesh(geometry.mesh.filename, urdf_dir)))
-            meshes = list(loaded.geometry.values()) if isinstance(loaded, trimesh.Scene) else [loaded]
-            scale = geometry.mesh.scale if geometry.mesh.scale is not None else 1.0
-            return [_convex(m.copy().apply_scale(scale)) for m in meshes if len(m.vertices) >= 4]
-        if geometry.box is not None:
-            return [_primitive(Primitive("box", tuple(geometry.box.size)))]
-        if geometry.cylinder is not None:
-            return [_primitive(Primitive("cylinder", (geometry.cylinder.length, geometry.cylinder.radius)))]
-        if geometry.sphere is not None:
-            return [_primitive(Primitive("sphere", (geometry.sphere.radius,)))]
-        return []
+    @property
+    def link_names(self) -> list[str]:
+        return list(self._links)
 
-    def set_obstacles(self, obstacles: dict[str, Obstacle] | list[Obstacle]) -> None:
-        items = obstacles.values() if isinstance(obstacles, dict) else obstacles
-        with self._lock:
-            self._obstacles = [o for obstacle in items for o in obstacle_geometry(obstacle)]
+    def set_obstacles(self, obstacles: ObstacleSet) -> None:
+        self.obstacles = obstacles
 
-    def _place(self, config: np.ndarray) -> None:
+    def link_poses(self, configs: np.ndarray) -> dict[str, np.ndarray]:
+        """(B, dof) → link name → (B, 4, 4) in the base frame, fixed joints at their configured values."""
         values = dict(self.robot.spec.fixed_joints)
-        values.update(zip(self.robot.spec.joint_names, config))
-        th = torch.tensor([[values.get(name, 0.0) for name in self._chain_joints]], dtype=torch.float64)
-        poses = self._chain.forward_kinematics(th)
-        for name, parts in self._links.items():
-            link_pose = poses[name].get_matrix()[0].numpy()
-            for part in parts:
-                part.place(link_pose)
+        th = np.zeros((len(configs), len(self._chain_joints)))
+        for k, name in enumerate(self._chain_joints):
+            if name in self.robot.spec.joint_names:
+                th[:, k] = configs[:, self.robot.spec.joint_names.index(name)]
+            else:
+                th[:, k] = values.get(name, 0.0)
+        poses = self._chain.forward_kinematics(torch.from_numpy(th))
+        return {name: poses[name].get_matrix().numpy() for name in self._links}
 
     @staticmethod
-    def _distance(a: _Part, b: _Part) -> float:
-        return fcl.distance(a.obj, b.obj, fcl.DistanceRequest(enable_signed_distance=True), fcl.DistanceResult())
+    def _closer(a: _Part, b: _Part, threshold: float) -> bool:
+        if np.linalg.norm(a.center - b.center) - a.radius - b.radius >= threshold:
+            return False
+        if threshold <= 0:
+            return fcl.collide(a.obj, b.obj, fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+        return fcl.distance(a.obj, b.obj, fcl.DistanceRequest(enable_signed_distance=True), fcl.DistanceResult()) < threshold
 
-    def _pair_distance(self, a: list[_Part], b: list[_Part]) -> float:
-        return min((self._distance(pa, pb) for pa in a for pb in b), default=np.inf)
+    def _any_closer(self, a: list[_Part], b: list[_Part] | tuple[_Part, ...], threshold: float) -> bool:
+        return any(self._closer(pa, pb, threshold) for pa in a for pb in b)
 
-    def _any_closer(self, a: list[_Part], b: list[_Part], threshold: float) -> bool:
-        """Whether some pair is closer than `threshold`; bounding spheres rule most pairs out first."""
-        for pa in a:
-            for pb in b:
-                if np.linalg.norm(pa.center - pb.center) - pa.radius - pb.radius >= threshold:
-                    continue
-                if self._distance(pa, pb) < threshold:
-                    return True
-        return False
+    def collides(
+        self, q: torch.Tensor | np.ndarray, include_world: bool = True, obstacles: ObstacleSet | None = None
+    ) -> np.ndarray:
+        """(B,) bool: a checked self pair in contact, or an obstacle closer than `padding`.
+
+        `obstacles` pins the scene (a snapshot); by default the latest one set.
+        """
+        configs = self.robot.as_batch(q).detach().cpu().double().numpy()
+        scene = (obstacles or self.obstacles).parts if include_world else ()
+        poses = self.link_poses(configs)
+        out = np.zeros(len(configs), dtype=bool)
+        with self._lock:
+            for i in range(len(configs)):
+                for name, parts in self._links.items():
+                    for part in parts:
+                        part.place(poses[name][i])
+                out[i] = any(self._any_closer(self._links[a], self._links[b], 0.0) for a, b in self._self_pairs) or (
+                    bool(scene) and self._any_closer(self._all_parts, scene, self.padding)
+                )
+        return out
 
     def clearances(self, q: torch.Tensor | np.ndarray, include_world: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(B, dof) → (self clearance, world clearance) per configuration, metres (negative = penetration)."""
         configs = self.robot.as_batch(q).detach().cpu().double().numpy()
+        poses = self.link_poses(configs)
+        scene = self.obstacles.parts if include_world else ()
+        request = fcl.DistanceRequest(enable_signed_distance=True)
+
+        def distance(a, b) -> float:
+            return min((fcl.distance(pa.obj, pb.obj, request, fcl.DistanceResult()) for pa in a for pb in b), default=np.inf)
+
         self_d = np.full(len(configs), np.inf)
         world_d = np.full(len(configs), np.inf)
         with self._lock:
-            for i, config in enumerate(configs):
-                self._place(config)
-                for a, b in self._self_pairs:
-                    self_d[i] = min(self_d[i], self._pair_distance(self._links[a], self._links[b]))
-                if include_world and self._obstacles:
-                    world_d[i] = self._pair_distance(self._all_parts, self._obstacles)
+            for i in range(len(configs)):
+                for name, parts in self._links.items():
+                    for part in parts:
+                        part.place(poses[name][i])
+                self_d[i] = min((distance(self._links[a], self._links[b]) for a, b in self._self_pairs), default=np.inf)
+                if scene:
+                    world_d[i] = distance(self._all_parts, scene)
         return self_d, world_d
-
-    def collides(self, q: torch.Tensor | np.ndarray, include_world: bool = True, self_margin: float = 0.0) -> np.ndarray:
-        """(B,) bool: a checked self pair closer than `self_margin`, or an obstacle closer than `padding`."""
-        configs = self.robot.as_batch(q).detach().cpu().double().numpy()
-        out = np.zeros(len(configs), dtype=bool)
-        with self._lock:
-            for i, config in enumerate(configs):
-                self._place(config)
-                out[i] = any(self._any_closer(self._links[a], self._links[b], self_margin) for a, b in self._self_pairs) or (
-                    include_world and self._any_closer(self._all_parts, self._obstacles, self.padding)
-                )
-        return out

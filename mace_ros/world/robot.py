@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
+import importlib.metadata
+import logging
 import os
+import tempfile
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,15 +26,64 @@ DEFAULT_ROBOT_CONFIG = config_path("panda.yaml")
 # pytorch-kinematics' URDF parser prints every tag it does not model (material, contact): harmless
 # for kinematics, and noise in every log. Keep it quiet.
 _urdf_xml.on_error = lambda message: None
+logging.getLogger("yourdfpy").setLevel(logging.ERROR)
+
+EXAMPLE_ROBOT_DATA = "example-robot-data"
 
 
-def resolve_urdf(spec: str) -> Path:
-    """Turn a config's `urdf` entry into a file path (`pybullet_data:` names a shipped model)."""
-    if spec.startswith("pybullet_data:"):
-        import pybullet_data
+def example_robot_data_share() -> Path:
+    """`<site-packages>/cmeel.prefix/share`: where PyPI's example-robot-data keeps its `package://` root."""
+    try:
+        dist = importlib.metadata.distribution(EXAMPLE_ROBOT_DATA)
+    except importlib.metadata.PackageNotFoundError:
+        raise InvalidInputError("robot config names example-robot-data, which is not installed (pip install example-robot-data)") from None
+    return Path(dist.locate_file("cmeel.prefix/share"))
 
-        return Path(pybullet_data.getDataPath()) / spec.split(":", 1)[1]
+
+def resolve_description_file(spec: str) -> Path:
+    """A config's `urdf`/`srdf` entry as a path: `example-robot-data:<path>` names a file of that package."""
+    if spec.startswith(EXAMPLE_ROBOT_DATA + ":"):
+        return example_robot_data_share() / EXAMPLE_ROBOT_DATA / spec.split(":", 1)[1]
     return Path(os.path.expanduser(spec)).resolve()
+
+
+def resolve_mesh_uri(uri: str, urdf_dir: Path) -> Path:
+    """`package://PKG/rest` resolves against the folder named PKG above the URDF (the ROS layout)."""
+    if uri.startswith("file://"):
+        return Path(uri[len("file://") :])
+    if not uri.startswith("package://"):
+        return (urdf_dir / uri).resolve()
+    package, _, rest = uri[len("package://") :].partition("/")
+    for folder in (urdf_dir, *urdf_dir.parents):
+        if folder.name == package:
+            return folder / rest
+    raise InvalidInputError(f"cannot resolve {uri}: no folder named {package!r} above {urdf_dir}")
+
+
+def urdf_with_absolute_meshes(urdf_path: Path) -> Path:
+    """A copy of the URDF whose mesh URIs are absolute paths, for loaders without a ROS package index (PyBullet)."""
+    tree = ET.parse(urdf_path)
+    for mesh in tree.getroot().iter("mesh"):
+        mesh.set("filename", str(resolve_mesh_uri(mesh.get("filename"), urdf_path.parent)))
+    folder = Path(tempfile.gettempdir()) / f"mace_ros-{os.getuid()}"
+    folder.mkdir(exist_ok=True)
+    digest = hashlib.sha1(str(urdf_path).encode() + urdf_path.read_bytes()).hexdigest()[:12]
+    out = folder / f"{urdf_path.stem}-{digest}.urdf"
+    if not out.exists():
+        tmp = out.with_suffix(f".{os.getpid()}.tmp")
+        tree.write(tmp)
+        os.replace(tmp, out)
+    return out
+
+
+def checked_pairs(urdf_path: Path, srdf_path: Path | None) -> tuple[tuple[str, str], ...]:
+    """Every pair of links with collision geometry, less the SRDF's `disable_collisions` (MoveIt's rule)."""
+    links = [link.get("name") for link in ET.parse(urdf_path).getroot().iter("link") if link.find("collision") is not None]
+    disabled: set[frozenset[str]] = set()
+    if srdf_path is not None:
+        for entry in ET.parse(srdf_path).getroot().iter("disable_collisions"):
+            disabled.add(frozenset((entry.get("link1"), entry.get("link2"))))
+    return tuple((a, b) for i, a in enumerate(links) for b in links[i + 1 :] if frozenset((a, b)) not in disabled)
 
 
 @dataclass(frozen=True)
@@ -38,6 +92,7 @@ class RobotSpec:
 
     name: str
     urdf_path: Path
+    srdf_path: Path | None
     base_link: str
     tip_link: str
     joint_names: tuple[str, ...]
@@ -53,16 +108,22 @@ class RobotSpec:
         with open(path) as f:
             raw = dict(yaml.safe_load(f)["robot"])
         raw.update({k: v for k, v in overrides.items() if v is not None})
+        urdf_path = resolve_description_file(str(raw["urdf"]))
+        srdf_path = resolve_description_file(str(raw["srdf"])) if raw.get("srdf") else None
+        for what, path in (("URDF", urdf_path), ("SRDF", srdf_path)):
+            if path is not None and not path.is_file():
+                raise InvalidInputError(f"robot config: {what} not found: {path}")
         spec = RobotSpec(
             name=str(raw["name"]),
-            urdf_path=resolve_urdf(str(raw["urdf"])),
+            urdf_path=urdf_path,
+            srdf_path=srdf_path,
             base_link=str(raw["base_link"]),
             tip_link=str(raw["tip_link"]),
             joint_names=tuple(raw["joint_names"]),
             lower=tuple(float(v) for v in raw["lower"]),
             upper=tuple(float(v) for v in raw["upper"]),
             fixed_joints={str(k): float(v) for k, v in (raw.get("fixed_joints") or {}).items()},
-            self_collision_pairs=tuple(tuple(p) for p in raw.get("self_collision_pairs") or ()),
+            self_collision_pairs=checked_pairs(urdf_path, srdf_path),
             reach_center=tuple(float(v) for v in raw.get("reach_center", (0.0, 0.0, 0.0))),
             reach_radius=float(raw.get("reach_radius", float("inf"))),
         )
@@ -75,8 +136,6 @@ class RobotSpec:
             raise InvalidInputError(f"robot config: {n} joints but {len(self.lower)}/{len(self.upper)} limits")
         if any(lo >= hi for lo, hi in zip(self.lower, self.upper)):
             raise InvalidInputError("robot config: every lower limit must be below its upper limit")
-        if not self.urdf_path.is_file():
-            raise InvalidInputError(f"robot config: URDF not found: {self.urdf_path}")
 
     @property
     def dof(self) -> int:
@@ -102,7 +161,10 @@ class RobotModel:
         self.device = torch.device(device)
         self.dtype = dtype
         # yourdfpy holds the description (links, collision geometry); pytorch-kinematics the chain.
-        self.urdf = yourdfpy.URDF.load(str(spec.urdf_path), load_meshes=False, build_scene_graph=False)
+        self.urdf = yourdfpy.URDF.load(
+            str(spec.urdf_path), load_meshes=False, build_scene_graph=False,
+            filename_handler=lambda uri: str(resolve_mesh_uri(uri, spec.urdf_path.parent)),
+        )
         urdf_bytes = spec.urdf_path.read_bytes()
         self.link_names: tuple[str, ...] = tuple(link.name for link in self.urdf.robot.links)
         for link in (spec.base_link, spec.tip_link):
@@ -127,14 +189,19 @@ class RobotModel:
         batched matmuls because they sit on the IK hot path (refinement calls them every step).
         """
         frames, joint = [], 0
+        self._generators: list[tuple[torch.Tensor, torch.Tensor]] = []  # per revolute joint
+        self.chain_links: list[str] = []  # the link each frame ends in, base→tip
         for frame in self.chain._serial_frames:
+            self.chain_links.append(frame.link.name)
             offset = torch.eye(4, dtype=self.dtype, device=self.device)
             if frame.joint.offset is not None:
                 offset = offset @ frame.joint.offset.get_matrix()[0].to(self.dtype)
             if frame.link.offset is not None:
                 offset = offset @ frame.link.offset.get_matrix()[0].to(self.dtype)
             if frame.joint.joint_type == "revolute":
-                frames.append((offset, frame.joint.axis.to(self.device, self.dtype), joint))
+                axis = frame.joint.axis.to(self.device, self.dtype)
+                frames.append((offset, axis, joint))
+                self._generators.append(_rotation_generators(axis))
                 joint += 1
             elif frame.joint.joint_type == "fixed":
                 frames.append((offset, None, -1))
@@ -179,19 +246,48 @@ class RobotModel:
         u = torch.rand(n, self.dof, generator=generator, dtype=self.dtype, device=generator.device if generator else self.device)
         return (self.lower.to(u.device) + u * (self.upper - self.lower).to(u.device)).to(self.device)
 
-    def _forward(self, q: torch.Tensor) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
-        """Tip transforms (B, 4, 4) and each joint's world (origin, axis)."""
+    def _forward(
+        self, q: torch.Tensor, links: dict[str, torch.Tensor] | None = None
+    ) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+        """Tip transforms (B, 4, 4) and each joint's world (origin, axis); fills `links` with every link's pose."""
         b = q.shape[0]
         transform = torch.eye(4, dtype=q.dtype, device=q.device).expand(b, 4, 4)
         joints = []
-        for offset, axis, j in self._frames:
+        for (offset, axis, j), link in zip(self._frames, self.chain_links):
             transform = transform @ offset.to(q.dtype)
-            if axis is None:
-                continue
-            axis = axis.to(q.dtype)
-            joints.append((transform[:, :3, 3], transform[:, :3, :3] @ axis))
-            transform = transform @ _rotation(axis, q[:, j])
+            if axis is not None:
+                axis = axis.to(q.dtype)
+                joints.append((transform[:, :3, 3], transform[:, :3, :3] @ axis))
+                transform = transform @ _rotation(self._generators[j], q[:, j])
+            if links is not None:
+                links[link] = transform
         return transform, joints
+
+    def link_poses(self, q: torch.Tensor) -> dict[str, torch.Tensor]:
+        """(B, dof) → link name → (B, 4, 4) for every link of the base→tip chain."""
+        links: dict[str, torch.Tensor] = {}
+        self._forward(q, links)
+        return links
+
+    def kinematics(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
+        """One forward pass for refinement: tip (B, 3), positional Jacobian (B, 3, dof), link poses,
+        joint origins (B, dof, 3) and axes (B, dof, 3) in the base frame."""
+        links: dict[str, torch.Tensor] = {}
+        transform, joints = self._forward(self.as_batch(q), links)
+        tip = transform[:, :3, 3]
+        origins = torch.stack([o for o, _ in joints], dim=1)
+        axes = torch.stack([a for _, a in joints], dim=1)
+        jac = torch.linalg.cross(axes, (tip.unsqueeze(1) - origins), dim=2).transpose(1, 2)
+        return tip, jac, links, origins, axes
+
+    @property
+    def joints_moving(self) -> dict[str, int]:
+        """Link name → how many of the first joints move it (joint j moves link L if j < count)."""
+        counts, joint = {}, 0
+        for (_, axis, _), link in zip(self._frames, self.chain_links):
+            joint += axis is not None
+            counts[link] = joint
+        return counts
 
     def tip_position(self, q: torch.Tensor) -> torch.Tensor:
         """(B, dof) → (B, 3) tip position in the base frame."""
@@ -205,14 +301,16 @@ class RobotModel:
         return tip, torch.stack(columns, dim=2)
 
 
-def _rotation(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Batched homogeneous rotations about a unit axis (Rodrigues)."""
-    x, y, z = axis
-    c, s = torch.cos(angle), torch.sin(angle)
-    t = 1 - c
-    rot = torch.zeros(angle.shape[0], 4, 4, dtype=angle.dtype, device=angle.device)
-    rot[:, 0, 0], rot[:, 0, 1], rot[:, 0, 2] = t * x * x + c, t * x * y - s * z, t * x * z + s * y
-    rot[:, 1, 0], rot[:, 1, 1], rot[:, 1, 2] = t * x * y + s * z, t * y * y + c, t * y * z - s * x
-    rot[:, 2, 0], rot[:, 2, 1], rot[:, 2, 2] = t * x * z - s * y, t * y * z + s * x, t * z * z + c
-    rot[:, 3, 3] = 1
-    return rot
+def _rotation_generators(axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K, K^2) as 4x4 blocks for a unit axis: the constant parts of Rodrigues' formula."""
+    x, y, z = axis.tolist()
+    k = torch.zeros(4, 4, dtype=axis.dtype, device=axis.device)
+    k[:3, :3] = torch.tensor([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], dtype=axis.dtype)
+    return k, k @ k
+
+
+def _rotation(generators: tuple[torch.Tensor, torch.Tensor], angle: torch.Tensor) -> torch.Tensor:
+    """Batched homogeneous rotations: R = I + sin(a) K + (1 - cos(a)) K^2."""
+    k, k2 = (g.to(angle.dtype) for g in generators)
+    eye = torch.eye(4, dtype=angle.dtype, device=angle.device)
+    return torch.addcmul(torch.addcmul(eye, torch.sin(angle).view(-1, 1, 1), k), (1 - torch.cos(angle)).view(-1, 1, 1), k2)

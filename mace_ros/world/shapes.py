@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from mace_ros.errors import InvalidInputError
 
@@ -45,24 +46,15 @@ class Pose:
         object.__setattr__(self, "orientation", tuple(v / norm for v in orientation))
 
     def matrix(self) -> np.ndarray:
-        x, y, z, w = self.orientation
         m = np.eye(4)
-        m[:3, :3] = [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
+        m[:3, :3] = Rotation.from_quat(self.orientation).as_matrix()
         m[:3, 3] = self.position
         return m
 
     @staticmethod
     def from_matrix(m: np.ndarray) -> "Pose":
-        r = m[:3, :3]
-        w = math.sqrt(max(0.0, 1 + r[0, 0] + r[1, 1] + r[2, 2])) / 2
-        x = math.copysign(math.sqrt(max(0.0, 1 + r[0, 0] - r[1, 1] - r[2, 2])) / 2, r[2, 1] - r[1, 2])
-        y = math.copysign(math.sqrt(max(0.0, 1 - r[0, 0] + r[1, 1] - r[2, 2])) / 2, r[0, 2] - r[2, 0])
-        z = math.copysign(math.sqrt(max(0.0, 1 - r[0, 0] - r[1, 1] + r[2, 2])) / 2, r[1, 0] - r[0, 1])
-        return Pose(tuple(m[:3, 3]), (x, y, z, w))
+        """The pose of a rigid transform; scipy's conversion is right near 180-degree turns too."""
+        return Pose(tuple(m[:3, 3]), tuple(Rotation.from_matrix(m[:3, :3]).as_quat()))
 
     def compose(self, child: "Pose") -> "Pose":
         return Pose.from_matrix(self.matrix() @ child.matrix())

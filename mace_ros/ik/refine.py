@@ -1,0 +1,113 @@
+"""Obstacle-aware refinement: converge to the target while moving out of contact, for a whole batch.
+
+Each step is damped least squares on the positional Jacobian (the task) plus a descent of the
+sphere model's penetration cost projected into the task's null space: position-only IK leaves the
+Panda four redundant degrees of freedom, and moving in them does not undo the task to first order.
+The null-space step is a Gauss-Newton step along the projected gradient, so a candidate 1 cm in
+contact moves about 1 cm out of it per step. Joints stay inside their limits.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+
+from mace_ros.world.robot import RobotModel
+from mace_ros.world.spheres import ObstacleField, RobotSpheres
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    position_tolerance: float = 1e-3  # m: converged when the tip is this close
+    iterations: int = 8  # with the collision term
+    damping: float = 0.02  # damped least squares lambda
+    max_step: float = 0.5  # rad, norm of one step
+    clearance: float = 0.005  # m: the sphere model's margin to obstacles that refinement aims for
+    max_null_step: float = 0.5  # rad, norm of one null-space (collision) step
+    polish: int = 4  # final iterations on the position task alone
+
+
+@dataclass
+class Refined:
+    q: torch.Tensor  # (B, dof)
+    error: torch.Tensor  # (B,) m, tip distance to the target
+    contact: torch.Tensor  # (B,) the sphere model's penetration cost (0: clear by the margin)
+
+
+def contact_cost(spheres: RobotSpheres, field: ObstacleField, centres: torch.Tensor, clearance: float) -> torch.Tensor:
+    """(B,) sum over spheres of the squared depth by which each is closer than `clearance` to an obstacle."""
+    depth = (clearance - (field.distance(centres) - spheres.radii)).clamp(min=0)
+    return depth.square().sum(dim=1)
+
+
+def _contact_and_gradient(
+    spheres: RobotSpheres, field: ObstacleField, links: dict[str, torch.Tensor], origins: torch.Tensor, axes: torch.Tensor,
+    clearance: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Contact cost (B,) and its gradient in the joints (B, dof), from one forward pass.
+
+    The distance field gives its gradient analytically; the chain rule to the joints uses each
+    sphere centre's point Jacobian, z_j x (c - p_j), folded into two sums per joint (triple product).
+    """
+    centres = spheres.place(links)
+    distance, normal = field.distance_and_gradient(centres)
+    depth = (clearance - (distance - spheres.radii)).clamp(min=0)
+    cost = depth.square().sum(dim=1)
+    g = -2 * depth.unsqueeze(-1) * normal  # (B, S, 3): d cost / d centre
+    moved = spheres.moved_by  # (S, dof)
+    moment = torch.einsum("bsk,sj->bjk", torch.linalg.cross(centres, g, dim=2), moved)
+    force = torch.einsum("bsk,sj->bjk", g, moved)
+    gradient = (axes * (moment - torch.linalg.cross(origins, force, dim=2))).sum(dim=2)
+    return cost, gradient
+
+
+@torch.no_grad()
+def refine(
+    robot: RobotModel,
+    q: torch.Tensor,
+    target: torch.Tensor,
+    options: RefineOptions = RefineOptions(),
+    spheres: RobotSpheres | None = None,
+    field: ObstacleField | None = None,
+    deadline: float = math.inf,
+) -> Refined:
+    """Refine a batch toward `target`; with `spheres` and a non-empty `field`, also out of contact.
+
+    The last `polish` iterations drop the collision term, so that a candidate that cannot get clear
+    still converges to the target (the exact check then has the last word).
+    """
+    aware = spheres is not None and field is not None and not field.empty
+    eye = torch.eye(3, dtype=q.dtype, device=q.device)
+    identity = torch.eye(robot.dof, dtype=q.dtype, device=q.device)
+    q = q.detach().clone()
+    contact = torch.zeros(len(q), dtype=q.dtype, device=q.device)
+    for iteration in range(options.iterations + options.polish):
+        avoiding = aware and iteration < options.iterations
+        tip, jac, links, origins, axes = robot.kinematics(q)
+        residual = target - tip
+        if avoiding:
+            contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
+        converged = residual.norm(dim=1) <= options.position_tolerance * 0.5
+        active = ~converged | (contact > 0) if avoiding else ~converged
+        if not active.any() or time.perf_counter() > deadline:
+            if avoiding:
+                continue  # nothing in contact: go on to the polish
+            break
+        jjt = jac @ jac.transpose(1, 2) + options.damping**2 * eye
+        pinv = jac.transpose(1, 2) @ torch.linalg.inv(jjt)  # (B, dof, 3)
+        step = (pinv @ residual.unsqueeze(-1)).squeeze(-1)
+        step = step * (options.max_step / step.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
+        if avoiding:
+            projected = ((identity - pinv @ jac) @ gradient.unsqueeze(-1)).squeeze(-1)
+            null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
+            null = null * (options.max_null_step / null.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
+            step = step + null
+        q = torch.where(active.unsqueeze(1), robot.clamp(q + step), q)
+    tip, _, links, _, _ = robot.kinematics(q)
+    error = (tip - target).norm(dim=1)
+    if aware:
+        contact = contact_cost(spheres, field, spheres.place(links), options.clearance)
+    return Refined(q, error, contact)

@@ -1,0 +1,224 @@
+"""A sphere model of the robot and signed distances to obstacles, in torch, for batched refinement.
+
+The exact check (FCL on the meshes) decides whether an answer is valid; refinement needs something
+else: a clearance that is cheap for a whole batch and differentiable in the joints, so that a
+candidate can be pushed out of contact (cuRobo does the same). Each link's collision geometry is
+covered by a few spheres (k-means of points on its surface; each sphere reaches its farthest point,
+so the union covers every sampled point), and obstacles become analytic signed distance functions:
+boxes, spheres and cylinders exactly, cones and meshes by their bounding box.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytorch_kinematics as pk
+import torch
+import trimesh
+from scipy.cluster.vq import kmeans2
+
+from mace_ros.world.robot import RobotModel, resolve_mesh_uri
+from mace_ros.world.shapes import Obstacle, TriangleMesh, cone_mesh
+
+SPHERE_SPACING = 0.05  # m: about one sphere per 5 cm of a link's longest extent
+SURFACE_POINTS = 2000
+
+
+def _collision_mesh(collision, urdf_dir) -> trimesh.Trimesh | None:
+    geometry = collision.geometry
+    if geometry.mesh is not None:
+        mesh = trimesh.load(str(resolve_mesh_uri(geometry.mesh.filename, urdf_dir)), force="mesh")
+        mesh.apply_scale(geometry.mesh.scale if geometry.mesh.scale is not None else 1.0)
+    elif geometry.box is not None:
+        mesh = trimesh.creation.box(extents=geometry.box.size)
+    elif geometry.cylinder is not None:
+        mesh = trimesh.creation.cylinder(radius=geometry.cylinder.radius, height=geometry.cylinder.length)
+    elif geometry.sphere is not None:
+        mesh = trimesh.creation.icosphere(radius=geometry.sphere.radius)
+    else:
+        return None
+    origin = collision.origin if collision.origin is not None else np.eye(4)
+    return mesh.apply_transform(origin)
+
+
+def fit_spheres(mesh: trimesh.Trimesh, seed: int = 0) -> np.ndarray:
+    """(K, 4) spheres (centre, radius) whose union covers points sampled on the mesh surface."""
+    points, _ = trimesh.sample.sample_surface(mesh, SURFACE_POINTS, seed=seed)
+    points = np.vstack([points, mesh.vertices])
+    extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
+    k = int(np.clip(round(extent / SPHERE_SPACING), 1, 10))
+    if k == 1:
+        centres, labels = points.mean(axis=0, keepdims=True), np.zeros(len(points), dtype=int)
+    else:
+        centres, labels = kmeans2(points, k, seed=seed, minit="++")
+    spheres = []
+    for c in range(len(centres)):
+        members = points[labels == c]
+        if len(members):
+            spheres.append([*centres[c], np.linalg.norm(members - centres[c], axis=1).max()])
+    return np.asarray(spheres)
+
+
+class RobotSpheres:
+    """Spheres on the links of the robot, placed in the base frame for a batch of configurations."""
+
+    def __init__(self, robot: RobotModel, skip_links: tuple[str, ...] | None = None):
+        self.robot = robot
+        base = robot.spec.base_link
+        # The base never moves: a sphere on it adds cost no joint can lower.
+        skip = set(skip_links if skip_links is not None else (base,))
+        urdf_dir = robot.spec.urdf_path.parent
+        chain = pk.build_chain_from_urdf(robot.spec.urdf_path.read_bytes()).to(dtype=torch.float64)
+        names = chain.get_joint_parameter_names()
+        th = torch.tensor([[robot.spec.fixed_joints.get(n, 0.0) for n in names]], dtype=torch.float64)
+        rest = chain.forward_kinematics(th)
+        tip = robot.spec.tip_link
+        self.groups: list[tuple[str, torch.Tensor, torch.Tensor]] = []  # (chain link, offset, spheres (K, 4))
+        for link in robot.urdf.robot.links:
+            if link.name in skip:
+                continue
+            meshes = [m for m in (_collision_mesh(c, urdf_dir) for c in link.collisions) if m is not None]
+            if not meshes:
+                continue
+            spheres = fit_spheres(trimesh.util.concatenate(meshes))
+            if link.name in robot.chain_links:
+                parent, offset = link.name, np.eye(4)
+            else:  # off the chain (the fingers): rigid relative to the tip while their joints are held
+                parent = tip
+                offset = (torch.linalg.inv(rest[tip].get_matrix()[0]) @ rest[link.name].get_matrix()[0]).numpy()
+            self.groups.append(
+                (parent, torch.tensor(offset, dtype=robot.dtype, device=robot.device),
+                 torch.tensor(spheres, dtype=robot.dtype, device=robot.device))
+            )
+        self.radii = torch.cat([s[:, 3] for _, _, s in self.groups])
+        # (S, dof): 1 where joint j moves sphere s, for the point Jacobians of the sphere centres.
+        moving = robot.joints_moving
+        self.moved_by = torch.cat([
+            (torch.arange(robot.dof, device=robot.device) < moving[parent]).to(robot.dtype).expand(len(spheres), -1)
+            for parent, _, spheres in self.groups
+        ])
+
+    @property
+    def count(self) -> int:
+        return len(self.radii)
+
+    def centres(self, q: torch.Tensor) -> torch.Tensor:
+        """(B, dof) → (B, S, 3) sphere centres in the base frame."""
+        return self.place(self.robot.link_poses(q))
+
+    def place(self, links: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Sphere centres (B, S, 3) from link poses the caller already has."""
+        out = []
+        for parent, offset, spheres in self.groups:
+            pose = links[parent] @ offset
+            out.append(spheres[:, :3] @ pose[:, :3, :3].transpose(1, 2) + pose[:, None, :3, 3])
+        return torch.cat(out, dim=1)
+
+
+@dataclass(frozen=True)
+class ObstacleField:
+    """Obstacles as analytic signed distance functions, batched: boxes (also the bounding boxes of
+    cones and meshes), spheres and cylinders, each in its own frame."""
+
+    box_inv: torch.Tensor  # (Nb, 4, 4) base → shape frame
+    box_half: torch.Tensor  # (Nb, 3)
+    sphere: torch.Tensor  # (Ns, 4) centre, radius
+    cyl_inv: torch.Tensor  # (Nc, 4, 4)
+    cyl_size: torch.Tensor  # (Nc, 2) half height, radius
+
+    @staticmethod
+    def build(obstacles: dict[str, Obstacle], device: torch.device, dtype: torch.dtype = torch.float32) -> "ObstacleField":
+        boxes, halves, spheres, cyls, sizes = [], [], [], [], []
+        for obstacle in obstacles.values():
+            for shape, pose in obstacle.shapes_in_base():
+                m = pose.matrix()
+                if isinstance(shape, TriangleMesh) or shape.kind == "cone":
+                    vertices = shape.vertices if isinstance(shape, TriangleMesh) else cone_mesh(*shape.dimensions)[0]
+                    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+                    centre = np.eye(4)
+                    centre[:3, 3] = (lo + hi) / 2
+                    boxes.append(np.linalg.inv(m @ centre))
+                    halves.append(np.maximum((hi - lo) / 2, 1e-6))
+                elif shape.kind == "box":
+                    boxes.append(np.linalg.inv(m))
+                    halves.append(np.asarray(shape.dimensions) / 2)
+                elif shape.kind == "sphere":
+                    spheres.append([*m[:3, 3], shape.dimensions[0]])
+                else:
+                    cyls.append(np.linalg.inv(m))
+                    sizes.append([shape.dimensions[0] / 2, shape.dimensions[1]])
+
+        def tensor(values, shape) -> torch.Tensor:
+            return torch.tensor(np.asarray(values, dtype=np.float64).reshape(shape), dtype=dtype, device=device)
+
+        return ObstacleField(
+            tensor(boxes, (-1, 4, 4)), tensor(halves, (-1, 3)), tensor(spheres, (-1, 4)), tensor(cyls, (-1, 4, 4)), tensor(sizes, (-1, 2))
+        )
+
+    @property
+    def empty(self) -> bool:
+        return not (len(self.box_half) or len(self.sphere) or len(self.cyl_size))
+
+    def distance(self, points: torch.Tensor) -> torch.Tensor:
+        """(..., 3) points → (...) signed distance to the nearest obstacle (inf when there is none)."""
+        return self.distance_and_gradient(points)[0]
+
+    def distance_and_gradient(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Signed distance to the nearest obstacle and its gradient in the point (unit length), analytically.
+
+        Refinement needs both for every sphere at every step; autograd would cost twice the distance.
+        """
+        flat = points.reshape(-1, 3)
+        best = torch.full(flat.shape[:1], torch.inf, dtype=flat.dtype, device=flat.device)
+        grad = torch.zeros_like(flat)
+        candidates = []
+        if len(self.box_half):
+            candidates.append(_box_sdf(_to_local(flat, self.box_inv), self.box_half, self.box_inv))
+        if len(self.sphere):
+            offset = flat[:, None, :] - self.sphere[:, :3]
+            norm = offset.norm(dim=-1, keepdim=True)
+            candidates.append(((norm - self.sphere[:, 3:4].T.unsqueeze(-1)).squeeze(-1), offset / norm.clamp(min=1e-9)))
+        if len(self.cyl_size):
+            candidates.append(_cylinder_sdf(_to_local(flat, self.cyl_inv), self.cyl_size, self.cyl_inv))
+        for d, g in candidates:  # (P, N), (P, N, 3)
+            nearest, index = d.min(dim=1)
+            closer = nearest < best
+            best = torch.where(closer, nearest, best)
+            grad = torch.where(closer.unsqueeze(1), g.gather(1, index.view(-1, 1, 1).expand(-1, 1, 3)).squeeze(1), grad)
+        return best.reshape(points.shape[:-1]), grad.reshape(points.shape)
+
+
+def _to_local(points: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
+    """(P, 3) points in the base frame → (P, N, 3) in each of N shape frames."""
+    return torch.einsum("nij,pj->pni", inverse[:, :3, :3], points) + inverse[:, :3, 3]
+
+
+def _to_base_direction(local: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
+    """(P, N, 3) directions in each shape frame → the base frame."""
+    return torch.einsum("nji,pnj->pni", inverse[:, :3, :3], local)
+
+
+def _combine(d: torch.Tensor, sign: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """SDF of a box-like shape from per-axis excess `d` (P, N, A) and the sign of each local coordinate."""
+    positive = d.clamp(min=0)
+    outside = positive.norm(dim=-1)
+    inside, axis = d.max(dim=-1)
+    outside_grad = positive / outside.clamp(min=1e-9).unsqueeze(-1)
+    inside_grad = torch.nn.functional.one_hot(axis, d.shape[-1]).to(d.dtype)
+    grad = torch.where((outside > 0).unsqueeze(-1), outside_grad, inside_grad) * sign
+    return outside + inside.clamp(max=0), grad
+
+
+def _box_sdf(local: torch.Tensor, half: torch.Tensor, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    sdf, grad = _combine(local.abs() - half, torch.where(local < 0, -1.0, 1.0).to(local.dtype))
+    return sdf, _to_base_direction(grad, inverse)
+
+
+def _cylinder_sdf(local: torch.Tensor, size: torch.Tensor, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    radial = local[..., :2].norm(dim=-1)
+    d = torch.stack([radial - size[:, 1], local[..., 2].abs() - size[:, 0]], dim=-1)
+    sdf, grad2 = _combine(d, torch.stack([torch.ones_like(radial), torch.where(local[..., 2] < 0, -1.0, 1.0).to(local.dtype)], dim=-1))
+    direction = local[..., :2] / radial.clamp(min=1e-9).unsqueeze(-1)
+    grad = torch.cat([direction * grad2[..., :1], grad2[..., 1:]], dim=-1)
+    return sdf, _to_base_direction(grad, inverse)

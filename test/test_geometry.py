@@ -1,0 +1,127 @@
+"""Property tests for the geometry every obstacle placement goes through, and the world's lifecycle.
+
+Rotations are checked against scipy on random turns and on the degenerate ones that broke the old
+hand-written conversion: turns near 180 degrees about tilted axes.
+"""
+
+from __future__ import annotations
+
+import gc
+
+import numpy as np
+import pybullet as pb
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
+
+RNG = np.random.default_rng(0)
+
+
+def near_half_turns(n: int) -> np.ndarray:
+    """Unit quaternions (x, y, z, w) of turns within 1e-6..1e-2 rad of 180 degrees about random axes."""
+    axes = RNG.normal(size=(n, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.pi - 10.0 ** RNG.uniform(-6, -2, size=n) * RNG.choice([-1, 1], size=n)
+    return Rotation.from_rotvec(axes * angles[:, None]).as_quat()
+
+
+ROTATIONS = np.vstack([Rotation.random(200, random_state=1).as_quat(), near_half_turns(200),
+                       [[0.6, -0.8, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]])
+
+
+def same_rotation(a: np.ndarray, b: np.ndarray) -> bool:
+    return np.allclose(Rotation.from_quat(a).as_matrix(), Rotation.from_quat(b).as_matrix(), atol=1e-9)
+
+
+def test_matrix_round_trip_over_random_and_half_turns():
+    for quat in ROTATIONS:
+        pose = Pose((0.1, -0.2, 0.3), tuple(quat))
+        back = Pose.from_matrix(pose.matrix())
+        assert same_rotation(back.orientation, quat), quat
+        np.testing.assert_allclose(back.matrix(), pose.matrix(), atol=1e-12)
+
+
+def test_the_reported_half_turn_comes_back_unchanged():
+    back = Pose.from_matrix(Pose(orientation=(0.6, -0.8, 0.0, 0.0)).matrix())
+    assert same_rotation(back.orientation, np.array([0.6, -0.8, 0.0, 0.0]))
+
+
+def test_compose_matches_scipy():
+    for a, b in zip(ROTATIONS[::2], ROTATIONS[1::2]):
+        pa, pb_ = Pose((0.1, 0.0, 0.2), tuple(a)), Pose((0.0, 0.3, -0.1), tuple(b))
+        composed = pa.compose(pb_)
+        expected = Rotation.from_quat(a) * Rotation.from_quat(b)
+        assert same_rotation(composed.orientation, expected.as_quat())
+        np.testing.assert_allclose(composed.position, Rotation.from_quat(a).apply(pb_.position) + pa.position, atol=1e-12)
+
+
+def test_non_unit_quaternions_are_normalised_and_zero_refused():
+    assert np.isclose(np.linalg.norm(Pose(orientation=(0, 0, 2.0, 0)).orientation), 1.0)
+    with pytest.raises(ValueError):
+        Pose(orientation=(0, 0, 0, 0))
+
+
+@pytest.mark.parametrize("quat", [tuple(q) for q in ROTATIONS[195:205]] + [(0.6, -0.8, 0.0, 0.0)])
+def test_rotated_obstacles_are_placed_right_in_every_checker(robot, quat):
+    """A long thin box under a (near half) turn: PyBullet, FCL and the distance field all hold it
+    where scipy says its long axis points."""
+    world = CollisionWorld(robot)
+    try:
+        centre = np.array([0.6, 0.3, 0.5])
+        world.add(Obstacle("bar", Pose(tuple(centre), quat), (Primitive("box", (0.4, 0.02, 0.02)),)))
+        tip = centre + Rotation.from_quat(quat).apply([0.19, 0.0, 0.0])
+        off_axis = centre + Rotation.from_quat(quat).apply([0.0, 0.19, 0.0])
+        scene = world.scene
+        assert scene.obstacle_containing(tuple(tip)) == "bar"
+        assert scene.obstacle_containing(tuple(off_axis)) is None
+        distance = scene.field.distance(torch.tensor(np.stack([tip, off_axis]), dtype=torch.float32))
+        assert distance[0] < 0 < distance[1]
+        fcl_rotation = scene.exact.parts[0].obj.getRotation()
+        assert np.allclose(fcl_rotation, Rotation.from_quat(quat).as_matrix(), atol=1e-6)
+        body = next(iter(world._body_owner))
+        _, pb_quat = pb.getBasePositionAndOrientation(body, physicsClientId=world._client)
+        assert np.allclose(Rotation.from_quat(pb_quat).as_matrix(), Rotation.from_quat(quat).as_matrix(), atol=1e-5)
+    finally:
+        world.close()
+
+
+def test_closing_a_world_then_collecting_it_leaves_other_worlds_connected(robot, home):
+    first = CollisionWorld(robot, exact=False)
+    first.close()
+    second = CollisionWorld(robot, exact=False)  # PyBullet reuses the closed client's id
+    del first
+    gc.collect()
+    try:
+        assert not second.collides(home).item()
+    finally:
+        second.close()
+
+
+def test_scene_churn_reuses_pybullet_shapes_and_bodies(robot):
+    world = CollisionWorld(robot, exact=False)
+    try:
+        world.add(box("a", (0.1, 0.1, 0.1), (0.5, 0.0, 0.3)))
+        world.add(box("b", (0.2, 0.1, 0.1), (0.5, 0.3, 0.3)))
+        before = world.pybullet_counts()
+        for i in range(300):
+            world.move("a", Pose((0.5, 0.0, 0.3 + 0.001 * (i % 10))))
+            world.remove("b")
+            world.add(box("b", (0.2, 0.1, 0.1), (0.5, 0.3, 0.3 + 0.001 * (i % 7))))
+        assert world.pybullet_counts() == before
+        assert world.version == 2 + 3 * 300
+    finally:
+        world.close()
+
+
+def test_a_solve_keeps_the_scene_it_started_with(robot, home):
+    world = CollisionWorld(robot)
+    try:
+        pinned = world.scene
+        world.add(box("b", (0.1, 0.1, 0.1), (0.307, 0.0, 0.59)))
+        assert world.verify(home, scene=pinned)[0] and not world.verify(home)[0]
+        assert pinned.version == 0 and world.scene.version == 1
+    finally:
+        world.close()
