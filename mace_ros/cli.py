@@ -64,6 +64,10 @@ def _bench(args: argparse.Namespace) -> int:
         from mace_ros.bench import node_bench
 
         node_bench.run(args.report_dir)
+    if "scenes" in suites:
+        from mace_ros.bench import scenes_bench
+
+        scenes_bench.run(args.report_dir, scenes_bench.ScenesBenchSettings(goals=args.goals), scenes=tuple(args.scenes) or scenes_bench.SCENE_NAMES)
     return 0
 
 
@@ -146,10 +150,12 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
-    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node"])
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes"])
     be.add_argument("--prior", default=str(DEFAULT_PRIOR))
     be.add_argument("--report-dir", default="bench/reports")
     be.add_argument("--targets", type=int, default=1000, help="held-out targets for the prior suite")
+    be.add_argument("--goals", type=int, default=None, help="certified goals per scene for the scenes suite (default: all)")
+    be.add_argument("--scenes", nargs="+", default=[], metavar="SCENE", help="scenes for the scenes suite (default: all)")
     be.add_argument("--model-card", metavar="TRAIN_COMMAND", default="",
                     help="also write <prior>.md from the checkpoint's metadata, this run and the training command given")
     be.set_defaults(func=_bench)
