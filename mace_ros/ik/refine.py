@@ -73,11 +73,14 @@ def refine(
     spheres: RobotSpheres | None = None,
     field: ObstacleField | None = None,
     deadline: float = math.inf,
+    enough: int = 0,
 ) -> Refined:
     """Refine a batch toward `target`; with `spheres` and a non-empty `field`, also out of contact.
 
     The last `polish` iterations drop the collision term, so that a candidate that cannot get clear
-    still converges to the target (the exact check then has the last word).
+    still converges to the target (the exact check then has the last word). With `enough` > 0 it
+    stops as soon as that many candidates are converged and clear: a request for one answer need
+    not wait for the hardest candidates of the batch.
     """
     aware = spheres is not None and field is not None and not field.empty
     eye = torch.eye(3, dtype=q.dtype, device=q.device)
@@ -92,6 +95,8 @@ def refine(
             contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
         converged = residual.norm(dim=1) <= options.position_tolerance * 0.5
         active = ~converged | (contact > 0) if avoiding else ~converged
+        if enough and avoiding and int((~active).sum()) >= enough:
+            break
         if not active.any() or time.perf_counter() > deadline:
             if avoiding:
                 continue  # nothing in contact: go on to the polish

@@ -1,10 +1,19 @@
-"""The paper's IK score and the target-conditioned view of the prior that MACE tunes."""
+"""Scores MACE tunes with, and the target-conditioned view of the prior it tunes.
+
+`IKScore` is the paper's (collision-free, exp(-distance in metres)): nearly flat at the centimetre
+scale, so a posterior tuned on it learns "near and collision-free", which is what Table 1 measures.
+`RefinedIKScore` scores what a request needs: each sample is refined as the solver refines it and
+counts as a success only if it becomes a valid exact answer (converged, collision-free on the meshes).
+"""
 
 from __future__ import annotations
+
+from typing import Literal
 
 import torch
 from torch import nn
 
+from mace_ros.ik.refine import RefineOptions, refine
 from mace_ros.mace.tuner import Scores
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld
@@ -43,3 +52,49 @@ class IKScore:
         error = (self.robot.tip_position(q) - self.target).norm(dim=1)
         valid = self.robot.within_limits(q) & ~self.world.collides(q, include_world=self.avoid_collisions)
         return Scores(torch.where(valid, torch.exp(-error), torch.zeros_like(error)), valid, error)
+
+
+class RefinedIKScore:
+    """S(q) in [0, 1]: above 1/2 exactly when q refines into a valid answer, higher when q starts closer.
+
+    valid: 1/2 + 1/2 exp(-d/sigma); otherwise 1/2 exp(-d/sigma) exp(-depth/sigma), with d the raw
+    sample's tip distance and depth the sphere model's penetration after refinement. The elite then
+    holds the samples that become answers, and the posterior learns to start near them; a sample that
+    fails still ranks by how close it came, so a batch with few successes has a useful elite too.
+    """
+
+    def __init__(
+        self, robot: RobotModel, world: CollisionWorld, target: torch.Tensor, avoid_collisions: bool = True,
+        refine_options: RefineOptions = RefineOptions(), sigma: float = 0.02,
+    ):
+        self.robot = robot
+        self.world = world
+        self.scene = world.scene  # tune against one scene version, as a solve does
+        self.target = torch.as_tensor(target, dtype=robot.dtype, device=robot.device).reshape(3)
+        self.avoid_collisions = avoid_collisions
+        self.refine_options = refine_options
+        self.sigma = sigma
+
+    def __call__(self, q: torch.Tensor) -> Scores:
+        raw_error = (self.robot.tip_position(q) - self.target).norm(dim=1)
+        spheres, field = (self.world.spheres, self.scene.field) if self.avoid_collisions else (None, None)
+        refined = refine(self.robot, q, self.target, self.refine_options, spheres, field)
+        valid = refined.error <= self.refine_options.position_tolerance
+        if valid.any():
+            checked = torch.from_numpy(self.world.verify(refined.q[valid], self.avoid_collisions, self.scene)).to(valid.device)
+            valid[valid.clone()] = checked
+        closeness = torch.exp(-raw_error / self.sigma)
+        depth = refined.contact.sqrt()
+        score = torch.where(valid, 0.5 + 0.5 * closeness, 0.5 * closeness * torch.exp(-depth / self.sigma))
+        return Scores(score, valid, raw_error)
+
+
+ScoreKind = Literal["refined", "paper"]
+SCORES: dict[str, type] = {"refined": RefinedIKScore, "paper": IKScore}
+
+
+def tuning_score(kind: ScoreKind, robot: RobotModel, world: CollisionWorld, target: torch.Tensor, **options) -> IKScore | RefinedIKScore:
+    """The score a tune uses: `refined` (exact answers, the node's default) or `paper` (Table 1's)."""
+    if kind not in SCORES:
+        raise ValueError(f"unknown score {kind!r}; expected one of {sorted(SCORES)}")
+    return SCORES[kind](robot, world, target, **options)

@@ -122,7 +122,10 @@ def solve(
 
     sampler = _as_model(model, target)
     backup = _as_model(fallback, target) if fallback is not None else None
-    n_backup = round(options.batch_size * options.fallback_fraction) if backup is not None else 0
+    # One answer wanted: half batches, so the first round (and the first answer) comes sooner.
+    batch_size, top_k = (options.batch_size, options.refine_top_k) if n_solutions > 1 else (
+        max(1, options.batch_size // 2), max(1, options.refine_top_k // 2))
+    n_backup = round(batch_size * options.fallback_fraction) if backup is not None else 0
     refine_options = options.refine_options()
     spheres, field = (world.spheres, scene.field) if avoid else (None, None)
     found: list[torch.Tensor] = []
@@ -130,7 +133,7 @@ def solve(
     time_to_first = math.nan
     while len(found) < n_solutions and time.perf_counter() < deadline:
         stats["rounds"] += 1
-        candidates = sampler.sample(options.batch_size - n_backup, generator=generator)
+        candidates = sampler.sample(batch_size - n_backup, generator=generator)
         if n_backup:
             candidates = torch.cat([candidates, backup.sample(n_backup, generator=generator)])
         if stats["rounds"] == 1 and options.raw_check:
@@ -140,8 +143,9 @@ def solve(
             stats["raw_collision_free"] = int(world.verify(raw, include_world=avoid, scene=scene).sum())
         stats["sampled"] += len(candidates)
         error = (robot.tip_position(candidates) - target).norm(dim=1)
-        closest = torch.topk(error, min(options.refine_top_k, len(error)), largest=False).indices
-        refined = refine(robot, candidates[closest], target, refine_options, spheres, field, deadline)
+        closest = torch.topk(error, min(top_k, len(error)), largest=False).indices
+        wanted = max(4, 2 * (n_solutions - len(found)))
+        refined = refine(robot, candidates[closest], target, refine_options, spheres, field, deadline, enough=wanted)
         converged = refined.error <= options.position_tolerance
         stats["converged"] += int(converged.sum())
         q_ok, error_ok, contact = refined.q[converged], refined.error[converged], refined.contact[converged]
@@ -154,7 +158,7 @@ def solve(
         # Check lazily, best-ranked first, in chunks: a request for a few answers pays for a few checks.
         position = 0
         while position < len(order) and len(found) < n_solutions and time.perf_counter() < deadline:
-            chunk = order[position : position + max(4, 2 * (n_solutions - len(found)))]
+            chunk = order[position : position + wanted]
             position += len(chunk)
             stats["checked"] += len(chunk)
             valid = world.verify(q_ok[chunk], include_world=avoid, scene=scene)

@@ -21,7 +21,7 @@ from scipy.cluster.vq import kmeans2
 from mace_ros.world.robot import RobotModel, resolve_mesh_uri
 from mace_ros.world.shapes import Obstacle, TriangleMesh, cone_mesh
 
-SPHERE_SPACING = 0.05  # m: about one sphere per 5 cm of a link's longest extent
+SPHERE_SPACING = 0.035  # m: about one sphere per 3.5 cm of a link's longest extent
 SURFACE_POINTS = 2000
 
 
@@ -42,12 +42,12 @@ def _collision_mesh(collision, urdf_dir) -> trimesh.Trimesh | None:
     return mesh.apply_transform(origin)
 
 
-def fit_spheres(mesh: trimesh.Trimesh, seed: int = 0) -> np.ndarray:
+def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, seed: int = 0) -> np.ndarray:
     """(K, 4) spheres (centre, radius) whose union covers points sampled on the mesh surface."""
     points, _ = trimesh.sample.sample_surface(mesh, SURFACE_POINTS, seed=seed)
     points = np.vstack([points, mesh.vertices])
     extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
-    k = int(np.clip(round(extent / SPHERE_SPACING), 1, 10))
+    k = int(np.clip(round(extent / spacing), 1, 16))
     if k == 1:
         centres, labels = points.mean(axis=0, keepdims=True), np.zeros(len(points), dtype=int)
     else:
@@ -63,7 +63,7 @@ def fit_spheres(mesh: trimesh.Trimesh, seed: int = 0) -> np.ndarray:
 class RobotSpheres:
     """Spheres on the links of the robot, placed in the base frame for a batch of configurations."""
 
-    def __init__(self, robot: RobotModel, skip_links: tuple[str, ...] | None = None):
+    def __init__(self, robot: RobotModel, skip_links: tuple[str, ...] | None = None, spacing: float = SPHERE_SPACING):
         self.robot = robot
         base = robot.spec.base_link
         # The base never moves: a sphere on it adds cost no joint can lower.
@@ -81,7 +81,7 @@ class RobotSpheres:
             meshes = [m for m in (_collision_mesh(c, urdf_dir) for c in link.collisions) if m is not None]
             if not meshes:
                 continue
-            spheres = fit_spheres(trimesh.util.concatenate(meshes))
+            spheres = fit_spheres(trimesh.util.concatenate(meshes), spacing)
             if link.name in robot.chain_links:
                 parent, offset = link.name, np.eye(4)
             else:  # off the chain (the fingers): rigid relative to the tip while their joints are held
@@ -168,25 +168,45 @@ class ObstacleField:
         """Signed distance to the nearest obstacle and its gradient in the point (unit length), analytically.
 
         Refinement needs both for every sphere at every step; autograd would cost twice the distance.
+        Distances are taken to every shape, the gradient only for each point's nearest one.
         """
         flat = points.reshape(-1, 3)
         best = torch.full(flat.shape[:1], torch.inf, dtype=flat.dtype, device=flat.device)
         grad = torch.zeros_like(flat)
-        candidates = []
-        if len(self.box_half):
-            candidates.append(_box_sdf(_to_local(flat, self.box_inv), self.box_half, self.box_inv))
-        if len(self.sphere):
-            offset = flat[:, None, :] - self.sphere[:, :3]
-            norm = offset.norm(dim=-1, keepdim=True)
-            candidates.append(((norm - self.sphere[:, 3:4].T.unsqueeze(-1)).squeeze(-1), offset / norm.clamp(min=1e-9)))
-        if len(self.cyl_size):
-            candidates.append(_cylinder_sdf(_to_local(flat, self.cyl_inv), self.cyl_size, self.cyl_inv))
-        for d, g in candidates:  # (P, N), (P, N, 3)
-            nearest, index = d.min(dim=1)
-            closer = nearest < best
-            best = torch.where(closer, nearest, best)
-            grad = torch.where(closer.unsqueeze(1), g.gather(1, index.view(-1, 1, 1).expand(-1, 1, 3)).squeeze(1), grad)
+        rows = torch.arange(len(flat), device=flat.device)
+        for kind in ("box", "sphere", "cylinder"):
+            found = self._nearest(kind, flat, rows)
+            if found is None:
+                continue
+            d, g = found
+            closer = d < best
+            best = torch.where(closer, d, best)
+            grad = torch.where(closer.unsqueeze(1), g, grad)
         return best.reshape(points.shape[:-1]), grad.reshape(points.shape)
+
+    def _nearest(self, kind: str, flat: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(P,) distance to the nearest shape of one kind and (P, 3) its gradient, or None if there is none."""
+        if kind == "box" and len(self.box_half):
+            local = _to_local(flat, self.box_inv)  # (P, N, 3)
+            excess = local.abs() - self.box_half
+            d, index = _box_like(excess).min(dim=1)
+            inverse, sign = self.box_inv[index], torch.where(local[rows, index] < 0, -1.0, 1.0).to(flat.dtype)
+            return d, _to_base(_box_like_gradient(excess[rows, index], sign), inverse)
+        if kind == "sphere" and len(self.sphere):
+            offset = flat[:, None, :] - self.sphere[:, :3]
+            norm = offset.norm(dim=-1)
+            d, index = (norm - self.sphere[:, 3]).min(dim=1)
+            return d, offset[rows, index] / norm[rows, index].clamp(min=1e-9).unsqueeze(1)
+        if kind == "cylinder" and len(self.cyl_size):
+            local = _to_local(flat, self.cyl_inv)
+            radial = local[..., :2].norm(dim=-1)
+            excess = torch.stack([radial - self.cyl_size[:, 1], local[..., 2].abs() - self.cyl_size[:, 0]], dim=-1)
+            d, index = _box_like(excess).min(dim=1)
+            near, r = local[rows, index], radial[rows, index]
+            g2 = _box_like_gradient(excess[rows, index], torch.stack([torch.ones_like(r), torch.where(near[:, 2] < 0, -1.0, 1.0).to(flat.dtype)], dim=1))
+            direction = near[:, :2] / r.clamp(min=1e-9).unsqueeze(1)
+            return d, _to_base(torch.cat([direction * g2[:, :1], g2[:, 1:]], dim=1), self.cyl_inv[index])
+        return None
 
 
 def _to_local(points: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
@@ -194,31 +214,19 @@ def _to_local(points: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
     return torch.einsum("nij,pj->pni", inverse[:, :3, :3], points) + inverse[:, :3, 3]
 
 
-def _to_base_direction(local: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
-    """(P, N, 3) directions in each shape frame → the base frame."""
-    return torch.einsum("nji,pnj->pni", inverse[:, :3, :3], local)
+def _to_base(local: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:
+    """(P, 3) directions, each in its own shape frame (inverse (P, 4, 4)) → the base frame."""
+    return torch.einsum("pji,pj->pi", inverse[:, :3, :3], local)
 
 
-def _combine(d: torch.Tensor, sign: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """SDF of a box-like shape from per-axis excess `d` (P, N, A) and the sign of each local coordinate."""
-    positive = d.clamp(min=0)
-    outside = positive.norm(dim=-1)
-    inside, axis = d.max(dim=-1)
-    outside_grad = positive / outside.clamp(min=1e-9).unsqueeze(-1)
-    inside_grad = torch.nn.functional.one_hot(axis, d.shape[-1]).to(d.dtype)
-    grad = torch.where((outside > 0).unsqueeze(-1), outside_grad, inside_grad) * sign
-    return outside + inside.clamp(max=0), grad
+def _box_like(excess: torch.Tensor) -> torch.Tensor:
+    """Signed distance from per-axis excess over the half sizes (..., A): outside norm + inside max."""
+    return excess.clamp(min=0).norm(dim=-1) + excess.max(dim=-1).values.clamp(max=0)
 
 
-def _box_sdf(local: torch.Tensor, half: torch.Tensor, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    sdf, grad = _combine(local.abs() - half, torch.where(local < 0, -1.0, 1.0).to(local.dtype))
-    return sdf, _to_base_direction(grad, inverse)
-
-
-def _cylinder_sdf(local: torch.Tensor, size: torch.Tensor, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    radial = local[..., :2].norm(dim=-1)
-    d = torch.stack([radial - size[:, 1], local[..., 2].abs() - size[:, 0]], dim=-1)
-    sdf, grad2 = _combine(d, torch.stack([torch.ones_like(radial), torch.where(local[..., 2] < 0, -1.0, 1.0).to(local.dtype)], dim=-1))
-    direction = local[..., :2] / radial.clamp(min=1e-9).unsqueeze(-1)
-    grad = torch.cat([direction * grad2[..., :1], grad2[..., 1:]], dim=-1)
-    return sdf, _to_base_direction(grad, inverse)
+def _box_like_gradient(excess: torch.Tensor, sign: torch.Tensor) -> torch.Tensor:
+    """Gradient of `_box_like` in the local coordinates (P, A), given each coordinate's sign."""
+    positive = excess.clamp(min=0)
+    outside = positive.norm(dim=-1, keepdim=True)
+    inside = torch.nn.functional.one_hot(excess.argmax(dim=-1), excess.shape[-1]).to(excess.dtype)
+    return torch.where(outside > 0, positive / outside.clamp(min=1e-9), inside) * sign
