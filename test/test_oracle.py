@@ -63,8 +63,8 @@ def test_oracle_validity_checks_limits_tolerance_and_collisions():
     outside = q.copy()
     outside[3] = oracle.upper[3] + 1e-3
     assert not oracle.valid_one(outside, oracle.fk(outside))
-    assert Oracle().valid_one(q, goal)  # without the box the same answer stays valid
-    assert not oracle.valid_one(np.array([0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0]), goal)
+    blocker = Obstacle("blocker", Pose(tuple(goal)), (Primitive("sphere", (0.05,)),))
+    assert not Oracle([blocker]).valid_one(q, goal)  # the hand sits in it
 
 
 @pytest.mark.parametrize("name", ["wall", "side_box", "slot"])

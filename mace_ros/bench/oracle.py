@@ -86,6 +86,8 @@ class Oracle:
         robot_geoms = range(self.geom.ngeoms)
         self.obstacle_names: list[str] = []
         for obstacle in obstacles:
+            if getattr(obstacle, "meshes", ()):
+                raise ValueError(f"obstacle {obstacle.id!r} has meshes: the oracle judges primitives only")
             placement = _se3(obstacle.pose)
             for k, primitive in enumerate(obstacle.primitives):
                 name = f"obstacle:{obstacle.id}:{k}"
