@@ -126,3 +126,18 @@ def test_target_conditioned_view(prior, target):
     view = TargetConditioned(prior, target)
     q = view.sample(8)
     torch.testing.assert_close(view.log_prob(q), prior.log_prob(q, target))
+
+
+def test_a_batch_of_requests_is_solved_together_with_per_request_answers(world, robot, prior):
+    from mace_ros.ik.solver import SolveRequest, solve_batch
+
+    world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
+    targets = [torch.tensor(t) for t in ([0.55, 0.0, 0.38], [0.3, 0.3, 0.5], [0.6, 0.1, 0.37], [3.0, 0.0, 0.0], [0.45, 0.0, 0.2])]
+    counts = [1, 4, 2, 1, 1]
+    requests = [SolveRequest(t, n, budget_s=2.0) for t, n in zip(targets, counts)]
+    results = solve_batch(requests, world, prior, generator=torch.Generator().manual_seed(0))
+    assert [r.status for r in results] == [Status.SUCCESS] * 3 + [Status.UNREACHABLE, Status.TARGET_IN_OBSTACLE]
+    for result, target, n in zip(results[:3], targets, counts):
+        assert len(result.solutions) == n and result.scene_version == world.version
+        assert world.verify(result.solutions).all()
+        assert ((robot.tip_position(result.solutions) - target).norm(dim=1) <= 1e-3).all()

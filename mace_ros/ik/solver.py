@@ -74,6 +74,209 @@ def _as_model(model: AutoregressiveGMM | TargetConditioned, target: torch.Tensor
     return TargetConditioned(model, target) if isinstance(model, AutoregressiveGMM) else model
 
 
+@dataclass(frozen=True)
+class SolveRequest:
+    """One IK request as the solver takes it: already validated at the edge (see `check_request`)."""
+
+    target: torch.Tensor  # (3,) base frame
+    n_solutions: int = 1
+    budget_s: float = 0.1
+    seed_q: torch.Tensor | None = None  # (dof,): rank answers by distance to it
+    model: TargetConditioned | None = None  # a posterior tuned for this target; None: the prior alone
+    avoid_collisions: bool = True
+    raw_check: int = 0  # first-round samples of the model checked as drawn (its raw collision-free rate)
+
+
+class _Job:
+    """The solver's working state for one request of a batch."""
+
+    def __init__(self, request: SolveRequest, prior: AutoregressiveGMM, options: SolveOptions, start: float, scene_version: int):
+        self.request = request
+        self.target = request.target
+        self.start = start
+        self.deadline = start + request.budget_s
+        self.scene_version = scene_version
+        self.n = request.n_solutions
+        self.sampler = request.model
+        self.backup = TargetConditioned(prior, self.target) if request.model is not None else None
+        # One answer wanted: half batches, so the first round (and the first answer) comes sooner.
+        self.batch, self.top_k = (options.batch_size, options.refine_top_k) if self.n > 1 else (
+            max(1, options.batch_size // 2), max(1, options.refine_top_k // 2))
+        self.n_backup = round(self.batch * options.fallback_fraction) if self.backup is not None else 0
+        self.found: list[torch.Tensor] = []
+        self.errors: list[float] = []
+        self.time_to_first = math.nan
+        self.stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
+                      "raw_checked": 0, "raw_collision_free": 0}
+        self.result: SolveResult | None = None
+
+    @property
+    def open(self) -> bool:
+        return self.result is None and len(self.found) < self.n and time.perf_counter() < self.deadline
+
+    @property
+    def wanted(self) -> int:
+        return max(4, 2 * (self.n - len(self.found)))
+
+    def add(self, q: torch.Tensor, error: float, distinct: float) -> None:
+        if self.found and torch.stack(self.found).sub(q).norm(dim=1).min() <= distinct:
+            return
+        self.stats["verified"] += 1
+        self.found.append(q)
+        self.errors.append(error)
+        if len(self.found) == 1:
+            self.time_to_first = time.perf_counter() - self.start
+
+    def finish(self, status: Status, message: str, dof: int, device: torch.device) -> SolveResult:
+        order: list[int] = list(range(len(self.found)))
+        if self.found:
+            seed = self.request.seed_q
+            rank = torch.stack(self.found).sub(seed).norm(dim=1) if seed is not None else torch.tensor(self.errors)
+            order = torch.argsort(rank).tolist()
+        q = torch.stack([self.found[i] for i in order]) if self.found else torch.empty(0, dof, device=device)
+        self.result = SolveResult(status, message, q, torch.tensor([self.errors[i] for i in order]),
+                                  time.perf_counter() - self.start, self.time_to_first, self.stats, self.scene_version)
+        return self.result
+
+    def conclude(self, options: SolveOptions, dof: int, device: torch.device) -> SolveResult:
+        """The answer once the request has what it asked for or its time is up."""
+        s, elapsed, version = self.stats, time.perf_counter() - self.start, self.scene_version
+        if self.found:
+            return self.finish(Status.SUCCESS, f"{len(self.found)} of {self.n} solutions in {elapsed:.3f} s (scene {version})", dof, device)
+        if s["converged"] == 0:
+            return self.finish(Status.NOT_CONVERGED, f"no candidate converged to {options.position_tolerance * 1000:.1f} mm "
+                               f"in {self.request.budget_s:.3f} s ({s['sampled']} sampled)", dof, device)
+        return self.finish(Status.NO_COLLISION_FREE, f"all {s['checked']} checked of {s['converged']} converged candidates "
+                           f"collide on the robot's meshes ({s['sampled']} sampled in {self.request.budget_s:.3f} s, scene {version})",
+                           dof, device)
+
+
+def check_request(robot_dof: int, request: SolveRequest) -> None:
+    """The solver's own contract on a request (the ROS edge validates messages before this)."""
+    if request.target.shape != (3,) or not torch.isfinite(request.target).all():
+        raise InvalidInputError(f"target must be 3 finite coordinates, got {request.target.tolist()}")
+    if request.n_solutions < 1:
+        raise InvalidInputError(f"n_solutions must be positive, got {request.n_solutions}")
+    if not request.budget_s > 0 or not math.isfinite(request.budget_s):
+        raise InvalidInputError(f"budget must be a positive number of seconds, got {request.budget_s}")
+    if request.seed_q is not None and request.seed_q.shape != (robot_dof,):
+        raise InvalidInputError(f"seed must have {robot_dof} joints, got shape {tuple(request.seed_q.shape)}")
+
+
+def solve_batch(
+    requests: list[SolveRequest],
+    world: CollisionWorld,
+    prior: AutoregressiveGMM,
+    options: SolveOptions = SolveOptions(),
+    generator: torch.Generator | None = None,
+) -> list[SolveResult]:
+    """Solve several requests together: one sampling pass over all prior-served targets, one
+    refinement pass over every request's candidates, answers split back per request.
+
+    Every request keeps its own budget (from the call), answer count and seed; all read one
+    published scene, whose version each result names.
+    """
+    start = time.perf_counter()
+    options.validate()
+    robot = world.robot
+    scene = world.scene
+    for request in requests:
+        check_request(robot.dof, request)
+    jobs = [_Job(r, prior, options, start, scene.version) for r in requests]
+    spec = robot.spec
+    centre = torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)
+    for job in jobs:
+        reach = (job.target - centre).norm().item()
+        if reach > spec.reach_radius:
+            job.finish(Status.UNREACHABLE, f"target is {reach:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m",
+                       robot.dof, robot.device)
+        elif job.request.avoid_collisions:
+            inside = scene.obstacle_containing(tuple(job.target.tolist()))
+            if inside is not None:
+                job.finish(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", robot.dof, robot.device)
+    refine_options = options.refine_options()
+    while True:
+        active = [j for j in jobs if j.open]
+        if not active:
+            break
+        for avoid in (True, False):
+            group = [j for j in active if j.request.avoid_collisions is avoid and j.open]
+            if group:
+                _round(group, world, scene, prior, options, refine_options, avoid, generator)
+    for job in jobs:
+        if job.result is None:
+            job.conclude(options, robot.dof, robot.device)
+    return [job.result for job in jobs]
+
+
+def _round(
+    jobs: list[_Job], world: CollisionWorld, scene, prior: AutoregressiveGMM, options: SolveOptions,
+    refine_options: RefineOptions, avoid: bool, generator: torch.Generator | None,
+) -> None:
+    """One round for a group of requests: sample, screen, refine together, then check per request."""
+    robot = world.robot
+    plain = [j for j in jobs if j.sampler is None]
+    drawn: dict[int, torch.Tensor] = {}
+    if plain:  # the prior batches over targets: one pass for every request it serves
+        batch = max(j.batch for j in plain)
+        samples = prior.sample(torch.stack([j.target for j in plain]), batch, generator=generator)
+        for job, q in zip(plain, samples):
+            drawn[id(job)] = q[: job.batch]
+    for job in jobs:
+        if job.sampler is not None:
+            q = job.sampler.sample(job.batch - job.n_backup, generator=generator)
+            drawn[id(job)] = torch.cat([q, job.backup.sample(job.n_backup, generator=generator)]) if job.n_backup else q
+    rows, targets = [], []
+    for job in jobs:
+        candidates = drawn[id(job)]
+        job.stats["rounds"] += 1
+        job.stats["sampled"] += len(candidates)
+        if job.stats["rounds"] == 1 and job.request.raw_check:
+            # How good is the model itself? Check some of its draws before any refinement.
+            raw = candidates[: job.request.raw_check]
+            job.stats["raw_checked"] = len(raw)
+            job.stats["raw_collision_free"] = int(world.verify(raw, include_world=avoid, scene=scene).sum())
+        error = (robot.tip_position(candidates) - job.target).norm(dim=1)
+        closest = torch.topk(error, min(job.top_k, len(error)), largest=False).indices
+        rows.append(candidates[closest])
+        targets.append(job.target.expand(len(closest), 3))
+    spheres, field = (world.spheres, scene.field) if avoid else (None, None)
+    deadline = min(j.deadline for j in jobs)
+    # A single request may stop refining once it has enough clear candidates; a batch refines on.
+    enough = jobs[0].wanted if len(jobs) == 1 else 0
+    refined = refine(robot, torch.cat(rows), torch.cat(targets), refine_options, spheres, field, deadline, enough=enough)
+    offset = 0
+    for job, part in zip(jobs, rows):
+        span = slice(offset, offset + len(part))
+        offset += len(part)
+        _check(job, refined.q[span], refined.error[span], refined.contact[span], world, scene, options, avoid)
+
+
+def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, contact: torch.Tensor, world: CollisionWorld, scene,
+           options: SolveOptions, avoid: bool) -> None:
+    """Exact checks for one request's refined candidates: lazily, best-ranked first, in chunks."""
+    converged = error <= options.position_tolerance
+    job.stats["converged"] += int(converged.sum())
+    q, error, contact = q[converged], error[converged], contact[converged]
+    job.stats["clear"] += int((contact == 0).sum())
+    if len(q) == 0:
+        return
+    seed = job.request.seed_q
+    rank = (q - seed).norm(dim=1) if seed is not None else error
+    # Candidates the sphere model sees clear go first: they are the likeliest to pass.
+    order = torch.argsort(rank + (contact > 0).to(rank.dtype) * 1e3)
+    position = 0
+    while position < len(order) and job.open:
+        chunk = order[position : position + job.wanted]
+        position += len(chunk)
+        job.stats["checked"] += len(chunk)
+        valid = world.verify(q[chunk], include_world=avoid, scene=scene)
+        for i in chunk[torch.from_numpy(valid)].tolist():
+            job.add(q[i], float(error[i]), options.distinct_threshold)
+            if len(job.found) >= job.n:
+                break
+
+
 def solve(
     target: torch.Tensor,
     world: CollisionWorld,
@@ -87,105 +290,18 @@ def solve(
 ) -> SolveResult:
     """Up to `n_solutions` distinct, verified IK solutions for a tip position, within `budget_s` seconds.
 
-    The whole solve reads one published scene: edits made meanwhile apply to later requests, and
-    the result names the version its answers were verified in. With a tuned posterior as `model`,
-    pass the prior as `fallback`: a share of prior samples keeps the rest of the solution set in play.
+    A batch of one (`solve_batch`). With a tuned posterior as `model`, pass the prior as `fallback`:
+    a share of prior samples keeps the rest of the solution set in play.
     """
-    start = time.perf_counter()
-    options.validate()
     robot = world.robot
-    scene = world.scene
     target = robot.as_point(target)
-    if n_solutions < 1:
-        raise InvalidInputError(f"n_solutions must be positive, got {n_solutions}")
-    if not budget_s > 0 or not math.isfinite(budget_s):
-        raise InvalidInputError(f"budget must be a positive number of seconds, got {budget_s}")
     seed = robot.as_batch(seed_q)[0] if seed_q is not None else None
-    deadline = start + budget_s
-    empty = torch.empty(0, robot.dof, device=robot.device)
-    stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
-             "raw_checked": 0, "raw_collision_free": 0}
-
-    def result(status: Status, message: str, found: list[torch.Tensor] = (), errors: list[float] = (), first: float = math.nan):
-        q = torch.stack(list(found)) if found else empty
-        return SolveResult(status, message, q, torch.tensor(list(errors)), time.perf_counter() - start, first, stats, scene.version)
-
-    spec = robot.spec
-    reach = (target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()
-    if reach > spec.reach_radius:
-        return result(Status.UNREACHABLE, f"target is {reach:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m")
-    avoid = options.avoid_collisions
-    if avoid:
-        inside = scene.obstacle_containing(tuple(target.tolist()))
-        if inside is not None:
-            return result(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}")
-
-    sampler = _as_model(model, target)
-    backup = _as_model(fallback, target) if fallback is not None else None
-    # One answer wanted: half batches, so the first round (and the first answer) comes sooner.
-    batch_size, top_k = (options.batch_size, options.refine_top_k) if n_solutions > 1 else (
-        max(1, options.batch_size // 2), max(1, options.refine_top_k // 2))
-    n_backup = round(batch_size * options.fallback_fraction) if backup is not None else 0
-    refine_options = options.refine_options()
-    spheres, field = (world.spheres, scene.field) if avoid else (None, None)
-    found: list[torch.Tensor] = []
-    found_errors: list[float] = []
-    time_to_first = math.nan
-    while len(found) < n_solutions and time.perf_counter() < deadline:
-        stats["rounds"] += 1
-        candidates = sampler.sample(batch_size - n_backup, generator=generator)
-        if n_backup:
-            candidates = torch.cat([candidates, backup.sample(n_backup, generator=generator)])
-        if stats["rounds"] == 1 and options.raw_check:
-            # How good is the model itself? Check some of its draws before any refinement.
-            raw = candidates[: options.raw_check]
-            stats["raw_checked"] = len(raw)
-            stats["raw_collision_free"] = int(world.verify(raw, include_world=avoid, scene=scene).sum())
-        stats["sampled"] += len(candidates)
-        error = (robot.tip_position(candidates) - target).norm(dim=1)
-        closest = torch.topk(error, min(top_k, len(error)), largest=False).indices
-        wanted = max(4, 2 * (n_solutions - len(found)))
-        refined = refine(robot, candidates[closest], target, refine_options, spheres, field, deadline, enough=wanted)
-        converged = refined.error <= options.position_tolerance
-        stats["converged"] += int(converged.sum())
-        q_ok, error_ok, contact = refined.q[converged], refined.error[converged], refined.contact[converged]
-        stats["clear"] += int((contact == 0).sum())
-        if len(q_ok) == 0:
-            continue
-        rank = (q_ok - seed).norm(dim=1) if seed is not None else error_ok
-        # Candidates the sphere model sees clear go first: they are the likeliest to pass.
-        order = torch.argsort(rank + (contact > 0).to(rank.dtype) * 1e3)
-        # Check lazily, best-ranked first, in chunks: a request for a few answers pays for a few checks.
-        position = 0
-        while position < len(order) and len(found) < n_solutions and time.perf_counter() < deadline:
-            chunk = order[position : position + wanted]
-            position += len(chunk)
-            stats["checked"] += len(chunk)
-            valid = world.verify(q_ok[chunk], include_world=avoid, scene=scene)
-            for i in chunk[torch.from_numpy(valid)].tolist():
-                q = q_ok[i]
-                if found and torch.stack(found).sub(q).norm(dim=1).min() <= options.distinct_threshold:
-                    continue
-                stats["verified"] += 1
-                found.append(q)
-                found_errors.append(float(error_ok[i]))
-                if len(found) == 1:
-                    time_to_first = time.perf_counter() - start
-                if len(found) >= n_solutions:
-                    break
-    if found:
-        order = torch.argsort(torch.stack(found).sub(seed).norm(dim=1) if seed is not None else torch.tensor(found_errors))
-        return result(
-            Status.SUCCESS,
-            f"{len(found)} of {n_solutions} solutions in {time.perf_counter() - start:.3f} s (scene {scene.version})",
-            [found[i] for i in order],
-            [found_errors[i] for i in order],
-            time_to_first,
-        )
-    if stats["converged"] == 0:
-        return result(Status.NOT_CONVERGED, f"no candidate converged to {options.position_tolerance * 1000:.1f} mm in {budget_s:.3f} s ({stats['sampled']} sampled)")
-    return result(
-        Status.NO_COLLISION_FREE,
-        f"all {stats['checked']} checked of {stats['converged']} converged candidates collide on the robot's meshes "
-        f"({stats['sampled']} sampled in {budget_s:.3f} s, scene {scene.version})",
-    )
+    if isinstance(model, AutoregressiveGMM):
+        prior, posterior = model, None
+    else:
+        prior = fallback.prior if isinstance(fallback, TargetConditioned) else fallback
+        posterior = model
+        if prior is None:
+            raise InvalidInputError("a posterior needs the prior as fallback")
+    request = SolveRequest(target, n_solutions, budget_s, seed, posterior, options.avoid_collisions, options.raw_check)
+    return solve_batch([request], world, prior, options, generator)[0]
