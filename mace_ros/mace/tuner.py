@@ -106,9 +106,21 @@ class MaceTuner:
     def cancel(self) -> None:
         self._cancel.set()
 
-    def tune(self, model: nn.Module, score_fn: ScoreFn, on_progress: Callable[[Progress], None] | None = None) -> TuneResult:
-        """Tune a copy of `model`: any nn.Module with `sample(n, generator)` and a differentiable `log_prob(x)`."""
+    def tune(
+        self,
+        model: nn.Module,
+        score_fn: ScoreFn,
+        on_progress: Callable[[Progress], None] | None = None,
+        pause: Callable[[], None] | None = None,
+    ) -> TuneResult:
+        """Tune a copy of `model`: any nn.Module with `sample(n, generator)` and a differentiable `log_prob(x)`.
+
+        `pause()` is called before each iteration and each Adam step; it may block, e.g. while a
+        server has requests to answer: tuning then yields the interpreter to them. Time spent
+        paused counts against the time budget.
+        """
         cfg = self.config
+        pause = pause or _no_pause
         tuned = copy.deepcopy(model).train()
         reference = model if cfg.objective == "is" else None  # p(x; theta_0) for the IS weights
         optimizer = torch.optim.Adam(tuned.parameters(), lr=cfg.lr, fused=True)
@@ -123,6 +135,9 @@ class MaceTuner:
             if cfg.max_iterations and iteration >= cfg.max_iterations:
                 break
             if cfg.time_budget_s > 0 and time.perf_counter() - start >= cfg.time_budget_s:
+                break
+            pause()
+            if self._cancel.is_set():
                 break
             x = tuned.sample(cfg.n_samples, generator=gen)
             iteration += 1
@@ -144,9 +159,9 @@ class MaceTuner:
                 reached = True
                 break
             if cfg.objective == "mace":
-                self._fit_elite(tuned, optimizer, x[elite])
+                self._fit_elite(tuned, optimizer, x[elite], pause)
             else:
-                self._fit_importance_weighted(tuned, reference, optimizer, x, scores.score)
+                self._fit_importance_weighted(tuned, reference, optimizer, x, scores.score, pause)
         return TuneResult(
             tuned.eval(), iteration, time.perf_counter() - start, success, mean_score, reached, self._cancel.is_set(), history
         )
@@ -189,21 +204,28 @@ class MaceTuner:
             evaluate(missing)
         return elite, delta, valid[subset].float().mean().item(), score[subset].mean().item(), best_error
 
-    def _fit_elite(self, tuned: nn.Module, optimizer: torch.optim.Optimizer, elite: torch.Tensor) -> None:
+    def _fit_elite(self, tuned: nn.Module, optimizer: torch.optim.Optimizer, elite: torch.Tensor, pause: Callable[[], None]) -> None:
         """Eq. 3: maximise sum over samples with S >= delta of log p(x; theta), M Adam steps."""
         for _ in range(self.config.steps_per_iteration):
+            pause()
             optimizer.zero_grad(set_to_none=True)
             (-tuned.log_prob(elite).mean()).backward()
             optimizer.step()
 
     def _fit_importance_weighted(
-        self, tuned: nn.Module, reference: nn.Module, optimizer: torch.optim.Optimizer, x: torch.Tensor, score: torch.Tensor
+        self, tuned: nn.Module, reference: nn.Module, optimizer: torch.optim.Optimizer, x: torch.Tensor, score: torch.Tensor,
+        pause: Callable[[], None],
     ) -> None:
         """Eq. 2: (1/N) sum p(x;theta_0)/p(x;theta_{t-1}) S(x) log p(x;theta), x ~ p(x;theta_{t-1})."""
         with torch.no_grad():
             log_w = reference.log_prob(x) - tuned.log_prob(x)
             weight = torch.exp(log_w.clamp(max=30.0)) * score  # clamp: keep one outlier from overflowing
         for _ in range(self.config.steps_per_iteration):
+            pause()
             optimizer.zero_grad(set_to_none=True)
             (-(weight * tuned.log_prob(x)).mean()).backward()
             optimizer.step()
+
+
+def _no_pause() -> None:
+    """The default `pause`: never wait."""
