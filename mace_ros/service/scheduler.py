@@ -1,0 +1,194 @@
+"""One solver thread fed by an earliest-deadline-first queue.
+
+Why one thread: on two cores, solves running in many executor threads fight over the interpreter
+lock; each gets a sliver of compute for its wall-clock budget, none converges, and all overrun their
+deadlines. Here requests wait in a heap ordered by deadline and a single worker runs them (in
+batches of up to `max_batch`, earliest first, so a solver that serves several targets in one pass
+can take every waiting request at once). A request that can no longer start in time is answered at
+once by a second, mostly sleeping thread, never late; the worker's `run` gives each request the time
+left to its deadline, so work for a request whose deadline passed stops.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+class Ticket:
+    """One request in the queue: its payload, absolute deadline (`time.monotonic()`) and, once done, its outcome."""
+
+    def __init__(self, payload: Any, deadline: float):
+        self.payload = payload
+        self.deadline = deadline
+        self.submitted = time.monotonic()
+        self.outcome: Any = None
+        self._done = threading.Event()
+        self._lock = threading.Lock()
+        self._callbacks: list[Callable[[Any], None]] = []
+
+    def finish(self, outcome: Any) -> bool:
+        """Record the outcome and run the done callbacks in this thread; later calls are ignored."""
+        with self._lock:
+            if self._done.is_set():
+                return False
+            self.outcome = outcome
+            self._done.set()
+            callbacks, self._callbacks = self._callbacks, []
+        for callback in callbacks:
+            _call(callback, outcome)
+        return True
+
+    def add_done_callback(self, callback: Callable[[Any], None]) -> None:
+        """`callback(outcome)` from the thread that finishes the ticket, or at once if it is done."""
+        with self._lock:
+            if not self._done.is_set():
+                self._callbacks.append(callback)
+                return
+        _call(callback, self.outcome)
+
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    def wait(self, timeout: float | None = None) -> Any:
+        """The outcome; raises TimeoutError if it is not there within `timeout` seconds."""
+        if not self._done.wait(timeout):
+            raise TimeoutError("the request was not answered in time")
+        return self.outcome
+
+
+def _call(callback: Callable[[Any], None], outcome: Any) -> None:
+    try:
+        callback(outcome)
+    except Exception:  # one failing listener must not stop the others or the worker
+        log.exception("a request's done callback failed")
+
+
+class DeadlineScheduler:
+    """Earliest deadline first, one worker.
+
+    `run(batch)` solves the tickets of a batch and finishes each; `expire(ticket, cause)` is the
+    outcome of a ticket that cannot start before its deadline (`min_start_s` or less left).
+    """
+
+    def __init__(
+        self,
+        run: Callable[[Sequence[Ticket]], None],
+        expire: Callable[[Ticket, str], Any],
+        min_start_s: float = 0.005,
+        max_batch: int = 1,
+        name: str = "mace-solver",
+    ):
+        if max_batch < 1 or min_start_s < 0:
+            raise ValueError("max_batch must be >= 1 and min_start_s >= 0")
+        self._run, self._expire = run, expire
+        self.min_start_s, self.max_batch = min_start_s, max_batch
+        self._heap: list[tuple[float, int, Ticket]] = []
+        self._order = itertools.count()
+        self._cv = threading.Condition()
+        self._running = 0
+        self._closed = False
+        self._threads = [
+            threading.Thread(target=self._work, name=name, daemon=True),
+            threading.Thread(target=self._reap, name=f"{name}-deadlines", daemon=True),
+        ]
+        for thread in self._threads:
+            thread.start()
+
+    def submit(self, payload: Any, deadline: float) -> Ticket:
+        ticket = Ticket(payload, deadline)
+        with self._cv:
+            if self._closed:
+                ticket.finish(self._expire(ticket, "the server is shutting down"))
+                return ticket
+            heapq.heappush(self._heap, (deadline, next(self._order), ticket))
+            self._cv.notify_all()
+        return ticket
+
+    @property
+    def busy(self) -> bool:
+        """Requests are waiting or being solved."""
+        with self._cv:
+            return bool(self._heap) or self._running > 0
+
+    def wait_idle(self, stop: threading.Event | None = None, timeout: float | None = None) -> bool:
+        """Block while requests wait or run (background work yields to them); False if `stop` or `timeout` ended it."""
+        end = None if timeout is None else time.monotonic() + timeout
+        with self._cv:
+            while self._heap or self._running:
+                if (stop is not None and stop.is_set()) or self._closed:
+                    return False
+                left = 0.05 if end is None else min(0.05, end - time.monotonic())
+                if left <= 0:
+                    return False
+                self._cv.wait(left)  # woken when a batch ends; the timeout re-checks `stop`
+        return True
+
+    @staticmethod
+    def _cause(ticket: Ticket, now: float) -> str:
+        return f"could not start before its deadline: waited {(now - ticket.submitted) * 1000:.0f} ms for the solver"
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while not self._heap and not self._closed:
+                    self._cv.wait()
+                if self._closed:
+                    return
+                now = time.monotonic()
+                batch, late = [], []
+                while self._heap and len(batch) < self.max_batch:
+                    ticket = heapq.heappop(self._heap)[2]
+                    (late if ticket.deadline - now < self.min_start_s else batch).append(ticket)
+                causes = [self._cause(t, now) for t in late]
+                self._running = len(batch)
+            for ticket, cause in zip(late, causes):
+                ticket.finish(self._expire(ticket, cause))
+            try:
+                if batch:
+                    self._run(batch)
+            except Exception as error:  # a bug in one solve must not take the worker down
+                log.exception("solve failed")
+                for ticket in batch:
+                    ticket.finish(self._expire(ticket, f"internal error: {type(error).__name__}: {error}"))
+            finally:
+                with self._cv:
+                    self._running = 0
+                    self._cv.notify_all()
+
+    def _reap(self) -> None:
+        """Answer queued tickets whose deadline is too close to start them; sleep until the next one."""
+        while True:
+            with self._cv:
+                if self._closed:
+                    return
+                now = time.monotonic()
+                expired = []
+                while self._heap and self._heap[0][0] - now < self.min_start_s:
+                    expired.append(heapq.heappop(self._heap)[2])
+                causes = [self._cause(t, now) for t in expired]
+                if not expired:
+                    wake = self._heap[0][0] - self.min_start_s - now if self._heap else None
+                    self._cv.wait(wake)
+                    continue
+            for ticket, cause in zip(expired, causes):
+                ticket.finish(self._expire(ticket, cause))
+
+    def close(self) -> None:
+        """Answer what is queued (the server is going away) and stop both threads."""
+        with self._cv:
+            self._closed = True
+            pending = [entry[2] for entry in self._heap]
+            self._heap.clear()
+            self._cv.notify_all()
+        for ticket in pending:
+            ticket.finish(self._expire(ticket, "the server is shutting down"))
+        for thread in self._threads:
+            thread.join(timeout=5)

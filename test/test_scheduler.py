@@ -1,0 +1,162 @@
+"""The deadline scheduler alone (no solver): earliest deadline first, expiry on time, batches, idleness."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from mace_ros.service.scheduler import DeadlineScheduler, Ticket
+
+
+class Recorder:
+    """A `run` that records the order of payloads and holds the worker while `gate` is closed."""
+
+    def __init__(self):
+        self.order: list = []
+        self.batches: list[list] = []
+        self.gate = threading.Event()
+        self.gate.set()
+
+    def run(self, batch):
+        self.batches.append([t.payload for t in batch])
+        self.gate.wait(5)
+        for ticket in batch:
+            self.order.append(ticket.payload)
+            ticket.finish(("done", ticket.payload, time.monotonic()))
+
+
+def expire(ticket: Ticket, cause: str):
+    return ("expired", cause, time.monotonic())
+
+
+@pytest.fixture()
+def recorder():
+    return Recorder()
+
+
+def make(recorder, **kwargs) -> DeadlineScheduler:
+    return DeadlineScheduler(recorder.run, expire, **kwargs)
+
+
+def test_earliest_deadline_runs_first(recorder):
+    s = make(recorder)
+    try:
+        recorder.gate.clear()
+        now = time.monotonic()
+        blocker = s.submit("blocker", now + 5)
+        time.sleep(0.05)  # the worker holds the blocker
+        tickets = [s.submit(name, now + offset) for name, offset in (("late", 3.0), ("soon", 1.0), ("middle", 2.0))]
+        recorder.gate.set()
+        for t in [blocker, *tickets]:
+            assert t.wait(5)[0] == "done"
+        assert recorder.order == ["blocker", "soon", "middle", "late"]
+    finally:
+        s.close()
+
+
+def test_a_request_that_cannot_start_in_time_is_answered_at_its_deadline_not_later(recorder):
+    s = make(recorder, min_start_s=0.01)
+    try:
+        recorder.gate.clear()
+        now = time.monotonic()
+        s.submit("blocker", now + 10)
+        time.sleep(0.05)
+        starved = s.submit("starved", time.monotonic() + 0.1)
+        kind, cause, at = starved.wait(2)
+        assert kind == "expired" and "could not start before its deadline" in cause
+        assert at <= starved.deadline, "answered after its deadline"
+        assert at >= starved.deadline - 0.01 - 0.02, "answered long before it had to give up"
+        assert "starved" not in recorder.order
+        recorder.gate.set()
+    finally:
+        s.close()
+
+
+def test_already_late_requests_never_reach_the_solver(recorder):
+    s = make(recorder, min_start_s=0.05)
+    try:
+        t = s.submit("late", time.monotonic() + 0.01)
+        assert t.wait(2)[0] == "expired"
+        assert recorder.order == []
+    finally:
+        s.close()
+
+
+def test_batches_take_the_earliest_waiting_requests(recorder):
+    s = make(recorder, max_batch=2)
+    try:
+        recorder.gate.clear()
+        now = time.monotonic()
+        s.submit("blocker", now + 5)
+        time.sleep(0.05)
+        tickets = [s.submit(name, now + offset) for name, offset in (("c", 3.0), ("a", 1.0), ("b", 2.0))]
+        recorder.gate.set()
+        for t in tickets:
+            t.wait(5)
+        assert recorder.batches == [["blocker"], ["a", "b"], ["c"]]
+    finally:
+        s.close()
+
+
+def test_wait_idle_blocks_while_requests_wait_or_run(recorder):
+    s = make(recorder)
+    try:
+        assert s.wait_idle(timeout=0.1) and not s.busy
+        recorder.gate.clear()
+        s.submit("work", time.monotonic() + 5)
+        time.sleep(0.02)
+        assert s.busy
+        assert not s.wait_idle(timeout=0.1)
+        stop = threading.Event()
+        stop.set()
+        assert not s.wait_idle(stop)
+        threading.Timer(0.1, recorder.gate.set).start()
+        start = time.monotonic()
+        assert s.wait_idle(timeout=5)
+        assert 0.05 < time.monotonic() - start < 1.0
+    finally:
+        s.close()
+
+
+def test_a_failing_run_answers_its_batch_and_the_worker_lives():
+    calls = []
+
+    def run(batch):
+        calls.append(len(batch))
+        if len(calls) == 1:
+            raise RuntimeError("boom")
+        for t in batch:
+            t.finish("ok")
+
+    s = DeadlineScheduler(run, lambda t, cause: cause)
+    try:
+        first = s.submit("x", time.monotonic() + 5)
+        assert "internal error: RuntimeError: boom" in first.wait(5)
+        assert s.submit("y", time.monotonic() + 5).wait(5) == "ok"
+    finally:
+        s.close()
+
+
+def test_done_callbacks_run_once_even_when_added_late(recorder):
+    s = make(recorder)
+    try:
+        t = s.submit("x", time.monotonic() + 5)
+        seen = []
+        t.add_done_callback(seen.append)
+        t.wait(5)
+        t.add_done_callback(seen.append)
+        assert len(seen) == 2 and seen[0] is seen[1]
+        assert not t.finish("again") and t.outcome is seen[0]
+    finally:
+        s.close()
+
+
+def test_close_answers_what_waits():
+    s = DeadlineScheduler(lambda batch: time.sleep(0.2), lambda t, cause: cause)
+    s.submit("running", time.monotonic() + 5)
+    time.sleep(0.05)
+    queued = s.submit("queued", time.monotonic() + 5)
+    s.close()
+    assert queued.wait(1) == "the server is shutting down"
