@@ -1,5 +1,6 @@
 # Parameters of the mace_ros IK server (`ik_server`). Every one has the same default in code;
-# empty strings mean "the shipped one".
+# empty strings mean "the shipped one". All but robot_config, base_link, tip_link, prior_checkpoint,
+# prior_precision and device can be changed while the node runs (`ros2 param set`).
 mace_ik_server:
   ros__parameters:
     robot_config: ""            # robot description extras (config/panda.yaml)
@@ -11,10 +12,11 @@ mace_ik_server:
     device: cpu                 # or cuda
     torch_threads: 2
     position_tolerance: 0.001   # m
-    collision_padding: 0.01     # m, clearance every answer keeps from obstacles
+    collision_padding: 0.0      # m, clearance every answer keeps from obstacles (0 as in MoveIt)
     default_timeout: 0.1        # s, used when a request's timeout is zero
     max_solutions: 256
     cache_size: 16              # tuned posteriors kept (LRU), keyed by (scene version, target)
+    tune_queue_size: 2          # tune goals that may wait behind the running one; more are refused
     static_frames: [""]         # "name x y z": a frame whose origin is at (x, y, z) in the base frame
     mace:
       n_samples: 256

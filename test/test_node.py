@@ -1,7 +1,7 @@
 """End to end: `ik_server` as a real subprocess, driven through real rclpy clients.
 
-Every answer is judged independently: FK for the error, python-fcl (not PyBullet) for collisions,
-the official limits for the joints.
+Every answer is judged by the independent oracle (Pinocchio + Coal on the official description,
+sharing no code with the node): limits, tip error, collisions.
 """
 
 from __future__ import annotations
@@ -13,22 +13,23 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from geometry_msgs.msg import Point, PointStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import SolidPrimitive
 
+from mace_ros.bench.oracle import ARM_JOINTS, Oracle
 from mace_ros.bench.scenes import load_scene
 from mace_ros.paths import executable
 from mace_ros.ros.client import IKClient, ServerProcess, box_object, scene_objects
-from mace_ros.world.exact import ExactChecker
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 from mace_ros_interfaces.msg import CollisionObject, MoveItErrorCodes
 
 pytestmark = pytest.mark.timeout(300)
 PADDING = 0.01
-SUCCEEDED, CANCELED = 4, 5
+SUCCEEDED, CANCELED, ABORTED = 4, 5, 6
 FREE_TARGET = (0.5, 0.1, 0.4)
 
 
@@ -54,20 +55,12 @@ def client(server):
     assert proc.alive(), "the node died"
 
 
-@pytest.fixture(scope="module")
-def judge(robot):
-    return ExactChecker(robot, padding=0.0)
-
-
-def check_valid(robot, judge, names, positions, target, obstacles=()):
-    """The independent verdict on one answer: limits, FK error, FCL collisions."""
-    assert list(names) == list(robot.spec.joint_names)
-    q = torch.tensor(list(positions), dtype=torch.float32)
-    assert robot.within_limits(q).all()
-    assert (robot.tip_position(q)[0] - torch.tensor(target)).norm() <= 1e-3
-    judge.set_obstacles(list(obstacles))
-    assert not judge.collides(q)[0]
-    return q
+def check_valid(names, positions, target, obstacles=()):
+    """The independent oracle's verdict on one answer: official limits, tip error, collisions."""
+    assert list(names) == list(ARM_JOINTS)
+    q = np.array(list(positions), dtype=float)
+    assert Oracle(obstacles).valid(q, target), (q, target)
+    return torch.tensor(q, dtype=torch.float32)
 
 
 def test_ros2_run_layout(monkeypatch):
@@ -84,27 +77,27 @@ def test_ros2_run_layout(monkeypatch):
     assert (Path(get_package_prefix("mace_ros_interfaces")) / "share" / "mace_ros_interfaces" / "package.xml").is_file()
 
 
-def test_free_space_answers_are_valid(client, robot, judge):
+def test_free_space_answers_are_valid(client):
     r = client.compute_ik(FREE_TARGET, timeout=0.5)
     assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
-    check_valid(robot, judge, r.solution.joint_state.name, r.solution.joint_state.position, FREE_TARGET)
+    check_valid(r.solution.joint_state.name, r.solution.joint_state.position, FREE_TARGET)
     s = client.sample_ik(FREE_TARGET, num_solutions=8, timeout=0.5)
     assert s.error_code.val == MoveItErrorCodes.SUCCESS and len(s.solutions) == 8
-    qs = torch.stack([check_valid(robot, judge, js.name, js.position, FREE_TARGET) for js in s.solutions])
+    qs = torch.stack([check_valid(js.name, js.position, FREE_TARGET) for js in s.solutions])
     assert torch.cdist(qs, qs).add(torch.eye(8) * 10).min() > 0.05
     assert len(s.position_errors) == 8 and max(s.position_errors) <= 1e-3
 
 
 def test_timeout_is_honoured(client):
     start = time.perf_counter()
-    r = client.sample_ik(FREE_TARGET, num_solutions=200, timeout=0.15)
+    r = client.sample_ik(FREE_TARGET, num_solutions=256, timeout=0.1)
     elapsed = time.perf_counter() - start
-    assert r.error_code.val == MoveItErrorCodes.SUCCESS and 0 < len(r.solutions) < 200
-    assert "of 200" in r.error_code.message
-    assert elapsed < 0.15 + 0.25
+    assert r.error_code.val == MoveItErrorCodes.SUCCESS and 0 < len(r.solutions) < 256
+    assert "of 256" in r.error_code.message
+    assert elapsed < 0.1 + 0.05
 
 
-def test_scene_from_topic_messages_and_answers_follow_edits(client, robot, judge):
+def test_scene_from_topic_messages_and_answers_follow_edits(client, robot):
     # Both a volatile and a transient-local publisher reach the node.
     latched = client.node.create_publisher(CollisionObject, "/collision_object",
                                            QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
@@ -117,12 +110,11 @@ def test_scene_from_topic_messages_and_answers_follow_edits(client, robot, judge
     wait_for(lambda: client.scene_version() == v0 + 2)
     obstacles = [Obstacle("block", Pose(tuple(elbow)), (Primitive("box", (0.12, 0.12, 0.12)),)),
                  Obstacle("plate", Pose((-0.5, -0.5, 0.05)), (Primitive("box", (0.3, 0.3, 0.02)),))]
-    judge.set_obstacles(obstacles)
-    assert judge.collides(q_free)[0], "the block must sit on the old answer's elbow"
+    assert Oracle(obstacles).collides(q_free.double().numpy()), "the block must sit on the old answer's elbow"
     around = client.sample_ik(FREE_TARGET, num_solutions=4, timeout=1.0)
     assert around.error_code.val == MoveItErrorCodes.SUCCESS, around.error_code.message
     for js in around.solutions:
-        check_valid(robot, judge, js.name, js.position, FREE_TARGET, obstacles)
+        check_valid(js.name, js.position, FREE_TARGET, obstacles)
     # Move the block onto the target: no answer, and the message says why.
     client.collision_pub.publish(box_object("block", [], FREE_TARGET, operation=CollisionObject.MOVE))
     wait_for(lambda: client.scene_version() == v0 + 3)
@@ -144,7 +136,7 @@ def test_apply_service_is_atomic(client):
     assert ok.success and ok.scene_version == v0 + 1
 
 
-def test_tune_action_feedback_cancel_and_tuned_sampling(client, robot, judge):
+def test_tune_action_feedback_cancel_and_tuned_sampling(client):
     scene = load_scene("wall")
     assert client.apply(scene_objects(scene.obstacles)).success
     target = scene.targets[1].tolist()
@@ -173,7 +165,7 @@ def test_tune_action_feedback_cancel_and_tuned_sampling(client, robot, judge):
     assert tuned_rate > prior_rate + 0.1, (tuned_rate, prior_rate)
     wall = [Obstacle("wall", scene.obstacles[0].pose, scene.obstacles[0].primitives)]
     for js in tuned.solutions:
-        check_valid(robot, judge, js.name, js.position, target, wall)
+        check_valid(js.name, js.position, target, wall)
     accepted, status, result = client.tune(target, time_budget=20.0, cancel_after=1.0)
     assert accepted and status == CANCELED and result.error_code.val == MoveItErrorCodes.PREEMPTED
 
@@ -199,7 +191,7 @@ def test_services_answer_while_tuning(client):
     assert outcome["r"][1] == SUCCEEDED
 
 
-def test_goal_topic_publishes_verified_solutions(client, robot, judge):
+def test_goal_topic_publishes_verified_solutions(client):
     n_before = len(client.solutions)
     goal = PointStamped()
     goal.header.frame_id = "panda_link0"
@@ -210,7 +202,7 @@ def test_goal_topic_publishes_verified_solutions(client, robot, judge):
     assert (msg.target.x, msg.target.y, msg.target.z) == pytest.approx((0.45, -0.2, 0.35))
     assert len(msg.solutions) >= 1 and 0 <= msg.success_rate <= 1 and msg.scene_version == client.scene_version()
     for js in msg.solutions:
-        check_valid(robot, judge, js.name, js.position, (0.45, -0.2, 0.35))
+        check_valid(js.name, js.position, (0.45, -0.2, 0.35))
 
 
 def _primitive(kind, dims):
@@ -263,11 +255,11 @@ def test_bad_ik_requests_get_the_right_code(client, server, name):
     assert server[0].alive()
 
 
-def test_static_frame_offset_and_sample_ik_limits(client, robot, judge):
+def test_static_frame_offset_and_sample_ik_limits(client, robot):
     # 'table' is configured at (0.5, 0, 0.2) in the base frame.
     r = client.compute_ik((0.0, 0.1, 0.2), frame_id="table", timeout=0.5)
     assert r.error_code.val == MoveItErrorCodes.SUCCESS
-    check_valid(robot, judge, r.solution.joint_state.name, r.solution.joint_state.position, (0.5, 0.1, 0.4))
+    check_valid(r.solution.joint_state.name, r.solution.joint_state.position, (0.5, 0.1, 0.4))
     assert client.sample_ik(FREE_TARGET, num_solutions=257).error_code.val == MoveItErrorCodes.FAILURE
     assert client.sample_ik(FREE_TARGET, num_solutions=0).error_code.val == MoveItErrorCodes.FAILURE
     inside = client.apply([box_object("b", [0.2] * 3, FREE_TARGET)])
@@ -323,3 +315,148 @@ def test_bad_goal_messages_are_rejected_and_the_node_lives(client, server):
     time.sleep(0.5)
     assert server[0].alive()
     assert client.compute_ik(FREE_TARGET, timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS
+
+
+def set_parameters(client, **values):
+    """`ros2 param set` through a real rclpy client of the node's parameter service: [(successful, reason)]."""
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    service = client.node.create_client(SetParameters, "/mace_ik_server/set_parameters")
+    try:
+        assert service.wait_for_service(timeout_sec=10)
+        request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
+        return [(r.successful, r.reason) for r in client.call(service, request).results]
+    finally:
+        client.node.destroy_client(service)
+
+
+def test_runtime_parameter_changes_are_validated_and_applied(client):
+    assert set_parameters(client, max_solutions=8) == [(True, "")]
+    try:
+        r = client.sample_ik(FREE_TARGET, num_solutions=9, timeout=0.3)
+        assert r.error_code.val == MoveItErrorCodes.FAILURE and "[1, 8]" in r.error_code.message
+        assert client.sample_ik(FREE_TARGET, num_solutions=8, timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS
+    finally:
+        assert set_parameters(client, max_solutions=256) == [(True, "")]
+    (ok, reason), = set_parameters(client, position_tolerance=-1.0)
+    assert not ok and "position_tolerance must be > 0" in reason
+    (ok, reason), = set_parameters(client, **{"mace.quantile": 0.001})
+    assert not ok and "quantile" in reason
+    (ok, reason), = set_parameters(client, device="cuda")
+    assert not ok and "launch only" in reason
+    (ok, reason), = set_parameters(client, robot_config="/elsewhere.yaml")
+    assert not ok and "launch only" in reason
+    (ok, reason), = set_parameters(client, default_timeout=1)  # an integer for a double
+    assert not ok and reason
+    # A new frame is usable at once, and a bad one leaves the old list in place.
+    assert set_parameters(client, static_frames=["table 0.5 0.0 0.2", "shelf 0.0 0.5 0.0"]) == [(True, "")]
+    assert client.compute_ik((0.5, -0.4, 0.4), frame_id="shelf", timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS
+    (ok, reason), = set_parameters(client, static_frames=["broken 1 2"])
+    assert not ok and "name x y z" in reason
+    assert client.compute_ik((0.0, 0.1, 0.2), frame_id="table", timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS
+
+
+def test_a_padding_change_applies_to_the_next_answer(client):
+    """With 5 cm padding, no answer touches the slab grown by 2.8 cm per side (inside the 5 cm shell at
+    its corners too: 2.8 * sqrt(3) < 5)."""
+    center, size = (0.5, 0.1, 0.27), (0.3, 0.3, 0.02)  # 12 cm below the target: a hand pointing down comes close
+    grown = Obstacle("slab", Pose(center), (Primitive("box", tuple(d + 2 * 0.028 for d in size)),))
+    assert client.apply([box_object("slab", list(size), center)]).success
+    assert set_parameters(client, collision_padding=0.05) == [(True, "")]
+    try:
+        r = client.sample_ik(FREE_TARGET, num_solutions=16, timeout=1.0)  # at 0 padding about 1 in 5 would touch
+        assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
+        oracle = Oracle([grown])
+        for js in r.solutions:
+            assert not oracle.collides(np.array(list(js.position))), "an answer inside the new padding"
+    finally:
+        assert set_parameters(client, collision_padding=0.0) == [(True, "")]
+
+
+def test_concurrent_requests_are_answered_by_their_deadline(client):
+    """Six clients at once, 0.1 s each: none answered later than timeout + 50 ms (DDS and this process
+    included); what the solver could not start in time is TIMED_OUT with the cause."""
+    import threading
+
+    results, lock = [], threading.Lock()
+
+    def run(k: int) -> None:
+        for i in range(5):
+            start = time.perf_counter()
+            if k % 2:
+                r = client.sample_ik((0.5, 0.1 + 0.02 * i, 0.4), num_solutions=4, timeout=0.1)
+            else:
+                r = client.compute_ik((0.5, 0.1 + 0.02 * i, 0.4), timeout=0.1)
+            with lock:
+                results.append((time.perf_counter() - start, r.error_code))
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    latencies = sorted(t for t, _ in results)
+    assert latencies[-1] < 0.1 + 0.05, latencies[-5:]
+    codes = [c.val for _, c in results]
+    assert set(codes) <= {MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT, MoveItErrorCodes.NO_IK_SOLUTION}
+    assert all("could not start before its deadline" in c.message for _, c in results if c.val == MoveItErrorCodes.TIMED_OUT)
+    assert codes.count(MoveItErrorCodes.SUCCESS) >= 6
+
+
+def test_sample_ik_names_the_scene_version(client):
+    assert client.apply([box_object("crate", [0.1, 0.1, 0.1], [-0.5, 0.5, 0.1])]).success
+    version = client.scene_version()
+    r = client.sample_ik(FREE_TARGET, num_solutions=2, timeout=0.5)
+    assert r.error_code.val == MoveItErrorCodes.SUCCESS and r.scene_version == version
+    assert f"verified in scene {version}" in client.compute_ik(FREE_TARGET, timeout=0.5).error_code.message
+
+
+def test_tune_queue_is_bounded_and_waiting_goals_hold_no_executor_thread(client):
+    """Five long goals: one runs, tune_queue_size (2) wait, the others end at once with the reason
+    (three, if a re-tune of an earlier ~/goal holds the tuner); meanwhile the services answer as fast
+    as ever (no executor thread waits for a goal)."""
+    handles = [client.send_tune((0.5, 0.1 + 0.01 * k, 0.4), time_budget=30.0) for k in range(5)]
+    assert all(h.accepted for h in handles)
+    results = [h.get_result_async() for h in handles]
+    wait_for(lambda: sum(f.done() for f in results) >= 2, timeout=20)
+    time.sleep(0.5)
+    refused = [f.result() for f in results if f.done()]
+    assert len(refused) in (2, 3)
+    for outcome in refused:
+        assert outcome.status == ABORTED and outcome.result.error_code.val == MoveItErrorCodes.FAILURE
+        assert "tune queue full" in outcome.result.error_code.message
+    pings = []
+    for _ in range(5):
+        start = time.perf_counter()
+        client.scene_version()
+        pings.append(time.perf_counter() - start)
+    assert sorted(pings)[2] < 0.1, pings
+    assert client.compute_ik(FREE_TARGET, timeout=0.3).error_code.val == MoveItErrorCodes.SUCCESS
+    for handle, future in zip(handles, results):
+        if not future.done():
+            client.wait(handle.cancel_goal_async(), 10)
+    statuses = [client.wait(f, 20).status for f in results]
+    assert statuses.count(CANCELED) == 5 - len(refused) and statuses.count(ABORTED) == len(refused)
+
+
+def test_unreachable_tune_is_refused_before_tuning(client):
+    accepted, status, result = client.tune((2.0, 0.0, 0.5), time_budget=5.0)
+    assert accepted and status == ABORTED
+    assert result.error_code.val == MoveItErrorCodes.NO_IK_SOLUTION and "unreachable" in result.error_code.message
+    assert result.iterations == 0
+
+
+@pytest.mark.parametrize("args, message", [
+    (["-p", "max_solutions:=abc"], "parameter max_solutions must be of type integer"),
+    (["-p", "position_tolerance:=-1.0"], "position_tolerance must be > 0"),
+    (["-p", "static_frames:=['table 1 2']"], "name x y z"),
+])
+def test_bad_parameters_at_launch_give_one_line(args, message):
+    proc = ServerProcess(["--ros-args", *args])
+    try:
+        proc.process.wait(timeout=60)
+    finally:
+        out = proc.stop()
+    assert proc.process.returncode == 2
+    assert message in out and "Traceback" not in out, out

@@ -1,22 +1,43 @@
-"""IKService without ROS: cache keyed by scene version, worker-thread jobs, supersede and cancel."""
+"""IKService without ROS: deadlines under concurrent requests, scene edits during solves, the tune
+queue, tuning that yields to requests, no tuned model kept alive by finished jobs."""
 
+from __future__ import annotations
+
+import gc
+import threading
 import time
+import weakref
 
+import numpy as np
 import pytest
 import torch
 
+from mace_ros.bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError
+from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace import TunerConfig
-from mace_ros.service.ik_service import IKService, JobState, ServiceConfig, TuneJob
-from mace_ros.world.shapes import box
+from mace_ros.service.ik_service import (
+    IKService,
+    JobState,
+    ServiceConfig,
+    TuneJob,
+    TuneQueueFullError,
+    UnreachableTargetError,
+)
+from mace_ros.world.collision import AddObject
+from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
 
+pytestmark = pytest.mark.timeout(300)
 TARGET = torch.tensor([0.5, 0.1, 0.4])
+FAR = torch.tensor([2.0, 0.0, 0.5])
+LATE_MARGIN = 0.02  # an answer may come this long after its timeout (the issue's bound)
 
 
 @pytest.fixture()
 def service(world, prior):
     # No early stop (rate 0): in free space the prior is already collision-free and would stop at once.
-    config = ServiceConfig(tuner=TunerConfig(n_samples=64, time_budget_s=1.0), default_time_budget_s=1.0, default_target_success_rate=0.0)
+    config = ServiceConfig(tuner=TunerConfig(n_samples=64, time_budget_s=1.0), default_time_budget_s=1.0,
+                           default_target_success_rate=0.0, tune_queue_size=1)
     s = IKService(world, prior, config)
     yield s
     s.shutdown()
@@ -24,17 +45,13 @@ def service(world, prior):
 
 def test_tuned_posterior_is_cached_per_scene_version_and_dropped_on_change(service):
     job = service.submit(TuneJob(TARGET, service.tuner_config(0.5), "action"))
-    assert job.wait(30) and job.result is not None and job.result.iterations > 0
+    assert job.wait(30) and job.result is not None and job.result.iterations > 0 and job.result.cached
     assert service.posterior_for(TARGET) is not None
-    _, source = service.solve(TARGET, timeout_s=0.3)
-    assert "tuned posterior" in source
-    _, source = service.solve(TARGET, timeout_s=0.3, use_tuned=False)
-    assert source == "prior"
+    assert "tuned posterior" in service.solve(TARGET, timeout_s=0.3).source
+    assert service.solve(TARGET, timeout_s=0.3, use_tuned=False).source == "prior"
     service.apply([])  # no change: the cache stays
     assert service.posterior_for(TARGET) is not None
-    service.world.add(box("far", (0.1, 0.1, 0.1), (-0.6, -0.6, 0.1)))
-    service.apply([])
-    service.clear()
+    service.apply([AddObject(box("far", (0.1, 0.1, 0.1), (-0.6, -0.6, 0.1)))])
     assert service.posterior_for(TARGET) is None
 
 
@@ -46,10 +63,11 @@ def test_newer_goal_supersedes_and_cancel_stops(service):
     assert first.wait(30) and second.wait(30)
     assert first.cancel_requested and not second.cancel_requested
     assert second.result is not None and second.state is JobState.DONE
+    assert done == [first, second]
     long = service.submit(TuneJob(TARGET, service.tuner_config(30.0), "action"))
     time.sleep(0.3)
-    long.cancel()
-    assert long.wait(5) and long.result.cancelled
+    service.cancel(long)
+    assert long.wait(5) and long.result.cancelled and not long.result.cached
 
 
 def test_requests_are_validated(service):
@@ -63,3 +81,151 @@ def test_requests_are_validated(service):
         service.tuner_config(time_budget_s=-2)
     with pytest.raises(InvalidInputError):
         service.tuner_config(target_success_rate=1.5)
+
+
+def test_concurrent_requests_are_answered_by_their_deadline(service):
+    """Eight clients at once, 0.1 s each: no answer later than timeout + 20 ms; those the solver could
+    not start in time are TIMED_OUT with that cause, the rest were solved."""
+    timeout, latencies, answers = 0.1, [], []
+    lock = threading.Lock()
+
+    def client(k: int) -> None:
+        for i in range(6):
+            target = TARGET + torch.tensor([0.0, 0.02 * ((k + i) % 5), 0.0])
+            ticket = service.submit_solve(target, 1 + (k % 2) * 3, timeout)
+            answer = ticket.wait(5)
+            with lock:
+                latencies.append(time.monotonic() - ticket.submitted)
+                answers.append(answer)
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(answers) == 48
+    assert max(latencies) <= timeout + LATE_MARGIN, sorted(latencies)[-5:]
+    timed_out = [a for a in answers if a.result is None]
+    assert all("could not start before its deadline" in a.timed_out for a in timed_out)
+    assert sum(a.ok for a in answers) >= 12, "the solver should still answer a good share"
+    assert len(timed_out) >= 1, "eight clients on one solver must overflow a 0.1 s deadline"
+
+
+def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(service, robot):
+    """A wall flips between two places while requests run; each answer is judged by the independent
+    oracle in the scene it names."""
+    walls = {
+        "right": Obstacle("wall", Pose((0.3, -0.3, 0.4)), (Primitive("box", (0.6, 0.02, 0.8)),)),
+        "left": Obstacle("wall", Pose((0.3, 0.3, 0.4)), (Primitive("box", (0.6, 0.02, 0.8)),)),
+    }
+    oracles = {name: Oracle([wall]) for name, wall in walls.items()}
+    scene_of: dict[int, str] = {}
+    apply_times: list[float] = []
+    stop = threading.Event()
+
+    def churn() -> None:
+        i = 0
+        while not stop.is_set():
+            name = ("left", "right")[i % 2]
+            start = time.monotonic()
+            scene_of[service.apply([AddObject(walls[name])])] = name
+            apply_times.append(time.monotonic() - start)
+            i += 1
+            time.sleep(0.02)
+
+    scene_of[service.apply([AddObject(walls["right"])])] = "right"
+    driver = threading.Thread(target=churn)
+    driver.start()
+    answered = 0
+    try:
+        for i in range(24):
+            target = (0.5, -0.15 + 0.3 * (i % 4) / 3, 0.4)
+            answer = service.solve(torch.tensor(target), 2, 0.15)
+            if answer.result is None or not answer.ok:
+                continue
+            answered += 1
+            oracle = oracles[scene_of[answer.scene_version]]
+            for q in answer.result.solutions.double().numpy():
+                assert oracle.valid(q, target), (answer.scene_version, q)
+    finally:
+        stop.set()
+        driver.join()
+    assert answered >= 6
+    assert len(scene_of) >= 10, "the scene should have changed many times meanwhile"
+    assert np.percentile(apply_times, 99) < 0.05, "scene edits must not wait behind solves"
+
+
+def test_tune_queue_is_bounded_and_cancelling_a_queued_job_frees_its_place(service):
+    running = service.submit(TuneJob(TARGET, service.tuner_config(20.0), "action"))
+    waiting = service.submit(TuneJob(TARGET, service.tuner_config(20.0), "action"))
+    with pytest.raises(TuneQueueFullError, match="tune queue full"):
+        service.submit(TuneJob(TARGET, service.tuner_config(1.0), "action"))
+    # A ~/goal job supersedes goals only and is always taken.
+    goal = service.submit_goal(TARGET)
+    start = time.monotonic()
+    service.cancel(waiting)
+    assert waiting.wait(1) and time.monotonic() - start < 0.5, "a queued job is answered at once"
+    assert waiting.result is None and waiting.cancelled
+    replacement = service.submit(TuneJob(TARGET, service.tuner_config(1.0), "action"))
+    for job in (running, goal, replacement):
+        service.cancel(job)
+    assert running.wait(5) and goal.wait(5) and replacement.wait(5)
+
+
+def test_unreachable_targets_are_refused_before_tuning(service):
+    with pytest.raises(UnreachableTargetError, match="unreachable"):
+        service.submit(TuneJob(FAR, service.tuner_config(1.0), "action"))
+    with pytest.raises(UnreachableTargetError, match="unreachable"):
+        service.submit_goal(FAR)
+    assert not service.scheduler.busy and service._current is None and not service._queue
+
+
+def test_tuning_pauses_while_requests_wait(service):
+    """Requests for 256 distinct solutions each hold the solver for a while: the tuner makes no progress meanwhile."""
+    stamps: list[float] = []
+    job = service.submit(TuneJob(TARGET, service.tuner_config(6.0), "action", on_progress=lambda p: stamps.append(time.monotonic())))
+    deadline = time.monotonic() + 10
+    while not stamps and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert stamps, "the job never started"
+    start = time.monotonic()
+    tickets = [service.submit_solve(TARGET + torch.tensor([0.0, 0.05 * k, 0.0]), 256, 1.0 + k) for k in range(3)]
+    answers = [t.wait(10) for t in tickets]
+    end = time.monotonic()
+    service.cancel(job)
+    assert job.wait(5)
+    assert all(a.result is not None for a in answers) and end - start > 0.5
+    during = [t for t in stamps if start + 0.2 < t < end - 0.05]
+    assert not during, f"{len(during)} tuning iterations ran while a request was being solved"
+
+
+def test_finished_jobs_and_evicted_posteriors_free_the_tuned_model(service):
+    """No reference cycle keeps a tuned model: with the collector off, eviction frees it."""
+    gc.collect()
+    gc.disable()
+    try:
+        progress = []
+        job = service.submit(TuneJob(TARGET, service.tuner_config(0.3), "action", on_progress=progress.append))
+        assert job.wait(30) and job.result.cached
+        assert job.on_progress is None and job.on_done is None
+        model = weakref.ref(service.posterior_for(TARGET).model)
+        service.apply([AddObject(box("elsewhere", (0.1, 0.1, 0.1), (-0.6, 0.6, 0.1)))])  # drops the cache
+        assert model() is None, gc.get_referrers(model()) if model() is not None else ""
+    finally:
+        gc.enable()
+
+
+def test_reconfigure_applies_to_later_requests(service):
+    service.reconfigure(ServiceConfig(max_solutions=4, tune_queue_size=0))
+    with pytest.raises(InvalidInputError):
+        service.solve(TARGET, n_solutions=5)
+    running = service.submit(TuneJob(TARGET, service.tuner_config(20.0), "action"))  # starts at once: no wait
+    with pytest.raises(TuneQueueFullError):
+        service.submit(TuneJob(TARGET, service.tuner_config(1.0), "action"))
+    service.cancel(running)
+    assert running.wait(5)
+    with pytest.raises(InvalidInputError):
+        service.reconfigure(ServiceConfig(max_solutions=0))
+    service.reconfigure(ServiceConfig(solve=SolveOptions(position_tolerance=1e-4)))
+    answer = service.solve(TARGET, 4, 0.5)
+    assert answer.ok and float(answer.result.errors.max()) <= 1e-4

@@ -126,28 +126,33 @@ class IKClient:
         """An empty apply changes nothing and returns the current version."""
         return self.apply([]).scene_version
 
-    def tune(self, position: Sequence[float], time_budget: float = 0.0, max_iterations: int = 0, target_success_rate: float = 0.0,
-             feedback: list | None = None, cancel_after: float | None = None, frame_id: str = "panda_link0", timeout: float = 120.0):
-        """Send a tune goal and wait: returns (accepted, status, result)."""
+    def send_tune(self, position: Sequence[float], time_budget: float = 0.0, max_iterations: int = 0, target_success_rate: float = 0.0,
+                  feedback: list | None = None, frame_id: str = "panda_link0", timeout: float = 30.0):
+        """Send a tune goal and return its goal handle once the server has accepted or rejected it."""
         goal = Tune.Goal(max_iterations=max_iterations, time_budget=duration(time_budget), target_success_rate=target_success_rate)
         goal.target.header.frame_id = frame_id
         goal.target.point = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
         sent = self.tune_client.send_goal_async(goal, feedback_callback=(lambda m: feedback.append(m.feedback)) if feedback is not None else None)
-        handle = self._wait(sent, timeout)
+        return self.wait(sent, timeout)
+
+    def tune(self, position: Sequence[float], time_budget: float = 0.0, max_iterations: int = 0, target_success_rate: float = 0.0,
+             feedback: list | None = None, cancel_after: float | None = None, frame_id: str = "panda_link0", timeout: float = 120.0):
+        """Send a tune goal and wait: returns (accepted, status, result)."""
+        handle = self.send_tune(position, time_budget, max_iterations, target_success_rate, feedback, frame_id, timeout)
         if not handle.accepted:
             return False, None, None
         if cancel_after is not None:
             time.sleep(cancel_after)
-            self._wait(handle.cancel_goal_async(), timeout)
-        outcome = self._wait(handle.get_result_async(), timeout)
+            self.wait(handle.cancel_goal_async(), timeout)
+        outcome = self.wait(handle.get_result_async(), timeout)
         return True, outcome.status, outcome.result
 
     @staticmethod
-    def _wait(future, timeout: float):
+    def wait(future, timeout: float):
         done = threading.Event()
         future.add_done_callback(lambda _: done.set())
         if not done.wait(timeout):
-            raise TimeoutError("action did not answer in time")
+            raise TimeoutError("no answer in time")
         return future.result()
 
     def close(self) -> None:

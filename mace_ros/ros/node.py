@@ -1,33 +1,52 @@
 """`ik_server`: the rclpy node. A thin adapter from ROS interfaces to `IKService`.
 
-Each service has its own callback group and the node spins on a MultiThreadedExecutor, so requests
-are answered while a tuning job runs in the service's worker thread.
+No callback holds an executor thread while it waits: IK requests go to the service's solver thread
+(earliest deadline first) and tune goals to its tuning thread, and the callbacks await the answer as
+coroutines. So scene edits, pings and new requests are taken at once however many wait. Parameters
+are validated at launch (one line on stderr, no traceback) and on `ros2 param set`, where they are
+applied when the node can change them live and refused with the reason otherwise.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
 
 import rclpy
 import torch
 from geometry_msgs.msg import Point, PointStamped
-from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mace_ros.errors import InvalidInputError, MaceError, UnknownFrameError, UnknownObjectError
-from mace_ros.ik.solver import SolveOptions, SolveResult
+from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace import Progress, TunerConfig
 from mace_ros.paths import DEFAULT_PRIOR
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.ros.conversions import duration_to_seconds, edit_from_msg, joint_state, seed_from_joint_state
-from mace_ros.service.ik_service import IKService, ServiceConfig, TuneJob
+from mace_ros.service.ik_service import (
+    Answer,
+    IKService,
+    ServiceConfig,
+    TuneJob,
+    TuneQueueFullError,
+    UnreachableTargetError,
+)
+from mace_ros.service.scheduler import Ticket
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
 from mace_ros.world.shapes import Primitive
@@ -36,6 +55,32 @@ from mace_ros_interfaces.msg import CollisionObject, IKSolutions, MoveItErrorCod
 from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIK, SampleIK
 
 SOURCE = "mace_ik_server"
+
+# name: (default, why it cannot change while the node runs; "" = it can, and is applied at once)
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "robot_config": ("", "the robot model, collision world and prior are built from it"),
+    "base_link": ("panda_link0", "the kinematic chain is built for it"),
+    "tip_link": ("panda_hand", "the kinematic chain is built for it"),
+    "group_name": ("panda_arm", ""),
+    "prior_checkpoint": ("", "the prior is loaded once"),
+    "prior_precision": ("auto", "the prior's layers are cast once"),
+    "device": ("cpu", "every tensor and model lives on it"),
+    "torch_threads": (2, ""),
+    "position_tolerance": (0.001, ""),
+    "collision_padding": (0.0, ""),
+    "default_timeout": (0.1, ""),
+    "max_solutions": (256, ""),
+    "cache_size": (16, ""),
+    "tune_queue_size": (2, ""),
+    "goal_solutions": (8, ""),
+    "static_frames": ([""], ""),
+    "mace.n_samples": (256, ""),
+    "mace.quantile": (0.0625, ""),
+    "mace.steps_per_iteration": (4, ""),
+    "mace.learning_rate": (0.0005, ""),
+    "mace.default_time_budget": (3.0, ""),
+    "mace.default_target_success_rate": (0.95, ""),
+}
 
 
 def error_code(val: int, message: str) -> MoveItErrorCodes:
@@ -50,34 +95,80 @@ class RequestError(Exception):
         self.code = code
 
 
+@dataclass(frozen=True)
+class Settings:
+    """Everything the parameters decide that may change while the node runs."""
+
+    service: ServiceConfig
+    static_frames: dict[str, tuple[float, float, float]]
+    group_name: str
+    torch_threads: int
+    collision_padding: float
+
+
+def settings_from(p: dict[str, Any], base_link: str) -> Settings:
+    """Validate a full set of parameter values; InvalidInputError names the first bad one."""
+    checks = [
+        (p["collision_padding"] >= 0 and math.isfinite(p["collision_padding"]), "collision_padding must be a finite distance >= 0"),
+        (p["torch_threads"] >= 1, "torch_threads must be >= 1"),
+        (p["device"] == "cpu" or p["device"].startswith("cuda"), "device must be 'cpu' or 'cuda[:N]'"),
+        (p["prior_precision"] in ("auto", "float32", "bfloat16"), "prior_precision must be auto, float32 or bfloat16"),
+        (bool(p["group_name"]), "group_name must not be empty"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise InvalidInputError(message)
+    tuner = TunerConfig(
+        n_samples=p["mace.n_samples"], quantile=p["mace.quantile"], steps_per_iteration=p["mace.steps_per_iteration"],
+        lr=p["mace.learning_rate"], time_budget_s=p["mace.default_time_budget"],
+    )
+    service = ServiceConfig(
+        tuner=tuner,
+        default_time_budget_s=p["mace.default_time_budget"],
+        default_target_success_rate=p["mace.default_target_success_rate"],
+        default_timeout_s=p["default_timeout"],
+        max_solutions=p["max_solutions"],
+        cache_size=p["cache_size"],
+        solve=SolveOptions(position_tolerance=p["position_tolerance"]),
+        goal_solutions=p["goal_solutions"],
+        tune_queue_size=p["tune_queue_size"],
+    )
+    service.validate()
+    return Settings(service, parse_frames(p["static_frames"], base_link), p["group_name"], p["torch_threads"], p["collision_padding"])
+
+
+def parse_frames(entries: list[str], base_link: str) -> dict[str, tuple[float, float, float]]:
+    frames = {"": (0.0, 0.0, 0.0), base_link: (0.0, 0.0, 0.0)}
+    for entry in entries:
+        if not entry.strip():
+            continue
+        parts = entry.split()
+        if len(parts) != 4:
+            raise InvalidInputError(f"static_frames entry {entry!r} must be 'name x y z'")
+        try:
+            xyz = tuple(float(v) for v in parts[1:])
+        except ValueError:
+            raise InvalidInputError(f"static_frames entry {entry!r}: x y z must be numbers") from None
+        if not all(math.isfinite(v) for v in xyz):
+            raise InvalidInputError(f"static_frames entry {entry!r}: x y z must be finite")
+        frames[parts[0]] = xyz
+    return frames
+
+
 class IKServerNode(Node):
     def __init__(self, node_name: str = "mace_ik_server", **kwargs):
         super().__init__(node_name, **kwargs)
-        self._declare_parameters()
-        p = self._params()
-        torch.set_num_threads(max(1, int(p["torch_threads"])))
+        p = self._declare_parameters()
+        settings = settings_from(p, p["base_link"])
         robot_config = p["robot_config"] or str(DEFAULT_ROBOT_CONFIG)
         self.robot = RobotModel.from_config(robot_config, device=p["device"], base_link=p["base_link"], tip_link=p["tip_link"])
         prior = load_prior(p["prior_checkpoint"] or DEFAULT_PRIOR, self.robot.spec, device=p["device"]).set_precision(p["prior_precision"])
-        world = CollisionWorld(self.robot, padding=p["collision_padding"])
-        tuner = TunerConfig(
-            n_samples=p["mace.n_samples"], quantile=p["mace.quantile"], steps_per_iteration=p["mace.steps_per_iteration"],
-            lr=p["mace.learning_rate"], time_budget_s=p["mace.default_time_budget"],
-        )
-        self.config = ServiceConfig(
-            tuner=tuner,
-            default_time_budget_s=p["mace.default_time_budget"],
-            default_target_success_rate=p["mace.default_target_success_rate"],
-            default_timeout_s=p["default_timeout"],
-            max_solutions=p["max_solutions"],
-            cache_size=p["cache_size"],
-            solve=SolveOptions(position_tolerance=p["position_tolerance"]),
-            goal_solutions=p["goal_solutions"],
-        )
-        self.group_name = p["group_name"]
-        self.static_frames = self._parse_frames(p["static_frames"])
-        self.service = IKService(world, prior, self.config)
+        world = CollisionWorld(self.robot, padding=settings.collision_padding)
+        self.service = IKService(world, prior, settings.service)
+        self._apply(settings)
         self.rejected_messages = 0
+        self._action_jobs: dict[bytes, TuneJob] = {}  # goal id -> job, for cancel requests
+        self._jobs_lock = threading.Lock()
         self._warm_up()
 
         reliable_latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -90,14 +181,17 @@ class IKServerNode(Node):
             callback_group=scene_group,
         )
         self.create_subscription(PointStamped, "~/goal", self._on_goal, 10, callback_group=MutuallyExclusiveCallbackGroup())
-        self.create_service(GetPositionIK, "compute_ik", self._compute_ik, callback_group=ReentrantCallbackGroup())
-        self.create_service(SampleIK, "~/sample_ik", self._sample_ik, callback_group=ReentrantCallbackGroup())
-        self.create_service(ApplyCollisionObjects, "~/apply_collision_objects", self._apply, callback_group=scene_group)
+        requests = ReentrantCallbackGroup()
+        self.create_service(GetPositionIK, "compute_ik", self._compute_ik, callback_group=requests)
+        self.create_service(SampleIK, "~/sample_ik", self._sample_ik, callback_group=requests)
+        self.create_service(ApplyCollisionObjects, "~/apply_collision_objects", self._apply_objects, callback_group=scene_group)
         self.create_service(Trigger, "~/clear_scene", self._clear, callback_group=scene_group)
         self._action = ActionServer(
-            self, Tune, "~/tune", execute_callback=self._execute_tune, goal_callback=self._accept_tune,
-            cancel_callback=lambda _: CancelResponse.ACCEPT, callback_group=ReentrantCallbackGroup(),
+            self, Tune, "~/tune", execute_callback=self._execute_tune, cancel_callback=self._cancel_tune,
+            callback_group=ReentrantCallbackGroup(),
         )
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(lambda _: self._apply(settings_from(self._values(), self.robot.spec.base_link)))
         self.service.scene_listeners.append(lambda version: self._publish_markers())
         self._publish_markers()
         self.get_logger().info(
@@ -106,46 +200,45 @@ class IKServerNode(Node):
         )
 
     # ---- parameters --------------------------------------------------------------------------
-    def _declare_parameters(self) -> None:
-        defaults = {
-            "robot_config": "", "base_link": "panda_link0", "tip_link": "panda_hand", "group_name": "panda_arm",
-            "prior_checkpoint": "", "prior_precision": "auto", "device": "cpu", "torch_threads": 2, "position_tolerance": 0.001,
-            "collision_padding": 0.01, "default_timeout": 0.1, "max_solutions": 256, "cache_size": 16,
-            "static_frames": [""], "mace.n_samples": 256, "mace.quantile": 0.0625, "mace.steps_per_iteration": 4,
-            "mace.learning_rate": 0.0005, "mace.default_time_budget": 3.0, "mace.default_target_success_rate": 0.95,
-            "goal_solutions": 8,
-        }
-        for name, value in defaults.items():
-            self.declare_parameter(name, value)
+    def _declare_parameters(self) -> dict[str, Any]:
+        """Declare every parameter; a value of the wrong type is an InvalidInputError naming it."""
+        for name, (default, _) in PARAMETERS.items():
+            try:
+                self.declare_parameter(name, default)
+            except InvalidParameterTypeException:
+                raise InvalidInputError(
+                    f"parameter {name} must be of type {Parameter.Type.from_parameter_value(default).name.lower()} "
+                    f"(like its default {default!r})"
+                ) from None
+        return self._values()
 
-    def _params(self) -> dict:
-        p = {name: self.get_parameter(name).value for name in self._parameters}
-        checks = [
-            (p["position_tolerance"] > 0, "position_tolerance must be > 0"),
-            (p["collision_padding"] >= 0, "collision_padding must be >= 0"),
-            (p["default_timeout"] > 0, "default_timeout must be > 0"),
-            (1 <= p["max_solutions"] <= 100_000, "max_solutions must be in [1, 100000]"),
-            (p["cache_size"] >= 1, "cache_size must be >= 1"),
-            (p["mace.default_time_budget"] > 0, "mace.default_time_budget must be > 0"),
-            (0 <= p["mace.default_target_success_rate"] <= 1, "mace.default_target_success_rate must be in [0, 1]"),
-            (p["device"] == "cpu" or p["device"].startswith("cuda"), "device must be 'cpu' or 'cuda[:N]'"),
-            (p["prior_precision"] in ("auto", "float32", "bfloat16"), "prior_precision must be auto, float32 or bfloat16"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise InvalidInputError(f"parameter error: {message}")
-        return p
+    def _values(self) -> dict[str, Any]:
+        return {name: self.get_parameter(name).value for name in PARAMETERS}
 
-    def _parse_frames(self, entries: list[str]) -> dict[str, tuple[float, float, float]]:
-        frames = {"": (0.0, 0.0, 0.0), self.robot.spec.base_link: (0.0, 0.0, 0.0)}
-        for entry in entries:
-            if not entry.strip():
+    def _check_parameters(self, changes: list[Parameter]) -> SetParametersResult:
+        """Run-time changes: launch-only ones refused with the reason, the rest validated together."""
+        values = self._values()
+        for change in changes:
+            if change.name not in PARAMETERS:
                 continue
-            parts = entry.split()
-            if len(parts) != 4:
-                raise InvalidInputError(f"static_frames entry {entry!r} must be 'name x y z'")
-            frames[parts[0]] = tuple(float(v) for v in parts[1:])
-        return frames
+            fixed = PARAMETERS[change.name][1]
+            if fixed:
+                return SetParametersResult(successful=False, reason=f"{change.name} is read at launch only ({fixed}); restart the node to change it")
+            values[change.name] = change.value
+        try:
+            settings_from(values, self.robot.spec.base_link)
+        except InvalidInputError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply(self, settings: Settings) -> None:
+        """Make validated settings live: requests and jobs that start from now on see them."""
+        torch.set_num_threads(settings.torch_threads)
+        self.static_frames = settings.static_frames
+        self.group_name = settings.group_name
+        if settings.collision_padding != self.service.world.padding:
+            self.service.set_padding(settings.collision_padding)
+        self.service.reconfigure(settings.service)
 
     def _warm_up(self) -> None:
         """Pay one-off costs (optimiser imports, first allocations) before the first request."""
@@ -158,8 +251,9 @@ class IKServerNode(Node):
 
     # ---- conversions -------------------------------------------------------------------------
     def _to_base(self, frame_id: str) -> tuple[float, float, float]:
-        if frame_id in self.static_frames:
-            return self.static_frames[frame_id]
+        frames = self.static_frames
+        if frame_id in frames:
+            return frames[frame_id]
         raise UnknownFrameError(f"unknown frame {frame_id!r}: use {self.robot.spec.base_link!r} or one of the static_frames")
 
     def _target(self, frame_id: str, point: Point) -> torch.Tensor:
@@ -185,13 +279,40 @@ class IKServerNode(Node):
             raise RequestError(MoveItErrorCodes.FAILURE, f"negative timeout {seconds} s")
         return seconds
 
-    def _solve_code(self, result: SolveResult, source: str) -> MoveItErrorCodes:
+    @staticmethod
+    def _answer_code(answer: Answer) -> MoveItErrorCodes:
+        if answer.error:
+            return error_code(MoveItErrorCodes.FAILURE, f"internal error: {answer.error}")
+        if answer.result is None:
+            return error_code(MoveItErrorCodes.TIMED_OUT, f"timed out: {answer.timed_out} (scene {answer.scene_version})")
+        result = answer.result
         if result.ok:
-            return error_code(MoveItErrorCodes.SUCCESS, f"{result.message} from the {source}")
+            return error_code(MoveItErrorCodes.SUCCESS, f"{result.message} from the {answer.source}, verified in scene {answer.scene_version}")
         return error_code(MoveItErrorCodes.NO_IK_SOLUTION, f"no IK solution ({result.status.value}): {result.message}")
 
+    def _wait_for(self, ticket: Ticket | TuneJob, add_callback) -> Future:
+        """An rclpy future that a coroutine can await, done when a worker thread finishes `ticket`.
+
+        The executor polls awaiting coroutines only when it wakes, so the worker wakes it.
+        """
+        future = Future()
+        executor = self.executor
+
+        def done(outcome) -> None:
+            future.set_result(outcome)
+            if executor is not None:
+                executor.wake()
+
+        add_callback(done)
+        return future
+
+    async def _solve(self, target: torch.Tensor, n: int, timeout_s: float, received: float, **options) -> Answer:
+        ticket = self.service.submit_solve(target, n, timeout_s, received=received, **options)
+        return await self._wait_for(ticket, ticket.add_done_callback)
+
     # ---- services ----------------------------------------------------------------------------
-    def _compute_ik(self, request: GetPositionIK.Request, response: GetPositionIK.Response) -> GetPositionIK.Response:
+    async def _compute_ik(self, request: GetPositionIK.Request, response: GetPositionIK.Response) -> GetPositionIK.Response:
+        received = time.monotonic()
         ik = request.ik_request
         try:
             if ik.group_name not in ("", self.group_name):
@@ -206,37 +327,39 @@ class IKServerNode(Node):
             pose = ik.pose_stamped_vector[0] if ik.pose_stamped_vector else ik.pose_stamped
             target = self._target(pose.header.frame_id, pose.pose.position)
             seed = self._seed(ik.robot_state.joint_state)
-            result, source = self.service.solve(
-                target, 1, self._timeout(ik.timeout), avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed
-            )
-            response.error_code = self._solve_code(result, source)
-            if result.ok:
-                response.solution.joint_state = joint_state(self.robot.spec.joint_names, result.solutions[0], self.get_clock().now().to_msg())
+            answer = await self._solve(target, 1, self._timeout(ik.timeout), received,
+                                       avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed)
+            response.error_code = self._answer_code(answer)
+            if answer.ok:
+                response.solution.joint_state = joint_state(self.robot.spec.joint_names, answer.result.solutions[0], self.get_clock().now().to_msg())
         except RequestError as error:
             response.error_code = error_code(error.code, str(error))
         except MaceError as error:
             response.error_code = error_code(MoveItErrorCodes.FAILURE, str(error))
         return response
 
-    def _sample_ik(self, request: SampleIK.Request, response: SampleIK.Response) -> SampleIK.Response:
+    async def _sample_ik(self, request: SampleIK.Request, response: SampleIK.Response) -> SampleIK.Response:
+        received = time.monotonic()
         try:
             n = request.num_solutions
-            if n < 1 or n > self.config.max_solutions:
-                raise RequestError(MoveItErrorCodes.FAILURE, f"num_solutions must be in [1, {self.config.max_solutions}] (max_solutions), got {n}")
+            limit = self.service.config.max_solutions
+            if n < 1 or n > limit:
+                raise RequestError(MoveItErrorCodes.FAILURE, f"num_solutions must be in [1, {limit}] (max_solutions), got {n}")
             target = self._target(request.target.header.frame_id, request.target.point)
             seed = self._seed(request.seed.joint_state)
-            result, source = self.service.solve(
-                target, n, self._timeout(request.timeout), avoid_collisions=request.avoid_collisions,
-                use_tuned=request.use_tuned, seed_q=seed, raw_check=16,
-            )
-            stamp = self.get_clock().now().to_msg()
-            response.solutions = [joint_state(self.robot.spec.joint_names, q, stamp) for q in result.solutions]
-            response.position_errors = [float(e) for e in result.errors]
-            code = self._solve_code(result, source)
-            s = result.stats
-            code.message += (f" [sampled {s.get('sampled', 0)}, raw collision-free {s.get('raw_collision_free', 0)}/"
-                             f"{s.get('raw_checked', 0)}, converged {s.get('converged', 0)}, checked {s.get('checked', 0)}, "
-                             f"collision-free {s.get('collision_free', 0)}]")
+            answer = await self._solve(target, n, self._timeout(request.timeout), received, avoid_collisions=request.avoid_collisions,
+                                       use_tuned=request.use_tuned, seed_q=seed, raw_check=16)
+            response.scene_version = answer.scene_version
+            code = self._answer_code(answer)
+            if answer.result is not None:
+                result = answer.result
+                stamp = self.get_clock().now().to_msg()
+                response.solutions = [joint_state(self.robot.spec.joint_names, q, stamp) for q in result.solutions]
+                response.position_errors = [float(e) for e in result.errors]
+                s = result.stats
+                code.message += (f" [sampled {s.get('sampled', 0)}, raw collision-free {s.get('raw_collision_free', 0)}/"
+                                 f"{s.get('raw_checked', 0)}, converged {s.get('converged', 0)}, checked {s.get('checked', 0)}, "
+                                 f"verified {s.get('verified', 0)}]")
             response.error_code = code
         except RequestError as error:
             response.error_code = error_code(error.code, str(error))
@@ -247,7 +370,7 @@ class IKServerNode(Node):
     def _edits(self, objects) -> list:
         return [edit_from_msg(o, self._to_base) for o in objects]
 
-    def _apply(self, request: ApplyCollisionObjects.Request, response: ApplyCollisionObjects.Response):
+    def _apply_objects(self, request: ApplyCollisionObjects.Request, response: ApplyCollisionObjects.Response):
         try:
             version = self.service.apply(self._edits(request.objects))
             response.success, response.message = True, f"applied {len(request.objects)} objects"
@@ -279,19 +402,22 @@ class IKServerNode(Node):
             self.get_logger().warning(f"rejected ~/goal #{self.rejected_messages}: {error}")
 
     def _publish_goal_solutions(self, job: TuneJob) -> None:
-        if job.result is None or job.cancelled or job.scene_version != self.service.scene_version:
+        """Runs in the tuning thread when a goal job ends; it may block there on the solve."""
+        if job.result is None or job.cancelled or not job.result.cached:
             return  # superseded, or the scene changed meanwhile: the re-tune will publish
-        result, _ = self.service.solve(job.target, self.config.goal_solutions, self.config.default_timeout_s * 5)
+        answer = self.service.solve(job.target, self.service.config.goal_solutions, self.service.config.default_timeout_s * 5)
+        if answer.result is None or answer.scene_version != job.scene_version:
+            return
         msg = IKSolutions()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.header.frame_id = self.robot.spec.base_link
         msg.target = Point(x=float(job.target[0]), y=float(job.target[1]), z=float(job.target[2]))
-        msg.solutions = [joint_state(self.robot.spec.joint_names, q) for q in result.solutions]
-        msg.position_errors = [float(e) for e in result.errors]
+        msg.solutions = [joint_state(self.robot.spec.joint_names, q) for q in answer.result.solutions]
+        msg.position_errors = [float(e) for e in answer.result.errors]
         msg.success_rate = float(job.result.success_rate)
-        msg.scene_version = job.scene_version
+        msg.scene_version = answer.scene_version
         self.solutions_pub.publish(msg)
-        self._publish_markers(result.solutions)
+        self._publish_markers(answer.result.solutions)
 
     def _tune_request(self, goal: Tune.Goal) -> tuple[torch.Tensor, TunerConfig]:
         target = self._target(goal.target.header.frame_id, goal.target.point)
@@ -302,54 +428,78 @@ class IKServerNode(Node):
             raise RequestError(MoveItErrorCodes.FAILURE, str(error)) from None
         return target, config
 
-    def _accept_tune(self, goal: Tune.Goal) -> GoalResponse:
-        try:
-            self._tune_request(goal)
-        except RequestError as error:
-            self.get_logger().warning(f"rejected tune goal: {error}")
-            return GoalResponse.REJECT
-        return GoalResponse.ACCEPT
+    def _feedback(self, goal_handle):
+        """The job's progress callback: it holds the goal handle only, never the job."""
 
-    def _execute_tune(self, goal_handle) -> Tune.Result:
-        result = Tune.Result()
-        try:
-            target, config = self._tune_request(goal_handle.request)
-        except RequestError as error:
-            goal_handle.abort()
-            result.error_code = error_code(error.code, str(error))
-            return result
-
-        def progress(p: Progress) -> None:
-            if goal_handle.is_cancel_requested:
-                job.cancel()
-                return
+        def publish(p: Progress) -> None:
             goal_handle.publish_feedback(
                 Tune.Feedback(iteration=p.iteration, success_rate=p.success_rate, elite_threshold=p.elite_threshold,
                               best_position_error=p.best_error if math.isfinite(p.best_error) else -1.0)
             )
 
-        job = TuneJob(target, config, "action", on_progress=progress)
-        self.service.submit(job)
-        while not job.wait(0.05):
-            if goal_handle.is_cancel_requested:
-                job.cancel()
-        tuned = job.result
+        return publish
+
+    def _cancel_tune(self, goal_handle) -> CancelResponse:
+        with self._jobs_lock:
+            job = self._action_jobs.get(bytes(goal_handle.goal_id.uuid))
+        if job is not None:
+            self.service.cancel(job)
+        return CancelResponse.ACCEPT
+
+    async def _execute_tune(self, goal_handle) -> Tune.Result:
+        """Every goal is accepted and ends with a result that says what happened (a refusal included)."""
+        result = Tune.Result()
+        key = bytes(goal_handle.goal_id.uuid)
+        try:
+            target, config = self._tune_request(goal_handle.request)
+            job = TuneJob(target, config, "action", on_progress=self._feedback(goal_handle))
+            with self._jobs_lock:
+                self._action_jobs[key] = job
+            self.service.submit(job)
+        except (RequestError, UnreachableTargetError, TuneQueueFullError) as error:
+            with self._jobs_lock:
+                self._action_jobs.pop(key, None)
+            code = getattr(error, "code", MoveItErrorCodes.NO_IK_SOLUTION if isinstance(error, UnreachableTargetError) else MoveItErrorCodes.FAILURE)
+            self.get_logger().warning(f"refused tune goal: {error}")
+            goal_handle.abort()
+            result.error_code = error_code(code, str(error))
+            return result
+        try:
+            if goal_handle.is_cancel_requested:  # a cancel that came before the job was registered
+                self.service.cancel(job)
+            await self._wait_for(job, job.add_done_callback)
+        finally:
+            with self._jobs_lock:
+                self._action_jobs.pop(key, None)
+        return self._tune_result(goal_handle, job, result)
+
+    def _tune_result(self, goal_handle, job: TuneJob, result: Tune.Result) -> Tune.Result:
+        summary = job.result
+        if summary is not None:
+            result.success_rate, result.mean_score = summary.success_rate, summary.mean_score
+            result.iterations, result.elapsed_s = summary.iterations, summary.elapsed_s
         if job.error:
             goal_handle.abort()
-            result.error_code = error_code(MoveItErrorCodes.FAILURE, job.error)
+            result.error_code = error_code(MoveItErrorCodes.FAILURE, f"tuning failed: {job.error}")
             return result
-        if goal_handle.is_cancel_requested or job.cancel_requested:
-            goal_handle.canceled()
+        if job.cancel_requested:
+            # The action server marks the goal CANCELING just after our cancel callback returns;
+            # the job may finish first. Wait for that transition (microseconds) before reporting.
+            until = time.monotonic() + 1.0
+            while not goal_handle.is_cancel_requested and time.monotonic() < until:
+                time.sleep(0.001)
+            if goal_handle.is_cancel_requested:
+                goal_handle.canceled()
+            else:
+                goal_handle.abort()
             result.error_code = error_code(MoveItErrorCodes.PREEMPTED, "tuning cancelled")
-            if tuned is not None:
-                result.iterations, result.elapsed_s = tuned.iterations, tuned.elapsed_s
             return result
-        result.success_rate, result.mean_score = tuned.success_rate, tuned.mean_score
-        result.iterations, result.elapsed_s = tuned.iterations, tuned.elapsed_s
-        if tuned.reached_target:
-            result.error_code = error_code(MoveItErrorCodes.SUCCESS, f"target success rate reached after {tuned.iterations} iterations")
+        cached = ("posterior cached" if summary.cached else
+                  "posterior not cached: the scene changed while tuning (send the goal again to tune for the new scene)")
+        if summary.reached_target:
+            result.error_code = error_code(MoveItErrorCodes.SUCCESS, f"target success rate reached after {summary.iterations} iterations; {cached}")
         else:
-            result.error_code = error_code(MoveItErrorCodes.TIMED_OUT, f"budget spent after {tuned.iterations} iterations; posterior cached")
+            result.error_code = error_code(MoveItErrorCodes.TIMED_OUT, f"budget spent after {summary.iterations} iterations; {cached}")
         goal_handle.succeed()
         return result
 
@@ -391,11 +541,14 @@ def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
     try:
         node = IKServerNode()
-    except MaceError as error:
+    except (MaceError, OSError) as error:  # bad parameters or files: one line, no traceback
         print(f"ik_server: {error}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    executor = MultiThreadedExecutor(num_threads=6)
+    # The solver thread computes while executor threads take requests and send answers: with the
+    # default 5 ms switch interval each hand-over of the interpreter lock can cost an answer 5 ms.
+    sys.setswitchinterval(0.001)
+    executor = MultiThreadedExecutor(num_threads=4)
     executor.add_node(node)
     try:
         executor.spin()

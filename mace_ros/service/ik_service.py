@@ -1,28 +1,43 @@
-"""The IK service without ROS: scene edits, IK requests, tuning jobs in a worker thread, posterior cache.
+"""The IK service without ROS: scene edits, IK requests, tuning jobs, posterior cache.
 
 The ROS node is a thin adapter over this class; everything here is testable with plain Python.
-Requests never block on tuning: jobs run one at a time in a worker thread on a copy of the prior,
-and their posteriors are cached per (scene version, target) in a bounded LRU cache.
+IK requests go to one solver thread in earliest-deadline-first order (`scheduler.py`): answered by
+their deadline, never late. Tuning jobs run one at a time in a second thread on a copy of the prior,
+pause while requests wait, and their posteriors are cached per (scene version, target) in a
+bounded LRU cache. Scene edits take effect at once; every answer names the scene version its
+solutions were verified in (the solver reads one published scene per solve).
 """
 
 from __future__ import annotations
 
+import logging
 import math
-import queue
 import threading
-from collections import OrderedDict
+import time
+from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import torch
 
-from mace_ros.errors import InvalidInputError
+from mace_ros.errors import InvalidInputError, MaceError
 from mace_ros.ik.score import IKScore, TargetConditioned
 from mace_ros.ik.solver import SolveOptions, SolveResult, solve
-from mace_ros.mace import MaceTuner, Progress, TunerConfig, TuneResult
+from mace_ros.mace import MaceTuner, Progress, TunerConfig
 from mace_ros.prior.model import AutoregressiveGMM
+from mace_ros.service.scheduler import DeadlineScheduler, Ticket
 from mace_ros.world.collision import CollisionWorld, Edit
+
+log = logging.getLogger(__name__)
+
+
+class UnreachableTargetError(MaceError):
+    """A target outside the arm's reach: no tuning can find an answer for it."""
+
+
+class TuneQueueFullError(MaceError):
+    """As many tuning jobs wait as the queue holds; the caller should retry later."""
 
 
 @dataclass(frozen=True)
@@ -37,6 +52,52 @@ class ServiceConfig:
     solve: SolveOptions = SolveOptions()
     goal_solutions: int = 8  # verified solutions published after a ~/goal job
     response_margin_s: float = 0.01  # of each request's timeout, reserved for sending the answer
+    # A request with less time than this left is answered TIMED_OUT instead of started: a solve needs
+    # about this long for its first verified answer, and the time goes to the next request instead.
+    min_solve_s: float = 0.015
+    tune_queue_size: int = 2  # tune (action) jobs that may wait behind the running one
+
+    def validate(self) -> None:
+        checks = [
+            (self.solve.position_tolerance > 0, "position_tolerance must be > 0"),
+            (self.default_timeout_s > 0, "default_timeout must be > 0"),
+            (1 <= self.max_solutions <= 100_000, "max_solutions must be in [1, 100000]"),
+            (self.cache_size >= 1, "cache_size must be >= 1"),
+            (self.goal_solutions >= 1, "goal_solutions must be >= 1"),
+            (self.tune_queue_size >= 0, "tune_queue_size must be >= 0"),
+            (self.default_time_budget_s > 0, "mace.default_time_budget must be > 0"),
+            (0 <= self.default_target_success_rate <= 1, "mace.default_target_success_rate must be in [0, 1]"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise InvalidInputError(message)
+        self.solve.validate()
+        self.tuner.validate()
+
+
+@dataclass(frozen=True)
+class IKRequest:
+    target: torch.Tensor
+    n_solutions: int
+    avoid_collisions: bool
+    use_tuned: bool
+    seed_q: torch.Tensor | None
+    raw_check: int
+
+
+@dataclass(frozen=True)
+class Answer:
+    """What one IK request got. `result` is None when it never ran: `timed_out` then says why."""
+
+    result: SolveResult | None
+    source: str  # which model answered
+    scene_version: int  # the scene every returned solution was verified in
+    timed_out: str = ""  # why it never ran (it could not start before its deadline)
+    error: str = ""  # an internal failure, logged
+
+    @property
+    def ok(self) -> bool:
+        return self.result is not None and self.result.ok
 
 
 class JobState(str, Enum):
@@ -45,9 +106,23 @@ class JobState(str, Enum):
     DONE = "done"
 
 
-@dataclass
+@dataclass(frozen=True)
+class TuneSummary:
+    """A finished job's figures; the tuned model itself lives only in the cache."""
+
+    iterations: int
+    elapsed_s: float
+    success_rate: float  # of the last batch
+    mean_score: float
+    reached_target: bool
+    cancelled: bool
+    cached: bool  # False when cancelled or when the scene changed while tuning
+
+
+@dataclass(eq=False)
 class TuneJob:
-    """A tuning request; `wait()` blocks until the worker has run (or dropped) it."""
+    """A tuning request. `on_progress` and `on_done` are dropped once it is done, so a finished job
+    holds no closure that could hold it (or a model) in a reference cycle."""
 
     target: torch.Tensor
     config: TunerConfig
@@ -56,23 +131,32 @@ class TuneJob:
     on_done: Callable[["TuneJob"], None] | None = None
     scene_version: int = -1
     state: JobState = JobState.QUEUED
-    result: TuneResult | None = None
+    result: TuneSummary | None = None
     error: str = ""
-    cancel_requested: bool = False
     _tuner: MaceTuner | None = None
+    _cancel: threading.Event = field(default_factory=threading.Event)
     _done: threading.Event = field(default_factory=threading.Event)
+    _waiters: list[Callable[["TuneJob"], None]] = field(default_factory=list)
+    _waiters_lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def cancel(self) -> None:
-        self.cancel_requested = True
-        if self._tuner is not None:
-            self._tuner.cancel()
-
-    def wait(self, timeout: float | None = None) -> bool:
-        return self._done.wait(timeout)
+    @property
+    def cancel_requested(self) -> bool:
+        return self._cancel.is_set()
 
     @property
     def cancelled(self) -> bool:
         return self.cancel_requested and (self.result is None or self.result.cancelled)
+
+    def wait(self, timeout: float | None = None) -> bool:
+        return self._done.wait(timeout)
+
+    def add_done_callback(self, callback: Callable[["TuneJob"], None]) -> None:
+        """`callback(job)` from the thread that finishes the job, or at once if it is done."""
+        with self._waiters_lock:
+            if not self._done.is_set():
+                self._waiters.append(callback)
+                return
+        callback(self)
 
 
 @dataclass
@@ -85,18 +169,39 @@ class Posterior:
 
 class IKService:
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, config: ServiceConfig = ServiceConfig()):
+        config.validate()
         self.world = world
         self.robot = world.robot
         self.prior = prior
-        self.config = config
+        self.config = config  # replaced whole by `reconfigure`; each request reads it once
         self._cache: OrderedDict[tuple, Posterior] = OrderedDict()
         self._cache_lock = threading.Lock()
-        self._jobs: queue.Queue[TuneJob | None] = queue.Queue()
+        # Tuning jobs: the queue, the running job and the latest ~/goal job change under one lock.
+        self._jobs_cv = threading.Condition()
+        self._queue: deque[TuneJob] = deque()
         self._current: TuneJob | None = None
         self._latest_goal: TuneJob | None = None
+        self._goal_on_done: Callable[[TuneJob], None] | None = None
+        self._closed = False
+        self.scene_listeners: list[Callable[[int], None]] = []
+        self.scheduler = DeadlineScheduler(self._run_batch, self._expired, min_start_s=config.min_solve_s)
         self._worker = threading.Thread(target=self._run_jobs, name="mace-tuner", daemon=True)
         self._worker.start()
-        self.scene_listeners: list[Callable[[int], None]] = []
+
+    def set_padding(self, padding: float) -> None:
+        """A new clearance from obstacles; cached posteriors were tuned for the old one and are dropped."""
+        self.world.set_padding(padding)
+        with self._cache_lock:
+            self._cache.clear()
+
+    def reconfigure(self, config: ServiceConfig) -> None:
+        """New settings for the requests and jobs that start from now on (one attribute swap)."""
+        config.validate()
+        self.config = config
+        self.scheduler.min_start_s = config.min_solve_s
+        with self._cache_lock:
+            while len(self._cache) > config.cache_size:
+                self._cache.popitem(last=False)
 
     # ---- scene -------------------------------------------------------------------------------
     @property
@@ -122,18 +227,20 @@ class IKService:
                 del self._cache[key]
         for listener in self.scene_listeners:
             listener(version)
-        goal = self._latest_goal
-        if goal is not None and goal.state is not JobState.QUEUED:
+        with self._jobs_cv:
+            goal = self._latest_goal
+            retune = goal is not None and goal.state is not JobState.QUEUED and not goal.cancel_requested
+        if retune:
             # What the last goal's posterior depended on changed: tune it again for the new scene.
-            self.submit_goal(goal.target, on_done=goal.on_done)
+            self.submit_goal(goal.target, on_done=self._goal_on_done)
 
     # ---- cache -------------------------------------------------------------------------------
     def _key(self, target: torch.Tensor, version: int) -> tuple:
         r = self.config.target_resolution
         return (version, *(round(float(v) / r) for v in target))
 
-    def posterior_for(self, target: torch.Tensor) -> Posterior | None:
-        key = self._key(target, self.world.version)
+    def posterior_for(self, target: torch.Tensor, version: int | None = None) -> Posterior | None:
+        key = self._key(target, self.world.version if version is None else version)
         with self._cache_lock:
             post = self._cache.get(key)
             if post is not None:
@@ -147,7 +254,7 @@ class IKService:
                 self._cache.popitem(last=False)
 
     # ---- IK ----------------------------------------------------------------------------------
-    def solve(
+    def submit_solve(
         self,
         target: torch.Tensor,
         n_solutions: int = 1,
@@ -156,22 +263,57 @@ class IKService:
         use_tuned: bool = True,
         seed_q: torch.Tensor | None = None,
         raw_check: int = 0,
-    ) -> tuple[SolveResult, str]:
-        """Solve with the best model for (scene, target); returns the result and which model answered."""
+        received: float | None = None,
+    ) -> Ticket:
+        """Queue a request; its ticket's outcome is an `Answer`, there by `received + timeout`.
+
+        `received` (`time.monotonic()`) is when the request arrived; the timeout counts from then.
+        Malformed requests raise InvalidInputError here, before they take a place in the queue.
+        """
         target = self.robot.as_point(target)
-        if n_solutions < 1 or n_solutions > self.config.max_solutions:
-            raise InvalidInputError(f"num_solutions must be in [1, {self.config.max_solutions}], got {n_solutions}")
+        config = self.config
+        if n_solutions < 1 or n_solutions > config.max_solutions:
+            raise InvalidInputError(f"num_solutions must be in [1, {config.max_solutions}], got {n_solutions}")
         if not math.isfinite(timeout_s) or timeout_s < 0:
             raise InvalidInputError(f"timeout must be a non-negative number of seconds, got {timeout_s}")
-        timeout = timeout_s or self.config.default_timeout_s
+        timeout = timeout_s or config.default_timeout_s
+        start = time.monotonic() if received is None else received
         # Keep a little of the timeout for the answer's trip back (serialisation, DDS).
-        budget = timeout - min(self.config.response_margin_s, 0.1 * timeout)
-        post = self.posterior_for(target) if use_tuned and avoid_collisions else None
+        deadline = start + timeout - min(config.response_margin_s, 0.1 * timeout)
+        request = IKRequest(target, n_solutions, avoid_collisions, use_tuned, seed_q, raw_check)
+        return self.scheduler.submit(request, deadline)
+
+    def solve(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, **options) -> Answer:
+        """`submit_solve` and wait for the answer (for callers that may block: tests, benchmarks, job hooks)."""
+        ticket = self.submit_solve(target, n_solutions, timeout_s, **options)
+        return ticket.wait(timeout_s + 60.0)
+
+    def _expired(self, ticket: Ticket, cause: str) -> Answer:
+        return Answer(None, "", self.world.version, timed_out=cause)
+
+    def _run_batch(self, batch: Sequence[Ticket]) -> None:
+        """The solver worker's step. Today one `solve` per request, each with the time left to its own
+        deadline; a multi-target solver would take the whole batch in one pass."""
+        for ticket in batch:
+            budget = ticket.deadline - time.monotonic()
+            if budget < self.scheduler.min_start_s:
+                ticket.finish(self._expired(ticket, "its deadline passed while the request before it was solved"))
+                continue
+            try:
+                answer = self._solve_now(ticket.payload, budget)
+            except Exception as error:  # a bug must cost one answer, not the worker
+                log.exception("solve failed")
+                answer = Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}")
+            ticket.finish(answer)
+
+    def _solve_now(self, request: IKRequest, budget: float) -> Answer:
+        post = self.posterior_for(request.target) if request.use_tuned and request.avoid_collisions else None
         model = post.model if post is not None else self.prior
         source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
-        options = replace(self.config.solve, avoid_collisions=avoid_collisions, raw_check=raw_check)
+        options = replace(self.config.solve, avoid_collisions=request.avoid_collisions, raw_check=request.raw_check)
         fallback = self.prior if post is not None else None
-        return solve(target, self.world, model, n_solutions, budget, seed_q, options, fallback=fallback), source
+        result = solve(request.target, self.world, model, request.n_solutions, budget, request.seed_q, options, fallback=fallback)
+        return Answer(result, source, result.scene_version)
 
     # ---- tuning ------------------------------------------------------------------------------
     def tuner_config(self, time_budget_s: float = 0.0, max_iterations: int = 0, target_success_rate: float = -1.0) -> TunerConfig:
@@ -191,61 +333,132 @@ class IKService:
         config.validate()
         return config
 
+    def check_reachable(self, target: torch.Tensor) -> torch.Tensor:
+        """The target as a point, or UnreachableTargetError when it lies beyond the arm's reach."""
+        target = self.robot.as_point(target)
+        spec = self.robot.spec
+        center = torch.tensor(spec.reach_center, dtype=target.dtype, device=target.device)
+        distance = float((target - center).norm())
+        if distance > spec.reach_radius:
+            raise UnreachableTargetError(
+                f"target is unreachable: {distance:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m"
+            )
+        return target
+
     def submit(self, job: TuneJob) -> TuneJob:
-        job.target = self.robot.as_point(job.target)
-        self._jobs.put(job)
+        """Queue a job; TuneQueueFullError when it would wait and `tune_queue_size` action jobs already do."""
+        job.target = self.check_reachable(job.target)
+        with self._jobs_cv:
+            queued = list(self._queue)
+            if self._current is None and queued:
+                queued = queued[1:]  # the worker is about to start it: it does not wait
+            waiting = sum(1 for j in queued if j.source == "action")
+            would_wait = bool(self._queue) or self._current is not None
+            if job.source == "action" and would_wait and waiting >= self.config.tune_queue_size:
+                raise TuneQueueFullError(
+                    f"tune queue full: {waiting} jobs wait behind the running one (tune_queue_size "
+                    f"{self.config.tune_queue_size}); retry later or cancel one"
+                )
+            self._enqueue(job)
         return job
 
     def submit_goal(self, target: torch.Tensor, on_done: Callable[[TuneJob], None] | None = None) -> TuneJob:
         """A ~/goal job: default budget and rate; supersedes (cancels) the previous goal job."""
-        previous = self._latest_goal
-        job = TuneJob(self.robot.as_point(target), self.tuner_config(), "goal", on_done=on_done)
-        self._latest_goal = job
-        if previous is not None and previous.state is not JobState.DONE:
-            previous.cancel()
-        return self.submit(job)
+        job = TuneJob(self.check_reachable(target), self.tuner_config(), "goal", on_done=on_done)
+        with self._jobs_cv:
+            previous, self._latest_goal, self._goal_on_done = self._latest_goal, job, on_done
+            dropped = previous is not None and self._cancel_locked(previous)
+            self._enqueue(job)
+        if dropped:
+            self._finish(previous)
+        return job
+
+    def _enqueue(self, job: TuneJob) -> None:
+        if self._closed:
+            raise InvalidInputError("the service is shutting down")
+        job.state = JobState.QUEUED
+        self._queue.append(job)
+        self._jobs_cv.notify_all()
+
+    def cancel(self, job: TuneJob) -> None:
+        """Stop a job: a queued one is finished at once, a running one stops after its current step."""
+        with self._jobs_cv:
+            dropped = self._cancel_locked(job)
+        if dropped:
+            self._finish(job)
+
+    def _cancel_locked(self, job: TuneJob) -> bool:
+        """Flag the job cancelled; True when it was still queued and has been taken out of the queue."""
+        job._cancel.set()
+        if job._tuner is not None:
+            job._tuner.cancel()
+        if job.state is JobState.QUEUED and job in self._queue:
+            self._queue.remove(job)
+            return True
+        return False
+
+    def _finish(self, job: TuneJob) -> None:
+        """Mark the job done and tell its listener; called without `_jobs_cv` held (listeners may block)."""
+        job.state = JobState.DONE
+        job._tuner = None
+        job.on_progress = None
+        on_done, job.on_done = job.on_done, None
+        with job._waiters_lock:
+            job._done.set()
+            waiters, job._waiters = job._waiters, []
+        for listener in ([on_done] if on_done is not None else []) + waiters:
+            try:
+                listener(job)
+            except Exception:  # a listener's failure must not take the worker down; it must be seen
+                log.exception("tune job listener failed")
 
     def _run_jobs(self) -> None:
         while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            if job.cancel_requested:
-                job.state = JobState.DONE
-                job._done.set()
-                continue
-            self._current = job
-            job.state = JobState.RUNNING
+            with self._jobs_cv:
+                while not self._queue and not self._closed:
+                    self._jobs_cv.wait()
+                if self._closed:
+                    return
+                job = self._queue.popleft()
+                job.state = JobState.RUNNING
+                job.scene_version = self.world.version
+                self._current = job
             try:
                 self._tune(job)
             except Exception as error:  # a failed job must never take the worker down
+                log.exception("tune job failed")
                 job.error = f"{type(error).__name__}: {error}"
-            finally:
+            with self._jobs_cv:
                 self._current = None
-                job.state = JobState.DONE
-                job._done.set()
-                if job.on_done is not None:
-                    try:
-                        job.on_done(job)
-                    except Exception:
-                        pass
+            self._finish(job)
 
     def _tune(self, job: TuneJob) -> None:
-        job.scene_version = self.world.version
         tuner = MaceTuner(job.config)
-        job._tuner = tuner
-        if job.cancel_requested:
-            tuner.cancel()
+        with self._jobs_cv:
+            job._tuner = tuner
+            if job.cancel_requested:
+                tuner.cancel()
         model = TargetConditioned(self.prior, job.target)
         score = IKScore(self.robot, self.world, job.target)
-        result = tuner.tune(model, score, job.on_progress)
-        job.result = result
-        if not result.cancelled and job.scene_version == self.world.version:
+        stop = job._cancel
+        result = tuner.tune(model, score, job.on_progress, pause=lambda: self.scheduler.wait_idle(stop))
+        cached = not result.cancelled and job.scene_version == self.world.version
+        if cached:
             self._store(job.target, Posterior(result.model, job.scene_version, result.success_rate, result.mean_score))
+        job.result = TuneSummary(result.iterations, result.elapsed_s, result.success_rate, result.mean_score,
+                                 result.reached_target, result.cancelled, cached)
 
     def shutdown(self) -> None:
-        current = self._current
-        if current is not None:
-            current.cancel()
-        self._jobs.put(None)
+        with self._jobs_cv:
+            self._closed = True
+            pending = list(self._queue)
+            self._queue.clear()
+            for job in pending:
+                job._cancel.set()
+            if self._current is not None:
+                self._cancel_locked(self._current)
+            self._jobs_cv.notify_all()
+        for job in pending:
+            self._finish(job)
+        self.scheduler.close()
         self._worker.join(timeout=5)
