@@ -17,6 +17,7 @@ mace_ik_server:
     max_solutions: 256
     cache_size: 16              # tuned posteriors kept (LRU), keyed by (scene version, target)
     tune_queue_size: 2          # tune goals that may wait behind the running one; more are refused
+    max_batch: 1                # waiting IK requests solved together in one sampling/refinement pass (1: one at a time)
     static_frames: [""]         # "name x y z": a frame whose origin is at (x, y, z) in the base frame
     mace:
       n_samples: 256

@@ -72,6 +72,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "max_solutions": (256, ""),
     "cache_size": (16, ""),
     "tune_queue_size": (2, ""),
+    "max_batch": (1, ""),
     "goal_solutions": (8, ""),
     "static_frames": ([""], ""),
     "mace.n_samples": (256, ""),
@@ -132,6 +133,7 @@ def settings_from(p: dict[str, Any], base_link: str) -> Settings:
         solve=SolveOptions(position_tolerance=p["position_tolerance"]),
         goal_solutions=p["goal_solutions"],
         tune_queue_size=p["tune_queue_size"],
+        max_batch=p["max_batch"],
     )
     service.validate()
     return Settings(service, parse_frames(p["static_frames"], base_link), p["group_name"], p["torch_threads"], p["collision_padding"])

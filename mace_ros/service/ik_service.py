@@ -1,8 +1,8 @@
 """The IK service without ROS: scene edits, IK requests, tuning jobs, posterior cache.
 
 The ROS node is a thin adapter over this class; everything here is testable with plain Python.
-IK requests go to one solver thread in earliest-deadline-first order (`scheduler.py`): answered by
-their deadline, never late. Tuning jobs run one at a time in a second thread on a copy of the prior,
+IK requests go to one solver thread in earliest-deadline-first order (`scheduler.py`), which solves
+the requests waiting together in one batch (`solve_batch`): answered by their deadline, never late. Tuning jobs run one at a time in a second thread on a copy of the prior,
 pause while requests wait, and their posteriors are cached per (scene version, target) in a
 bounded LRU cache. Scene edits take effect at once; every answer names the scene version its
 solutions were verified in (the solver reads one published scene per solve).
@@ -23,7 +23,7 @@ import torch
 
 from mace_ros.errors import InvalidInputError, MaceError
 from mace_ros.ik.score import IKScore, TargetConditioned
-from mace_ros.ik.solver import SolveOptions, SolveResult, solve
+from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult, solve_batch
 from mace_ros.mace import MaceTuner, Progress, TunerConfig
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
@@ -56,6 +56,7 @@ class ServiceConfig:
     # about this long for its first verified answer, and the time goes to the next request instead.
     min_solve_s: float = 0.015
     tune_queue_size: int = 2  # tune (action) jobs that may wait behind the running one
+    max_batch: int = 1  # waiting requests solved together in one pass (solve_batch)
 
     def validate(self) -> None:
         checks = [
@@ -65,6 +66,7 @@ class ServiceConfig:
             (self.cache_size >= 1, "cache_size must be >= 1"),
             (self.goal_solutions >= 1, "goal_solutions must be >= 1"),
             (self.tune_queue_size >= 0, "tune_queue_size must be >= 0"),
+            (1 <= self.max_batch <= 256, "max_batch must be in [1, 256]"),
             (self.default_time_budget_s > 0, "mace.default_time_budget must be > 0"),
             (0 <= self.default_target_success_rate <= 1, "mace.default_target_success_rate must be in [0, 1]"),
         ]
@@ -184,7 +186,8 @@ class IKService:
         self._goal_on_done: Callable[[TuneJob], None] | None = None
         self._closed = False
         self.scene_listeners: list[Callable[[int], None]] = []
-        self.scheduler = DeadlineScheduler(self._run_batch, self._expired, min_start_s=config.min_solve_s)
+        self._overrun = 0.0  # how far past its deadline the solver last ran, decaying (see _run_batch)
+        self.scheduler = DeadlineScheduler(self._run_batch, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch)
         self._worker = threading.Thread(target=self._run_jobs, name="mace-tuner", daemon=True)
         self._worker.start()
 
@@ -198,7 +201,7 @@ class IKService:
         """New settings for the requests and jobs that start from now on (one attribute swap)."""
         config.validate()
         self.config = config
-        self.scheduler.min_start_s = config.min_solve_s
+        self.scheduler.min_start_s, self.scheduler.max_batch = config.min_solve_s, config.max_batch
         with self._cache_lock:
             while len(self._cache) > config.cache_size:
                 self._cache.popitem(last=False)
@@ -292,28 +295,39 @@ class IKService:
         return Answer(None, "", self.world.version, timed_out=cause)
 
     def _run_batch(self, batch: Sequence[Ticket]) -> None:
-        """The solver worker's step. Today one `solve` per request, each with the time left to its own
-        deadline; a multi-target solver would take the whole batch in one pass."""
+        """The solver worker's step: every waiting request (up to `max_batch`) in one `solve_batch`,
+        each with the time left to its own deadline and the best model for its target."""
+        now = time.monotonic()
+        guard = self._overrun
+        live: list[tuple[Ticket, str]] = []
+        requests: list[SolveRequest] = []
         for ticket in batch:
-            budget = ticket.deadline - time.monotonic()
+            budget = ticket.deadline - now - guard
             if budget < self.scheduler.min_start_s:
-                ticket.finish(self._expired(ticket, "its deadline passed while the request before it was solved"))
+                ticket.finish(self._expired(ticket, "its deadline passed while the requests before it were solved"))
                 continue
-            try:
-                answer = self._solve_now(ticket.payload, budget)
-            except Exception as error:  # a bug must cost one answer, not the worker
-                log.exception("solve failed")
-                answer = Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}")
-            ticket.finish(answer)
-
-    def _solve_now(self, request: IKRequest, budget: float) -> Answer:
-        post = self.posterior_for(request.target) if request.use_tuned and request.avoid_collisions else None
-        model = post.model if post is not None else self.prior
-        source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
-        options = replace(self.config.solve, avoid_collisions=request.avoid_collisions, raw_check=request.raw_check)
-        fallback = self.prior if post is not None else None
-        result = solve(request.target, self.world, model, request.n_solutions, budget, request.seed_q, options, fallback=fallback)
-        return Answer(result, source, result.scene_version)
+            r: IKRequest = ticket.payload
+            post = self.posterior_for(r.target) if r.use_tuned and r.avoid_collisions else None
+            source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
+            model = post.model if post is not None else None
+            requests.append(SolveRequest(r.target, r.n_solutions, budget, r.seed_q, model, r.avoid_collisions, r.raw_check))
+            live.append((ticket, source))
+        if not live:
+            return
+        try:
+            results = solve_batch(requests, self.world, self.prior, self.config.solve)
+        except Exception as error:  # a bug must cost these answers, not the worker
+            log.exception("solve failed")
+            for ticket, _ in live:
+                ticket.finish(Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}"))
+            return
+        done = time.monotonic()
+        for (ticket, source), result in zip(live, results):
+            ticket.finish(Answer(result, source, result.scene_version))
+        # The solver looks at its deadlines between steps, and a step can run past one (more so in a
+        # big batch or among many obstacles). Learn by how much, and stop that much earlier next time.
+        overrun = max(done - ticket.deadline for ticket, _ in live)
+        self._overrun = min(0.05, max(0.0, overrun + guard, 0.9 * guard))
 
     # ---- tuning ------------------------------------------------------------------------------
     def tuner_config(self, time_budget_s: float = 0.0, max_iterations: int = 0, target_success_rate: float = -1.0) -> TunerConfig:
