@@ -197,7 +197,8 @@ def _verdict(name: str, methods: dict, settings: ScenesBenchSettings) -> str:
         if node["success_0.1s"] < max(p["success_0.1s"] for p in peers):
             misses.append("< best peer success")
         best_rate = max(p["median_distinct_per_s"] for p in peers)
-        if not sample["median_distinct_per_s"] >= settings.min_distinct_ratio_vs_peer * best_rate:
+        rate = sample["median_distinct_per_s"]
+        if not (rate > 0 and rate >= settings.min_distinct_ratio_vs_peer * best_rate):  # 0 vs 0 is no win
             misses.append(f"< {settings.min_distinct_ratio_vs_peer:g}x peer distinct/s")
     return "meets" if not misses else "misses: " + ", ".join(misses)
 
