@@ -1,16 +1,17 @@
-"""IK engine benchmarks: the paper's Table 1 and an IK-service comparison against a peer.
+"""IK engine benchmarks (no ROS): the paper's Table 1, refinement in contact, and the tuning scores.
 
-Table 1: for the wall and window targets, mean score and collision-free rate over 1,000 samples of
-the prior, the MACE posterior and the IS posterior, and the tuning time per target.
-IK service: per scene, success within 0.1 s and 1 s, time to the first valid solution, error and
-distinct solutions, for the prior, for a posterior tuned for the target, and for PyBullet's
-`calculateInverseKinematics` restarted from random seeds with the same collision rejection (the way
-MoveIt's /compute_ik retries), all in this one process.
+- Table 1: for the wall and window goals, mean score and collision-free rate over 1,000 samples of
+  the prior, the MACE posterior and the IS posterior (the paper's score), and the tuning time.
+- Refinement: per scene, the share of converged candidates that are collision-free on the meshes
+  after position-only refinement and after obstacle-aware refinement, from the same prior samples.
+- Tuning scores: on the hard scenes, a 3 s tune with the paper's score and with the refined score;
+  the share of each posterior's raw samples that become valid answers, and distinct valid answers
+  a solve returns in 0.1 s and 0.5 s with that posterior, beside the prior alone.
+Through the node, against peers and judged by the oracle: `mace-ros bench scenes`.
 """
 
 from __future__ import annotations
 
-import math
 import os
 import platform
 import statistics
@@ -22,10 +23,10 @@ import numpy as np
 import torch
 
 from mace_ros.bench import write_report
-from mace_ros.bench.peers import PyBulletPeer
 from mace_ros.bench.scenes import SCENE_NAMES, load_scene
-from mace_ros.ik.score import IKScore, TargetConditioned
-from mace_ros.ik.solver import SolveOptions, solve
+from mace_ros.ik.refine import RefineOptions, refine
+from mace_ros.ik.score import IKScore, RefinedIKScore, TargetConditioned, tuning_score
+from mace_ros.ik.solver import solve
 from mace_ros.mace import MaceTuner, TunerConfig
 from mace_ros.paths import DEFAULT_PRIOR
 from mace_ros.prior.checkpoint import load_prior
@@ -35,16 +36,19 @@ from mace_ros.world.robot import RobotModel
 TOLERANCE = 1e-3
 
 
+HARD_SCENES = ("side_box", "low_wall", "shelf3", "slot")
+
+
 @dataclass(frozen=True)
 class BenchSettings:
     tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=5e-4, time_budget_s=10.0,
                                       target_success_rate=0.98, target_mean_score=0.96)
     is_tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=5e-4, time_budget_s=3.0, objective="is")
-    service_tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=5e-4, time_budget_s=3.0,
-                                              target_success_rate=0.98, target_mean_score=0.96)
+    score_tuning: TunerConfig = TunerConfig(n_samples=256, quantile=1 / 16, lr=5e-4, time_budget_s=3.0, target_success_rate=0.95)
     eval_samples: int = 1000
-    trials: int = 3  # solves per target and method (different seeds)
-    distinct_asked: int = 16
+    table1_targets: int = 10  # as in the paper
+    score_targets: int = 6  # per hard scene
+    refine_candidates: int = 64
 
 
 def _raw_quality(model: TargetConditioned, score: IKScore, n: int, seed: int) -> tuple[float, float, float]:
@@ -61,7 +65,7 @@ def paper_table(prior, world: CollisionWorld, settings: BenchSettings) -> dict:
         scene = load_scene(name)
         scene.install(world)
         per_target = []
-        for i, target in enumerate(scene.targets):
+        for i, target in enumerate(scene.targets[: settings.table1_targets]):
             score = IKScore(world.robot, world, target)
             base = TargetConditioned(prior, target)
             entry = {"prior": _raw_quality(base, score, settings.eval_samples, i)}
@@ -77,65 +81,65 @@ def paper_table(prior, world: CollisionWorld, settings: BenchSettings) -> dict:
     return rows
 
 
-def _summary(times: list[float], errors: list[float], distinct: list[int]) -> dict:
-    ok = [t for t in times if math.isfinite(t)]
-    return {
-        "success_0.1s": sum(t <= 0.1 for t in ok) / len(times),
-        "success_1s": sum(t <= 1.0 for t in ok) / len(times),
-        "median_ttf_ms": statistics.median(ok) * 1e3 if ok else math.nan,
-        "p95_ttf_ms": float(np.percentile(ok, 95)) * 1e3 if ok else math.nan,
-        "median_error_mm": statistics.median(errors) * 1e3 if errors else math.nan,
-        "distinct_0.1s": statistics.median(distinct) if distinct else math.nan,
-    }
-
-
-def ik_service(prior, world: CollisionWorld, peer: PyBulletPeer, settings: BenchSettings, scenes=SCENE_NAMES) -> dict:
+def refinement_in_contact(prior, world: CollisionWorld, settings: BenchSettings) -> dict:
+    """Per scene: of the converged candidates, the share collision-free on the meshes, position-only vs obstacle-aware."""
     out = {}
-    options = SolveOptions()
-    for name in scenes:
+    robot = world.robot
+    for name in SCENE_NAMES:
         scene = load_scene(name)
         scene.install(world)
-        stats = {m: {"times": [], "errors": [], "distinct": []} for m in ("prior", "posterior", "pybullet")}
-        raw = {"prior": [], "posterior": [], "prior_near": [], "posterior_near": [], "tune_s": []}
-        rng = np.random.default_rng(0)
-        for i, target in enumerate(scene.targets):
-            score = IKScore(world.robot, world, target)
-            tuned = MaceTuner(settings.service_tuning).tune(TargetConditioned(prior, target), score)
-            raw["tune_s"].append(tuned.elapsed_s)
-            for label, model in (("prior", TargetConditioned(prior, target)), ("posterior", tuned.model)):
-                free, _, near = _raw_quality(model, score, settings.eval_samples, i)
-                raw[label].append(free)
-                raw[f"{label}_near"].append(near)
-            for label, model in (("prior", prior), ("posterior", tuned.model)):
-                for trial in range(settings.trials):
-                    gen = torch.Generator().manual_seed(1000 * i + trial)
-                    fallback = prior if label == "posterior" else None  # as the node solves with a posterior
-                    res = solve(target, world, model, n_solutions=1, budget_s=1.0, options=options, generator=gen, fallback=fallback)
-                    stats[label]["times"].append(res.time_to_first_s if res.ok else math.nan)
-                    stats[label]["errors"] += res.errors.tolist()
-                many = solve(target, world, model, n_solutions=settings.distinct_asked, budget_s=0.1, options=options,
-                             generator=torch.Generator().manual_seed(i), fallback=prior if label == "posterior" else None)
-                stats[label]["distinct"].append(len(many.solutions))
-            for trial in range(settings.trials):
-                found = peer.solve(target, 1.0, rng, first_only=True)
-                stats["pybullet"]["times"].append(found.first_s)
-                stats["pybullet"]["errors"] += found.errors
-        out[name] = {m: _summary(v["times"], v["errors"], v["distinct"]) for m, v in stats.items()}
-        out[name]["raw_valid_prior"] = statistics.mean(raw["prior"])
-        out[name]["raw_valid_posterior"] = statistics.mean(raw["posterior"])
-        out[name]["raw_near_prior"] = statistics.mean(raw["prior_near"])
-        out[name]["raw_near_posterior"] = statistics.mean(raw["posterior_near"])
-        out[name]["median_tune_s"] = statistics.median(raw["tune_s"])
-        print(f"  ik {name}: prior {out[name]['prior']['success_0.1s']:.2f} @0.1s, posterior "
-              f"{out[name]['posterior']['success_0.1s']:.2f}, pybullet {out[name]['pybullet']['success_0.1s']:.2f}")
+        counts = {"blind": [0, 0], "aware": [0, 0]}
+        seconds = {"blind": 0.0, "aware": 0.0}
+        gen = torch.Generator().manual_seed(0)
+        for target in scene.targets:
+            q = prior.sample(target, settings.refine_candidates, generator=gen)
+            for label, options, extra in (("blind", RefineOptions(iterations=0, polish=12), ()),
+                                          ("aware", RefineOptions(), (world.spheres, world.scene.field))):
+                start = time.perf_counter()
+                refined = refine(robot, q, target, options, *extra)
+                seconds[label] += time.perf_counter() - start
+                converged = refined.q[refined.error <= TOLERANCE]
+                counts[label][0] += len(converged)
+                counts[label][1] += int(world.verify(converged).sum()) if len(converged) else 0
+        out[name] = {label: {"converged": c, "collision_free": f, "share": f / max(c, 1),
+                             "ms_per_batch": 1e3 * seconds[label] / len(scene.targets)} for label, (c, f) in counts.items()}
+        print(f"  refine {name}: collision-free share of converged {out[name]['blind']['share']:.2f} -> {out[name]['aware']['share']:.2f}")
     return out
 
 
-def _fmt(v: float, spec: str = ".2f") -> str:
-    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+def tuning_scores(prior, world: CollisionWorld, settings: BenchSettings) -> dict:
+    """Hard scenes: the paper's score vs the refined score, 3 s tunes, judged by what a solve returns."""
+    out = {}
+    robot = world.robot
+    for name in HARD_SCENES:
+        scene = load_scene(name)
+        scene.install(world)
+        rows = []
+        for i, target in enumerate(scene.targets[: settings.score_targets]):
+            exact = RefinedIKScore(robot, world, target)
+            row = {}
+            models = {"prior": None}
+            for kind in ("paper", "refined"):
+                result = MaceTuner(settings.score_tuning).tune(TargetConditioned(prior, target), tuning_score(kind, robot, world, target))
+                models[kind] = result.model
+                row[f"{kind}_tune_s"] = result.elapsed_s
+            for label, model in models.items():
+                with torch.no_grad():
+                    q = (model or TargetConditioned(prior, target)).sample(256, generator=torch.Generator().manual_seed(i))
+                row[f"{label}_answer_rate"] = exact(q).valid.float().mean().item()
+                for budget in (0.1, 0.5):
+                    gen = torch.Generator().manual_seed(i)
+                    res = solve(target, world, model or prior, 32, budget, generator=gen, fallback=prior if model else None)
+                    row[f"{label}_distinct_{budget}"] = len(res.solutions)
+            rows.append(row)
+        out[name] = {key: statistics.mean(r[key] for r in rows) for key in rows[0]}
+        out[name]["targets"] = len(rows)
+        print(f"  scores {name}: answer rate prior {out[name]['prior_answer_rate']:.2f}, paper {out[name]['paper_answer_rate']:.2f}, "
+              f"refined {out[name]['refined_answer_rate']:.2f}")
+    return out
 
 
-def tables(table1: dict, service: dict) -> str:
+def tables(table1: dict, contact: dict, scores: dict) -> str:
     lines = ["## Paper Table 1 (1,000 samples per target; collision-free rate / mean score)", "",
              "| scene | prior | MACE posterior | IS posterior | MACE tuning s (median) | IS tuning s (median) |",
              "|---|---|---|---|---|---|"]
@@ -147,25 +151,23 @@ def tables(table1: dict, service: dict) -> str:
             f"{avg('is', 0):.3f} / {avg('is', 1):.3f} | {statistics.median(r['mace_seconds'] for r in rows):.2f} | "
             f"{statistics.median(r['is_seconds'] for r in rows):.2f} |"
         )
-    lines += ["", "## IK service (valid = collision-free incl. self, within official limits, error <= 1 mm, FCL-verified)", "",
-              "| scene | method | success 0.1 s | success 1 s | median ttf ms | p95 ttf ms | median error mm | distinct in 0.1 s |",
-              "|---|---|---|---|---|---|---|---|"]
-    for name, row in service.items():
-        for method in ("prior", "posterior", "pybullet"):
-            r = row[method]
-            lines.append(
-                f"| {name} | {method} | {_fmt(r['success_0.1s'])} | {_fmt(r['success_1s'])} | {_fmt(r['median_ttf_ms'], '.1f')} | "
-                f"{_fmt(r['p95_ttf_ms'], '.1f')} | {_fmt(r['median_error_mm'], '.3f')} | {_fmt(r['distinct_0.1s'], '.0f')} |"
-            )
-    lines += ["", "## Raw samples (1,000 per target), prior vs posterior tuned for the target", "",
-              "collision-free: no self or world collision; near: collision-free and within 1 cm of the target.", "",
-              "| scene | collision-free prior | posterior | ratio | near prior | posterior | ratio | median tuning s |",
-              "|---|---|---|---|---|---|---|---|"]
-    for name, row in service.items():
-        ratio = row["raw_valid_posterior"] / max(row["raw_valid_prior"], 1e-9)
-        near_ratio = row["raw_near_posterior"] / max(row["raw_near_prior"], 1e-9)
-        lines.append(f"| {name} | {row['raw_valid_prior']:.3f} | {row['raw_valid_posterior']:.3f} | {ratio:.1f}x | "
-                     f"{row['raw_near_prior']:.3f} | {row['raw_near_posterior']:.3f} | {near_ratio:.1f}x | {row['median_tune_s']:.2f} |")
+    lines += ["", "## Refinement in contact (64 prior samples per certified goal, exact check on the meshes at zero padding)", "",
+              "| scene | converged, position-only | collision-free share | converged, obstacle-aware | collision-free share | ms per batch (blind / aware) |",
+              "|---|---|---|---|---|---|"]
+    for name, row in contact.items():
+        b, a = row["blind"], row["aware"]
+        lines.append(f"| {name} | {b['converged']} | {b['share']:.2f} | {a['converged']} | {a['share']:.2f} | "
+                     f"{b['ms_per_batch']:.1f} / {a['ms_per_batch']:.1f} |")
+    lines += ["", "## Tuning scores on the hard scenes (3 s tunes; answer rate = share of 256 raw samples that refine into valid answers)", "",
+              "| scene | answer rate prior / paper / refined | distinct in 0.1 s prior / paper / refined | distinct in 0.5 s (cap 32) | tune s paper / refined |",
+              "|---|---|---|---|---|"]
+    for name, r in scores.items():
+        lines.append(
+            f"| {name} | {r['prior_answer_rate']:.2f} / {r['paper_answer_rate']:.2f} / {r['refined_answer_rate']:.2f} | "
+            f"{r['prior_distinct_0.1']:.1f} / {r['paper_distinct_0.1']:.1f} / {r['refined_distinct_0.1']:.1f} | "
+            f"{r['prior_distinct_0.5']:.1f} / {r['paper_distinct_0.5']:.1f} / {r['refined_distinct_0.5']:.1f} | "
+            f"{r['paper_tune_s']:.1f} / {r['refined_tune_s']:.1f} |"
+        )
     return "\n".join(lines)
 
 
@@ -190,14 +192,14 @@ def _bar_chart(path: Path, groups: list[str], series: dict[str, list[float]], yl
     plt.close(fig)
 
 
-def plots(table1: dict, service: dict, out: Path) -> list[str]:
+def plots(table1: dict, contact: dict, out: Path) -> list[str]:
     _bar_chart(out / "table1.png", list(table1),
                {m: [statistics.mean(r[m][0] for r in rows) for rows in table1.values()] for m in ("prior", "mace", "is")},
                "collision-free rate", "Paper Table 1: prior vs posteriors")
-    _bar_chart(out / "ik_service.png", list(service),
-               {m: [service[s][m]["success_0.1s"] for s in service] for m in ("prior", "posterior", "pybullet")},
-               "success within 0.1 s", "IK service per scene")
-    return ["table1.png", "ik_service.png"]
+    _bar_chart(out / "refinement.png", list(contact),
+               {label: [contact[s][label]["share"] for s in contact] for label in ("blind", "aware")},
+               "collision-free share of converged", "Position-only vs obstacle-aware refinement")
+    return ["table1.png", "refinement.png"]
 
 
 def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.PathLike = "bench/reports", settings: BenchSettings = BenchSettings(),
@@ -205,29 +207,29 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
     torch.set_num_threads(threads)
     robot = RobotModel.from_config()
     prior = load_prior(checkpoint, robot.spec).set_precision("auto")  # as the node runs it
-    world = CollisionWorld(robot, padding=0.01)
-    peer = PyBulletPeer(world)
+    world = CollisionWorld(robot)  # the node's default padding: 0
     # Warm up: the first optimiser step and first solve pay one-off imports and allocations.
     warm_target = load_scene("free").targets[0]
     MaceTuner(TunerConfig(max_iterations=2)).tune(TargetConditioned(prior, warm_target), IKScore(robot, world, warm_target))
     solve(warm_target, world, prior, budget_s=0.5)
     started = time.perf_counter()
     table1 = paper_table(prior, world, settings)
-    service = ik_service(prior, world, peer, settings)
-    text = tables(table1, service)
+    contact = refinement_in_contact(prior, world, settings)
+    scores = tuning_scores(prior, world, settings)
+    text = tables(table1, contact, scores)
     print(text)
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
-    images = plots(table1, service, out)
+    images = plots(table1, contact, out)
     machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, {threads} threads, "
                f"prior hidden layers in {str(prior.compute_dtype).removeprefix('torch.')}")
     write_report(
-        out, "ik", {"table1": table1, "service": service, "machine": machine},
+        out, "ik", {"table1": table1, "refinement": contact, "tuning_scores": scores, "machine": machine},
         f"# IK engine benchmark\n\n`mace-ros bench ik` on {machine}; {time.perf_counter() - started:.0f} s.\n"
         f"MACE: N={settings.tuning.n_samples}, q={settings.tuning.quantile:.4f}, M={settings.tuning.steps_per_iteration}, "
-        f"lr={settings.tuning.lr}, early stop at an estimated collision-free rate of {settings.tuning.target_success_rate} "
-        f"and mean score {settings.tuning.target_mean_score}, cap {settings.tuning.time_budget_s} s (Table 1) / "
-        f"{settings.service_tuning.time_budget_s} s (service). IS: same N, M, lr, {settings.is_tuning.time_budget_s} s.\n\n"
+        f"lr={settings.tuning.lr}; Table 1 stops early at an estimated collision-free rate of {settings.tuning.target_success_rate} "
+        f"and mean score {settings.tuning.target_mean_score}, cap {settings.tuning.time_budget_s} s; IS: same N, M, lr, "
+        f"{settings.is_tuning.time_budget_s} s. Scores: {settings.score_tuning.time_budget_s} s tunes.\n\n"
         f"{text}\n\n" + "\n".join(f"![{name}]({name})" for name in images) + "\n"
     )
-    return {"table1": table1, "service": service}
+    return {"table1": table1, "refinement": contact, "tuning_scores": scores}

@@ -60,9 +60,10 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
             in_limits.append(robot.within_limits(q.reshape(-1, robot.dof)))
         best_err = torch.cat(best)
         within = torch.cat(in_limits).float().mean().item()
-        world = CollisionWorld(robot, padding=0.0, exact=False)
+        # Self-collision on the official meshes, by the exact check (FCL on the triangles, SRDF pairs).
+        world = CollisionWorld(robot, padding=0.0)
         checked = prior.sample(targets, 10, generator=gen).reshape(-1, robot.dof)
-        self_free = 1 - world.collides(checked, include_world=False).float().mean().item()
+        self_free = float(world.verify(checked, include_world=False).mean())
         world.close()
 
     timings = {}
