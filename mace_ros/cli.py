@@ -68,6 +68,11 @@ def _bench(args: argparse.Namespace) -> int:
         from mace_ros.bench import scenes_bench
 
         scenes_bench.run(args.report_dir, scenes_bench.ScenesBenchSettings(goals=args.goals), scenes=tuple(args.scenes) or scenes_bench.SCENE_NAMES)
+    if "load" in suites:
+        from mace_ros.bench import load_bench
+
+        load_bench.run(args.report_dir, load_bench.LoadSettings(duration_s=args.duration, clients=args.clients,
+                                                                node_args=tuple(a for p in args.node_param for a in ("-p", p))))
     return 0
 
 
@@ -150,7 +155,11 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
-    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes"])
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "load"])
+    be.add_argument("--duration", type=float, default=60.0, help="seconds of load for the load suite")
+    be.add_argument("--clients", type=int, default=8, help="client threads for the load suite")
+    be.add_argument("--node-param", nargs="*", default=[], metavar="NAME:=VALUE",
+                    help="node parameters for the load suite, e.g. --node-param max_batch:=4")
     be.add_argument("--prior", default=str(DEFAULT_PRIOR))
     be.add_argument("--report-dir", default="bench/reports")
     be.add_argument("--targets", type=int, default=1000, help="held-out targets for the prior suite")

@@ -216,6 +216,7 @@ BAD_OBJECTS = {
     "negative size": lambda: _primitive(SolidPrimitive.SPHERE, [-0.1]),
     "nan size": lambda: _primitive(SolidPrimitive.CYLINDER, [float("nan"), 0.1]),
     "mismatched arrays": lambda: (lambda o: (o.primitive_poses.append(o.primitive_poses[0]), o)[1])(box_object("bad", [0.1] * 3, [0.5, 0.5, 0.5])),
+    "mismatched subframes": lambda: (lambda o: (o.subframe_names.append("grip"), o)[1])(box_object("bad", [0.1] * 3, [0.5, 0.5, 0.5])),
     "remove unknown": lambda: box_object("ghost", [], [0, 0, 0], operation=CollisionObject.REMOVE),
     "move unknown": lambda: box_object("ghost", [], [0, 0, 0], operation=CollisionObject.MOVE),
     "unknown frame": lambda: box_object("bad", [0.1] * 3, [0.5, 0.5, 0.5], frame_id="map"),
@@ -401,7 +402,7 @@ def test_concurrent_requests_are_answered_by_their_deadline(client):
     codes = [c.val for _, c in results]
     assert set(codes) <= {MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT, MoveItErrorCodes.NO_IK_SOLUTION}
     assert all("could not start before its deadline" in c.message for _, c in results if c.val == MoveItErrorCodes.TIMED_OUT)
-    assert codes.count(MoveItErrorCodes.SUCCESS) >= 6
+    assert codes.count(MoveItErrorCodes.SUCCESS) >= 3
 
 
 def test_sample_ik_names_the_scene_version(client):

@@ -22,8 +22,8 @@ from enum import Enum
 import torch
 
 from mace_ros.errors import InvalidInputError, MaceError
-from mace_ros.ik.score import IKScore, TargetConditioned
-from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult, solve_batch
+from mace_ros.ik.score import SCORES, TargetConditioned, tuning_score
+from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult, Status, solve_batch
 from mace_ros.mace import MaceTuner, Progress, TunerConfig
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
@@ -57,6 +57,8 @@ class ServiceConfig:
     min_solve_s: float = 0.015
     tune_queue_size: int = 2  # tune (action) jobs that may wait behind the running one
     max_batch: int = 1  # waiting requests solved together in one pass (solve_batch)
+    # What a tune optimises: "refined" (samples that refine into valid exact answers) or "paper" (Table 1's).
+    tuning_score: str = "refined"
 
     def validate(self) -> None:
         checks = [
@@ -64,6 +66,7 @@ class ServiceConfig:
             (self.default_timeout_s > 0, "default_timeout must be > 0"),
             (1 <= self.max_solutions <= 100_000, "max_solutions must be in [1, 100000]"),
             (self.cache_size >= 1, "cache_size must be >= 1"),
+            (self.tuning_score in SCORES, f"mace.score must be one of {sorted(SCORES)}"),
             (self.goal_solutions >= 1, "goal_solutions must be >= 1"),
             (self.tune_queue_size >= 0, "tune_queue_size must be >= 0"),
             (1 <= self.max_batch <= 256, "max_batch must be in [1, 256]"),
@@ -187,6 +190,7 @@ class IKService:
         self._closed = False
         self.scene_listeners: list[Callable[[int], None]] = []
         self._overrun = 0.0  # how far past its deadline the solver last ran, decaying (see _run_batch)
+        self._solve_time = config.min_solve_s  # running mean of successful solves' durations (see _run_batch)
         self.scheduler = DeadlineScheduler(self._run_batch, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch)
         self._worker = threading.Thread(target=self._run_jobs, name="mace-tuner", daemon=True)
         self._worker.start()
@@ -201,7 +205,7 @@ class IKService:
         """New settings for the requests and jobs that start from now on (one attribute swap)."""
         config.validate()
         self.config = config
-        self.scheduler.min_start_s, self.scheduler.max_batch = config.min_solve_s, config.max_batch
+        self.scheduler.max_batch = config.max_batch
         with self._cache_lock:
             while len(self._cache) > config.cache_size:
                 self._cache.popitem(last=False)
@@ -303,8 +307,9 @@ class IKService:
         requests: list[SolveRequest] = []
         for ticket in batch:
             budget = ticket.deadline - now - guard
-            if budget < self.scheduler.min_start_s:
-                ticket.finish(self._expired(ticket, "its deadline passed while the requests before it were solved"))
+            if ticket.deadline - now < self.scheduler.min_start_s:
+                ticket.finish(self._expired(ticket, "could not start before its deadline: too little time left for a solve "
+                                                    f"({(ticket.deadline - now) * 1000:.0f} ms)"))
                 continue
             r: IKRequest = ticket.payload
             post = self.posterior_for(r.target) if r.use_tuned and r.avoid_collisions else None
@@ -313,6 +318,7 @@ class IKService:
             requests.append(SolveRequest(r.target, r.n_solutions, budget, r.seed_q, model, r.avoid_collisions, r.raw_check))
             live.append((ticket, source))
         if not live:
+            self._overrun *= 0.9
             return
         try:
             results = solve_batch(requests, self.world, self.prior, self.config.solve)
@@ -327,7 +333,18 @@ class IKService:
         # The solver looks at its deadlines between steps, and a step can run past one (more so in a
         # big batch or among many obstacles). Learn by how much, and stop that much earlier next time.
         overrun = max(done - ticket.deadline for ticket, _ in live)
-        self._overrun = min(0.05, max(0.0, overrun + guard, 0.9 * guard))
+        self._overrun = min(0.03, max(0.0, overrun + guard, 0.9 * guard))
+        # Under overload, a request started with less time than a solve takes fails after using the
+        # solver up, and the next one starts later still (earliest deadline first collapses). Start
+        # only those with the typical solve time (a running mean of successful solves) and the guard
+        # left; the rest are answered TIMED_OUT at once. Capped, so that a fresh request always starts.
+        for request, result in zip(requests, results):
+            if result.ok:
+                self._solve_time = 0.8 * self._solve_time + 0.2 * result.elapsed_s
+            elif result.status in (Status.NOT_CONVERGED, Status.NO_COLLISION_FREE):  # ran out of time: it needed more
+                self._solve_time = 0.8 * self._solve_time + 0.2 * 1.5 * request.budget_s
+        need = max(self.config.min_solve_s, self._solve_time) + self._overrun
+        self.scheduler.min_start_s = min(need, 0.6 * self.config.default_timeout_s)
 
     # ---- tuning ------------------------------------------------------------------------------
     def tuner_config(self, time_budget_s: float = 0.0, max_iterations: int = 0, target_success_rate: float = -1.0) -> TunerConfig:
@@ -453,7 +470,7 @@ class IKService:
             if job.cancel_requested:
                 tuner.cancel()
         model = TargetConditioned(self.prior, job.target)
-        score = IKScore(self.robot, self.world, job.target)
+        score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target)
         stop = job._cancel
         result = tuner.tune(model, score, job.on_progress, pause=lambda: self.scheduler.wait_idle(stop))
         cached = not result.cancelled and job.scene_version == self.world.version
