@@ -27,7 +27,7 @@ class RefineOptions:
     max_step: float = 0.5  # rad, norm of one step
     clearance: float = 0.005  # m: the sphere model's margin to obstacles that refinement aims for
     max_null_step: float = 0.5  # rad, norm of one null-space (collision) step
-    polish: int = 4  # final iterations on the position task alone
+    polish: int = 6  # final iterations on the position task alone
 
 
 @dataclass

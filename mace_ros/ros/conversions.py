@@ -71,6 +71,10 @@ def edit_from_msg(msg: CollisionObject, frame_to_base) -> Edit:
         raise InvalidInputError(f"collision object {msg.id!r}: {len(msg.primitives)} primitives but {len(msg.primitive_poses)} primitive_poses")
     if len(msg.meshes) != len(msg.mesh_poses):
         raise InvalidInputError(f"collision object {msg.id!r}: {len(msg.meshes)} meshes but {len(msg.mesh_poses)} mesh_poses")
+    if len(msg.subframe_names) != len(msg.subframe_poses):
+        raise InvalidInputError(
+            f"collision object {msg.id!r}: {len(msg.subframe_names)} subframe_names but {len(msg.subframe_poses)} subframe_poses"
+        )
     if msg.planes:
         raise InvalidInputError(f"collision object {msg.id!r}: planes are not supported (use a large thin box)")
     try:
