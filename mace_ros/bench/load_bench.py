@@ -60,6 +60,7 @@ class Call:
     timeout_s: float
     valid: bool | None = None  # oracle verdict on a SUCCESS answer (None: nothing to judge)
     expected: int = SUCCESS  # the code a bad request must get
+    answer: tuple | None = None  # (scene version, solutions, target) of a SUCCESS, judged after the phase
 
 
 @dataclass
@@ -136,7 +137,8 @@ def _one_call(client: IKClient, judge: Judge | None, i: int, target: Sequence[fl
             found = SCENE_IN_MESSAGE.search(response.error_code.message)
             version = int(found.group(1)) if found else -2
             solutions = [response.solution.joint_state.position]
-        call.valid = judge.valid(version, solutions, target)
+        # Judged once the phase is over: the driver may learn a version's scene after the node served it.
+        call.answer = (version, [list(q) for q in solutions], target)
     return call
 
 
@@ -206,7 +208,11 @@ def _phase(clients: Sequence[IKClient], judge: Judge | None, targets: np.ndarray
     stop.set()
     for t in threads:
         t.join(timeout=s.tune_budget_s + 40)
-    return calls, time.perf_counter() - start
+    elapsed = time.perf_counter() - start
+    for call in calls:
+        if call.answer is not None and judge is not None:
+            call.valid = judge.valid(*call.answer)
+    return calls, elapsed
 
 
 def _summary(calls: Sequence[Call], elapsed: float) -> dict:
