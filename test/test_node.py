@@ -137,9 +137,10 @@ def test_apply_service_is_atomic(client):
 
 
 def test_tune_action_feedback_cancel_and_tuned_sampling(client):
-    scene = load_scene("wall")
+    # A slot goal: few of the prior's draws refine into valid answers there (about a quarter).
+    scene = load_scene("slot")
     assert client.apply(scene_objects(scene.obstacles)).success
-    target = scene.targets[1].tolist()
+    target = scene.targets[0].tolist()
     before = client.sample_ik(target, num_solutions=1, timeout=0.5, use_tuned=True)
     assert "from the prior" in before.error_code.message
     feedback = []
@@ -149,23 +150,22 @@ def test_tune_action_feedback_cancel_and_tuned_sampling(client):
     assert result.iterations == len(feedback) >= 3 and result.elapsed_s > 0
     assert [f.iteration for f in feedback] == list(range(1, len(feedback) + 1))
     def valid_rate(use_tuned):
-        """Collision-free share of the model's raw draws, as sample_ik reports it, over a few calls."""
+        """Share of the model's raw draws that refine into valid answers, as sample_ik reports it, over a few calls."""
         checked = free = 0
         for _ in range(4):
             r = client.sample_ik(target, num_solutions=8, timeout=0.5, use_tuned=use_tuned)
             assert r.error_code.val == MoveItErrorCodes.SUCCESS
             assert ("tuned posterior" if use_tuned else "from the prior") in r.error_code.message
-            f, c = map(int, re.search(r"raw collision-free (\d+)/(\d+)", r.error_code.message).groups())
+            f, c = map(int, re.search(r"raw answers (\d+)/(\d+)", r.error_code.message).groups())
             checked, free = checked + c, free + f
         return free / checked, r
 
     tuned_rate, tuned = valid_rate(True)
     prior_rate, _ = valid_rate(False)
-    print(f"raw collision-free rate: tuned {tuned_rate:.2f}, prior {prior_rate:.2f}")
+    print(f"raw answer rate: tuned {tuned_rate:.2f}, prior {prior_rate:.2f}")
     assert tuned_rate > prior_rate + 0.1, (tuned_rate, prior_rate)
-    wall = [Obstacle("wall", scene.obstacles[0].pose, scene.obstacles[0].primitives)]
     for js in tuned.solutions:
-        check_valid(js.name, js.position, target, wall)
+        check_valid(js.name, js.position, target, scene.obstacles)
     accepted, status, result = client.tune(target, time_budget=20.0, cancel_after=1.0)
     assert accepted and status == CANCELED and result.error_code.val == MoveItErrorCodes.PREEMPTED
 

@@ -11,7 +11,8 @@ from mace_ros.service.scheduler import DeadlineScheduler, Ticket
 
 
 class Recorder:
-    """A `run` that records the order of payloads and holds the worker while `gate` is closed."""
+    """A `step` that finishes what arrives in one go, records the order of payloads and holds the
+    worker while `gate` is closed."""
 
     def __init__(self):
         self.order: list = []
@@ -25,6 +26,7 @@ class Recorder:
         for ticket in batch:
             self.order.append(ticket.payload)
             ticket.finish(("done", ticket.payload, time.monotonic()))
+        return 0
 
 
 def expire(ticket: Ticket, cause: str):
@@ -129,6 +131,7 @@ def test_a_failing_run_answers_its_batch_and_the_worker_lives():
             raise RuntimeError("boom")
         for t in batch:
             t.finish("ok")
+        return 0
 
     s = DeadlineScheduler(run, lambda t, cause: cause)
     try:
@@ -154,9 +157,39 @@ def test_done_callbacks_run_once_even_when_added_late(recorder):
 
 
 def test_close_answers_what_waits():
-    s = DeadlineScheduler(lambda batch: time.sleep(0.2), lambda t, cause: cause)
+    s = DeadlineScheduler(lambda batch: time.sleep(0.2) or 0, lambda t, cause: cause)
     s.submit("running", time.monotonic() + 5)
     time.sleep(0.05)
     queued = s.submit("queued", time.monotonic() + 5)
     s.close()
     assert queued.wait(1) == "the server is shutting down"
+
+
+def test_requests_join_a_solve_in_progress_between_steps():
+    """Continuous batching: a request arriving while another is being solved starts at the next step,
+    not after the first is answered, and each is answered as soon as its own work is done."""
+    work: dict[Ticket, int] = {}
+    steps: list[list] = []
+
+    def step(arrived):
+        for ticket in arrived:
+            work[ticket] = 3 if ticket.payload == "long" else 1  # steps each needs
+        steps.append(sorted(t.payload for t in work))
+        time.sleep(0.02)
+        for ticket in list(work):
+            work[ticket] -= 1
+            if work[ticket] == 0:
+                ticket.finish(("done", time.monotonic()))
+                del work[ticket]
+        return len(work)
+
+    s = DeadlineScheduler(step, expire, max_batch=4)
+    try:
+        long = s.submit("long", time.monotonic() + 5)
+        time.sleep(0.01)  # inside the long request's first step
+        short = s.submit("short", time.monotonic() + 5)
+        short_done, long_done = short.wait(5)[1], long.wait(5)[1]
+        assert short_done < long_done
+        assert ["long", "short"] in steps  # both in one step: the short one joined mid-solve
+    finally:
+        s.close()

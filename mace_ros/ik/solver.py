@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
@@ -20,7 +21,7 @@ from mace_ros.errors import InvalidInputError
 from mace_ros.ik.refine import RefineOptions, refine
 from mace_ros.ik.score import TargetConditioned
 from mace_ros.prior.model import AutoregressiveGMM
-from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.collision import CollisionWorld, Scene
 
 
 class Status(str, Enum):
@@ -40,7 +41,7 @@ class SolveOptions:
     distinct_threshold: float = 0.1  # rad, joint-space L2 distance between returned solutions
     avoid_collisions: bool = True
     fallback_fraction: float = 0.25  # share of each batch drawn from the fallback model (the prior), if given
-    raw_check: int = 0  # first-round samples of the model checked as drawn (its raw collision-free rate)
+    raw_check: int = 0  # first-round draws followed through refinement: how many the model's raw samples answer
 
     def validate(self) -> None:
         if self.batch_size < 1 or self.refine_top_k < 1 or self.refine.iterations < 0:
@@ -84,7 +85,7 @@ class SolveRequest:
     seed_q: torch.Tensor | None = None  # (dof,): rank answers by distance to it
     model: TargetConditioned | None = None  # a posterior tuned for this target; None: the prior alone
     avoid_collisions: bool = True
-    raw_check: int = 0  # first-round samples of the model checked as drawn (its raw collision-free rate)
+    raw_check: int = 0  # first-round draws followed through refinement: how many become valid answers
 
 
 class _Job:
@@ -102,12 +103,11 @@ class _Job:
         # One answer wanted: half batches, so the first round (and the first answer) comes sooner.
         self.batch, self.top_k = (options.batch_size, options.refine_top_k) if self.n > 1 else (
             max(1, options.batch_size // 2), max(1, options.refine_top_k // 2))
-        self.n_backup = round(self.batch * options.fallback_fraction) if self.backup is not None else 0
         self.found: list[torch.Tensor] = []
         self.errors: list[float] = []
         self.time_to_first = math.nan
         self.stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
-                      "raw_checked": 0, "raw_collision_free": 0}
+                      "raw_checked": 0, "raw_answers": 0}
         self.result: SolveResult | None = None
 
     @property
@@ -163,6 +163,77 @@ def check_request(robot_dof: int, request: SolveRequest) -> None:
         raise InvalidInputError(f"seed must have {robot_dof} joints, got shape {tuple(request.seed_q.shape)}")
 
 
+class BatchSolver:
+    """Continuous batching: requests join between rounds and leave the moment they are answered.
+
+    Each `step()` is one round over every open request: one sampling pass for all prior-served
+    targets, one refinement pass over every request's candidates, exact checks split back per
+    request. A round takes tens of milliseconds, so a request that arrives while others are being
+    solved starts at the next round instead of after them, and one answered early is not held back
+    by the slowest in its batch. Each request reads the scene published when it joined.
+    """
+
+    def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, options: SolveOptions = SolveOptions(),
+                 generator: torch.Generator | None = None, max_rows: int = 256):
+        options.validate()
+        self.world, self.prior, self.options, self.generator = world, prior, options, generator
+        self.max_rows = max_rows  # refined candidates per round, over all requests: bounds a round's time
+        self._jobs: list[tuple[_Job, Scene, Callable[[SolveResult], None] | None]] = []
+
+    @property
+    def active(self) -> int:
+        return len(self._jobs)
+
+    def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None] | None = None) -> _Job:
+        """Start a request now (its budget counts from here); `on_done(result)` once it is answered."""
+        robot = self.world.robot
+        check_request(robot.dof, request)
+        scene = self.world.scene
+        job = _Job(request, self.prior, self.options, time.perf_counter(), scene.version)
+        spec = robot.spec
+        reach = (job.target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()
+        inside = scene.obstacle_containing(tuple(job.target.tolist())) if request.avoid_collisions else None
+        if reach > spec.reach_radius:
+            job.finish(Status.UNREACHABLE, f"target is {reach:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m",
+                       robot.dof, robot.device)
+        elif inside is not None:
+            job.finish(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", robot.dof, robot.device)
+        self._jobs.append((job, scene, on_done))
+        if job.result is not None:
+            self._retire()
+        return job
+
+    def step(self) -> None:
+        """One round over the open requests, then answer every request that is done or out of time."""
+        open_jobs = [(job, scene) for job, scene, _ in self._jobs if job.open]
+        groups: dict[tuple[int, bool], list[_Job]] = {}
+        scenes: dict[int, Scene] = {}
+        for job, scene in open_jobs:
+            groups.setdefault((scene.version, job.request.avoid_collisions), []).append(job)
+            scenes[scene.version] = scene
+        share = max(4, self.max_rows // max(1, len(open_jobs)))
+        for (version, avoid), jobs in groups.items():
+            _round(jobs, self.world, scenes[version], self.prior, self.options, self.options.refine_options(), avoid,
+                   self.generator, share)
+        self._retire()
+
+    def abandon(self) -> None:
+        """Drop every request unanswered (after a failure; the caller answers them)."""
+        self._jobs = []
+
+    def _retire(self) -> None:
+        robot = self.world.robot
+        keep = []
+        for job, scene, on_done in self._jobs:
+            if job.result is None and job.open:
+                keep.append((job, scene, on_done))
+                continue
+            result = job.result or job.conclude(self.options, robot.dof, robot.device)
+            if on_done is not None:
+                on_done(result)
+        self._jobs = keep
+
+
 def solve_batch(
     requests: list[SolveRequest],
     world: CollisionWorld,
@@ -170,85 +241,66 @@ def solve_batch(
     options: SolveOptions = SolveOptions(),
     generator: torch.Generator | None = None,
 ) -> list[SolveResult]:
-    """Solve several requests together: one sampling pass over all prior-served targets, one
-    refinement pass over every request's candidates, answers split back per request.
-
-    Every request keeps its own budget (from the call), answer count and seed; all read one
-    published scene, whose version each result names.
-    """
-    start = time.perf_counter()
-    options.validate()
-    robot = world.robot
-    scene = world.scene
-    for request in requests:
-        check_request(robot.dof, request)
-    jobs = [_Job(r, prior, options, start, scene.version) for r in requests]
-    spec = robot.spec
-    centre = torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)
-    for job in jobs:
-        reach = (job.target - centre).norm().item()
-        if reach > spec.reach_radius:
-            job.finish(Status.UNREACHABLE, f"target is {reach:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m",
-                       robot.dof, robot.device)
-        elif job.request.avoid_collisions:
-            inside = scene.obstacle_containing(tuple(job.target.tolist()))
-            if inside is not None:
-                job.finish(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", robot.dof, robot.device)
-    refine_options = options.refine_options()
-    while True:
-        active = [j for j in jobs if j.open]
-        if not active:
-            break
-        for avoid in (True, False):
-            group = [j for j in active if j.request.avoid_collisions is avoid and j.open]
-            if group:
-                _round(group, world, scene, prior, options, refine_options, avoid, generator)
-    for job in jobs:
-        if job.result is None:
-            job.conclude(options, robot.dof, robot.device)
+    """Solve several requests together (a `BatchSolver` run to completion); results in request order."""
+    solver = BatchSolver(world, prior, options, generator)
+    jobs = [solver.admit(r) for r in requests]
+    while solver.active:
+        solver.step()
     return [job.result for job in jobs]
 
 
 def _round(
-    jobs: list[_Job], world: CollisionWorld, scene, prior: AutoregressiveGMM, options: SolveOptions,
-    refine_options: RefineOptions, avoid: bool, generator: torch.Generator | None,
+    jobs: list[_Job], world: CollisionWorld, scene: Scene, prior: AutoregressiveGMM, options: SolveOptions,
+    refine_options: RefineOptions, avoid: bool, generator: torch.Generator | None, share: int,
 ) -> None:
-    """One round for a group of requests: sample, screen, refine together, then check per request."""
+    """One round for a group of requests in one scene: sample, screen, refine together, check per request.
+
+    Each request refines at most `share` candidates (and draws four times as many), so that a
+    round over many requests takes about as long as one over a few.
+    """
     robot = world.robot
     plain = [j for j in jobs if j.sampler is None]
     drawn: dict[int, torch.Tensor] = {}
+    sizes = {id(j): min(j.batch, 4 * share) for j in jobs}
     if plain:  # the prior batches over targets: one pass for every request it serves
-        batch = max(j.batch for j in plain)
+        batch = max(sizes[id(j)] for j in plain)
         samples = prior.sample(torch.stack([j.target for j in plain]), batch, generator=generator)
         for job, q in zip(plain, samples):
-            drawn[id(job)] = q[: job.batch]
+            drawn[id(job)] = q[: sizes[id(job)]]
     for job in jobs:
         if job.sampler is not None:
-            q = job.sampler.sample(job.batch - job.n_backup, generator=generator)
-            drawn[id(job)] = torch.cat([q, job.backup.sample(job.n_backup, generator=generator)]) if job.n_backup else q
-    rows, targets = [], []
+            n_backup = round(sizes[id(job)] * options.fallback_fraction)
+            q = job.sampler.sample(sizes[id(job)] - n_backup, generator=generator)
+            drawn[id(job)] = torch.cat([q, job.backup.sample(n_backup, generator=generator)]) if n_backup else q
+    rows, targets, raw_rows = [], [], []
     for job in jobs:
         candidates = drawn[id(job)]
         job.stats["rounds"] += 1
         job.stats["sampled"] += len(candidates)
-        if job.stats["rounds"] == 1 and job.request.raw_check:
-            # How good is the model itself? Check some of its draws before any refinement.
-            raw = candidates[: job.request.raw_check]
-            job.stats["raw_checked"] = len(raw)
-            job.stats["raw_collision_free"] = int(world.verify(raw, include_world=avoid, scene=scene).sum())
         error = (robot.tip_position(candidates) - job.target).norm(dim=1)
-        closest = torch.topk(error, min(job.top_k, len(error)), largest=False).indices
-        rows.append(candidates[closest])
-        targets.append(job.target.expand(len(closest), 3))
+        picked = torch.topk(error, min(job.top_k, share, len(error)), largest=False).indices
+        raw = torch.empty(0, dtype=torch.long, device=picked.device)
+        if job.stats["rounds"] == 1 and job.request.raw_check:
+            # How good is the model itself? Its first draws, unselected, go through refinement too.
+            raw = torch.arange(min(job.request.raw_check, len(candidates)), device=picked.device)
+            picked = torch.cat([raw, picked[~torch.isin(picked, raw)]])
+        raw_rows.append(len(raw))
+        rows.append(candidates[picked])
+        targets.append(job.target.expand(len(picked), 3))
     spheres, field = (world.spheres, scene.field) if avoid else (None, None)
-    deadline = min(j.deadline for j in jobs)
+    deadline = min(j.deadline for j in jobs)  # refinement yields at the earliest deadline; the rest go on next round
     # A single request may stop refining once it has enough clear candidates; a batch refines on.
     enough = jobs[0].wanted if len(jobs) == 1 else 0
     refined = refine(robot, torch.cat(rows), torch.cat(targets), refine_options, spheres, field, deadline, enough=enough)
     offset = 0
-    for job, part in zip(jobs, rows):
+    for job, part, n_raw in zip(jobs, rows, raw_rows):
         span = slice(offset, offset + len(part))
         offset += len(part)
+        if n_raw:
+            q, error = refined.q[span][:n_raw], refined.error[span][:n_raw]
+            answers = q[error <= options.position_tolerance]
+            job.stats["raw_checked"] = n_raw
+            job.stats["raw_answers"] = int(world.verify(answers, include_world=avoid, scene=scene).sum()) if len(answers) else 0
         _check(job, refined.q[span], refined.error[span], refined.contact[span], world, scene, options, avoid)
 
 

@@ -359,7 +359,7 @@ class IKServerNode(Node):
                 response.solutions = [joint_state(self.robot.spec.joint_names, q, stamp) for q in result.solutions]
                 response.position_errors = [float(e) for e in result.errors]
                 s = result.stats
-                code.message += (f" [sampled {s.get('sampled', 0)}, raw collision-free {s.get('raw_collision_free', 0)}/"
+                code.message += (f" [sampled {s.get('sampled', 0)}, raw answers {s.get('raw_answers', 0)}/"
                                  f"{s.get('raw_checked', 0)}, converged {s.get('converged', 0)}, checked {s.get('checked', 0)}, "
                                  f"verified {s.get('verified', 0)}]")
             response.error_code = code

@@ -2,8 +2,9 @@
 
 The ROS node is a thin adapter over this class; everything here is testable with plain Python.
 IK requests go to one solver thread in earliest-deadline-first order (`scheduler.py`), which solves
-the requests waiting together in one batch (`solve_batch`): answered by their deadline, never late. Tuning jobs run one at a time in a second thread on a copy of the prior,
-pause while requests wait, and their posteriors are cached per (scene version, target) in a
+them together round by round (`BatchSolver`: requests join between rounds and are answered the
+moment they are done, by their deadline, never late). Tuning jobs run one at a time in a second
+thread on a copy of the prior, pause while requests wait, and their posteriors are cached per (scene version, target) in a
 bounded LRU cache. Scene edits take effect at once; every answer names the scene version its
 solutions were verified in (the solver reads one published scene per solve).
 """
@@ -23,7 +24,7 @@ import torch
 
 from mace_ros.errors import InvalidInputError, MaceError
 from mace_ros.ik.score import SCORES, TargetConditioned, tuning_score
-from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult, Status, solve_batch
+from mace_ros.ik.solver import BatchSolver, SolveOptions, SolveRequest, SolveResult, Status
 from mace_ros.mace import MaceTuner, Progress, TunerConfig
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
@@ -56,7 +57,7 @@ class ServiceConfig:
     # about this long for its first verified answer, and the time goes to the next request instead.
     min_solve_s: float = 0.015
     tune_queue_size: int = 2  # tune (action) jobs that may wait behind the running one
-    max_batch: int = 1  # waiting requests solved together in one pass (solve_batch)
+    max_batch: int = 8  # requests solved together, round by round (continuous batching in BatchSolver)
     # What a tune optimises: "refined" (samples that refine into valid exact answers) or "paper" (Table 1's).
     tuning_score: str = "refined"
 
@@ -189,9 +190,11 @@ class IKService:
         self._goal_on_done: Callable[[TuneJob], None] | None = None
         self._closed = False
         self.scene_listeners: list[Callable[[int], None]] = []
-        self._overrun = 0.0  # how far past its deadline the solver last ran, decaying (see _run_batch)
-        self._solve_time = config.min_solve_s  # running mean of successful solves' durations (see _run_batch)
-        self.scheduler = DeadlineScheduler(self._run_batch, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch)
+        self._overrun = 0.0  # how far past its deadline the solver last ran, decaying (see _answered)
+        self._solve_time = config.min_solve_s  # running mean of successful solves' durations (see _answered)
+        self._solver = BatchSolver(world, prior, config.solve)
+        self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
+        self.scheduler = DeadlineScheduler(self._step, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch)
         self._worker = threading.Thread(target=self._run_jobs, name="mace-tuner", daemon=True)
         self._worker.start()
 
@@ -205,6 +208,7 @@ class IKService:
         """New settings for the requests and jobs that start from now on (one attribute swap)."""
         config.validate()
         self.config = config
+        self._solver.options = config.solve
         self.scheduler.max_batch = config.max_batch
         with self._cache_lock:
             while len(self._cache) > config.cache_size:
@@ -298,15 +302,13 @@ class IKService:
     def _expired(self, ticket: Ticket, cause: str) -> Answer:
         return Answer(None, "", self.world.version, timed_out=cause)
 
-    def _run_batch(self, batch: Sequence[Ticket]) -> None:
-        """The solver worker's step: every waiting request (up to `max_batch`) in one `solve_batch`,
-        each with the time left to its own deadline and the best model for its target."""
+    def _step(self, arrived: Sequence[Ticket]) -> int:
+        """The solver worker's step: admit the requests that arrived (each with the time left to its
+        own deadline and the best model for its target), run one round over every open request, and
+        answer each the moment it is done. Returns how many are still being solved."""
         now = time.monotonic()
         guard = self._overrun
-        live: list[tuple[Ticket, str]] = []
-        requests: list[SolveRequest] = []
-        for ticket in batch:
-            budget = ticket.deadline - now - guard
+        for ticket in arrived:
             if ticket.deadline - now < self.scheduler.min_start_s:
                 ticket.finish(self._expired(ticket, "could not start before its deadline: too little time left for a solve "
                                                     f"({(ticket.deadline - now) * 1000:.0f} ms)"))
@@ -315,34 +317,41 @@ class IKService:
             post = self.posterior_for(r.target) if r.use_tuned and r.avoid_collisions else None
             source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
             model = post.model if post is not None else None
-            requests.append(SolveRequest(r.target, r.n_solutions, budget, r.seed_q, model, r.avoid_collisions, r.raw_check))
-            live.append((ticket, source))
-        if not live:
-            self._overrun *= 0.9
-            return
-        try:
-            results = solve_batch(requests, self.world, self.prior, self.config.solve)
-        except Exception as error:  # a bug must cost these answers, not the worker
-            log.exception("solve failed")
-            for ticket, _ in live:
+            budget = max(1e-3, ticket.deadline - now - guard)
+            request = SolveRequest(r.target, r.n_solutions, budget, r.seed_q, model, r.avoid_collisions, r.raw_check)
+            try:
+                self._solver.admit(request, on_done=lambda result, t=ticket, src=source, b=budget: self._answered(t, src, b, result))
+            except Exception as error:  # a bug must cost this answer, not the worker
+                log.exception("admitting a request failed")
                 ticket.finish(Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}"))
-            return
-        done = time.monotonic()
-        for (ticket, source), result in zip(live, results):
-            ticket.finish(Answer(result, source, result.scene_version))
-        # The solver looks at its deadlines between steps, and a step can run past one (more so in a
-        # big batch or among many obstacles). Learn by how much, and stop that much earlier next time.
-        overrun = max(done - ticket.deadline for ticket, _ in live)
-        self._overrun = min(0.03, max(0.0, overrun + guard, 0.9 * guard))
+        try:
+            self._solver.step()
+        except Exception as error:
+            log.exception("solve failed")
+            self._solver.abandon()
+            for ticket in self._in_flight:
+                ticket.finish(Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}"))
+            self._in_flight.clear()
+        self._in_flight = [t for t in self._in_flight if not t.done()] + [t for t in arrived if not t.done()]
+        if not self._solver.active:
+            self._overrun *= 0.9
+        return self._solver.active
+
+    def _answered(self, ticket: Ticket, source: str, budget: float, result: SolveResult) -> None:
+        """Finish a request's ticket and learn from its timing."""
+        ticket.finish(Answer(result, source, result.scene_version))
+        # The solver looks at its deadlines between steps, and a step can run past one. Learn by how
+        # much, and stop that much earlier next time.
+        overrun = time.monotonic() - ticket.deadline
+        self._overrun = min(0.03, max(0.0, overrun + self._overrun, 0.9 * self._overrun))
         # Under overload, a request started with less time than a solve takes fails after using the
         # solver up, and the next one starts later still (earliest deadline first collapses). Start
         # only those with the typical solve time (a running mean of successful solves) and the guard
         # left; the rest are answered TIMED_OUT at once. Capped, so that a fresh request always starts.
-        for request, result in zip(requests, results):
-            if result.ok:
-                self._solve_time = 0.8 * self._solve_time + 0.2 * result.elapsed_s
-            elif result.status in (Status.NOT_CONVERGED, Status.NO_COLLISION_FREE):  # ran out of time: it needed more
-                self._solve_time = 0.8 * self._solve_time + 0.2 * 1.5 * request.budget_s
+        if result.ok:
+            self._solve_time = 0.8 * self._solve_time + 0.2 * result.elapsed_s
+        elif result.status in (Status.NOT_CONVERGED, Status.NO_COLLISION_FREE):  # ran out of time: it needed more
+            self._solve_time = 0.8 * self._solve_time + 0.2 * 1.5 * budget
         need = max(self.config.min_solve_s, self._solve_time) + self._overrun
         self.scheduler.min_start_s = min(need, 0.6 * self.config.default_timeout_s)
 

@@ -2,11 +2,11 @@
 
 Why one thread: on two cores, solves running in many executor threads fight over the interpreter
 lock; each gets a sliver of compute for its wall-clock budget, none converges, and all overrun their
-deadlines. Here requests wait in a heap ordered by deadline and a single worker runs them (in
-batches of up to `max_batch`, earliest first, so a solver that serves several targets in one pass
-can take every waiting request at once). A request that can no longer start in time is answered at
-once by a second, mostly sleeping thread, never late; the worker's `run` gives each request the time
-left to its deadline, so work for a request whose deadline passed stops.
+deadlines. Here requests wait in a heap ordered by deadline and a single worker steps a batching
+solver: before each step it hands over the waiting requests, earliest first, while fewer than
+`max_batch` are being solved; the step answers those that are done. A request that can no longer
+start in time is answered at once by a second, mostly sleeping thread, never late; the solver gives
+each request the time left to its deadline, so work for a request whose deadline passed stops.
 """
 
 from __future__ import annotations
@@ -74,13 +74,14 @@ def _call(callback: Callable[[Any], None], outcome: Any) -> None:
 class DeadlineScheduler:
     """Earliest deadline first, one worker.
 
-    `run(batch)` solves the tickets of a batch and finishes each; `expire(ticket, cause)` is the
-    outcome of a ticket that cannot start before its deadline (`min_start_s` or less left).
+    `step(arrived)` takes the newly started tickets, runs one solver step over every ticket in progress,
+    finishes those that are done and returns how many are still in progress; `expire(ticket, cause)`
+    is the outcome of a ticket that cannot start before its deadline (`min_start_s` or less left).
     """
 
     def __init__(
         self,
-        run: Callable[[Sequence[Ticket]], None],
+        step: Callable[[Sequence[Ticket]], int],
         expire: Callable[[Ticket, str], Any],
         min_start_s: float = 0.005,
         max_batch: int = 1,
@@ -88,7 +89,7 @@ class DeadlineScheduler:
     ):
         if max_batch < 1 or min_start_s < 0:
             raise ValueError("max_batch must be >= 1 and min_start_s >= 0")
-        self._run, self._expire = run, expire
+        self._step, self._expire = step, expire
         self.min_start_s, self.max_batch = min_start_s, max_batch
         self._heap: list[tuple[float, int, Ticket]] = []
         self._order = itertools.count()
@@ -136,31 +137,32 @@ class DeadlineScheduler:
         return f"could not start before its deadline: waited {(now - ticket.submitted) * 1000:.0f} ms for the solver"
 
     def _work(self) -> None:
+        in_progress = 0
         while True:
             with self._cv:
-                while not self._heap and not self._closed:
+                while not self._heap and not in_progress and not self._closed:
                     self._cv.wait()
                 if self._closed:
                     return
                 now = time.monotonic()
-                batch, late = [], []
-                while self._heap and len(batch) < self.max_batch:
+                arrived, late = [], []
+                while self._heap and in_progress + len(arrived) < self.max_batch:
                     ticket = heapq.heappop(self._heap)[2]
-                    (late if ticket.deadline - now < self.min_start_s else batch).append(ticket)
+                    (late if ticket.deadline - now < self.min_start_s else arrived).append(ticket)
                 causes = [self._cause(t, now) for t in late]
-                self._running = len(batch)
+                self._running = in_progress + len(arrived)
             for ticket, cause in zip(late, causes):
                 ticket.finish(self._expire(ticket, cause))
             try:
-                if batch:
-                    self._run(batch)
-            except Exception as error:  # a bug in one solve must not take the worker down
+                in_progress = self._step(arrived)
+            except Exception as error:  # a bug in one step must not take the worker down
                 log.exception("solve failed")
-                for ticket in batch:
+                for ticket in arrived:
                     ticket.finish(self._expire(ticket, f"internal error: {type(error).__name__}: {error}"))
+                in_progress = 0
             finally:
                 with self._cv:
-                    self._running = 0
+                    self._running = in_progress
                     self._cv.notify_all()
 
     def _reap(self) -> None:
