@@ -7,6 +7,7 @@ import gc
 import threading
 import time
 import weakref
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -84,7 +85,7 @@ def test_requests_are_validated(service):
 
 
 def test_concurrent_requests_are_answered_by_their_deadline(service):
-    """Eight clients at once, 0.1 s each: no answer later than timeout + 20 ms; those the solver could
+    """Eight clients at once, 0.1 s each: no answer later than timeout + 20 ms; any the solver could
     not start in time are TIMED_OUT with that cause, the rest were solved."""
     timeout, latencies, answers = 0.1, [], []
     lock = threading.Lock()
@@ -108,7 +109,6 @@ def test_concurrent_requests_are_answered_by_their_deadline(service):
     timed_out = [a for a in answers if a.result is None]
     assert all("could not start before its deadline" in a.timed_out for a in timed_out)
     assert sum(a.ok for a in answers) >= 12, "the solver should still answer a good share"
-    assert len(timed_out) >= 1, "eight clients on one solver must overflow a 0.1 s deadline"
 
 
 def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(service, robot):
@@ -182,6 +182,7 @@ def test_unreachable_targets_are_refused_before_tuning(service):
 
 def test_tuning_pauses_while_requests_wait(service):
     """Requests for 256 distinct solutions each hold the solver for a while: the tuner makes no progress meanwhile."""
+    service.reconfigure(replace(service.config, max_batch=1))  # one after another: the solver stays busy longer
     stamps: list[float] = []
     job = service.submit(TuneJob(TARGET, service.tuner_config(6.0), "action", on_progress=lambda p: stamps.append(time.monotonic())))
     deadline = time.monotonic() + 10
@@ -189,7 +190,7 @@ def test_tuning_pauses_while_requests_wait(service):
         time.sleep(0.01)
     assert stamps, "the job never started"
     start = time.monotonic()
-    tickets = [service.submit_solve(TARGET + torch.tensor([0.0, 0.05 * k, 0.0]), 256, 1.0 + k) for k in range(3)]
+    tickets = [service.submit_solve(TARGET + torch.tensor([0.0, 0.03 * k, 0.0]), 256, 1.0 + k) for k in range(6)]
     answers = [t.wait(10) for t in tickets]
     end = time.monotonic()
     service.cancel(job)

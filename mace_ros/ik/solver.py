@@ -179,6 +179,7 @@ class BatchSolver:
         self.world, self.prior, self.options, self.generator = world, prior, options, generator
         self.max_rows = max_rows  # refined candidates per round, over all requests: bounds a round's time
         self._jobs: list[tuple[_Job, Scene, Callable[[SolveResult], None] | None]] = []
+        self._round_s = 0.02  # running estimate of one round's wall time
 
     @property
     def active(self) -> int:
@@ -204,7 +205,16 @@ class BatchSolver:
         return job
 
     def step(self) -> None:
-        """One round over the open requests, then answer every request that is done or out of time."""
+        """One round over the open requests, then answer every request that is done or out of time.
+
+        A request whose deadline comes before another round could end is answered now, with what it
+        has: never late (the round's length is a running estimate).
+        """
+        started = time.perf_counter()
+        for job, _, _ in self._jobs:
+            if job.result is None and job.stats["rounds"] and job.deadline - started < self._round_s:
+                job.conclude(self.options, self.world.robot.dof, self.world.robot.device)
+        self._retire()
         open_jobs = [(job, scene) for job, scene, _ in self._jobs if job.open]
         groups: dict[tuple[int, bool], list[_Job]] = {}
         scenes: dict[int, Scene] = {}
@@ -215,6 +225,8 @@ class BatchSolver:
         for (version, avoid), jobs in groups.items():
             _round(jobs, self.world, scenes[version], self.prior, self.options, self.options.refine_options(), avoid,
                    self.generator, share)
+        if open_jobs:
+            self._round_s = 0.7 * self._round_s + 0.3 * (time.perf_counter() - started)
         self._retire()
 
     def abandon(self) -> None:
