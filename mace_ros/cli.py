@@ -30,6 +30,7 @@ def _train_prior(args: argparse.Namespace) -> int:
         max_minutes=args.max_minutes,
         device=args.device,
         robot_config=args.robot_config,
+        condition=args.condition,
     )
     train(config, resume=args.resume)
     return 0
@@ -73,6 +74,10 @@ def _bench(args: argparse.Namespace) -> int:
 
         load_bench.run(args.report_dir, load_bench.LoadSettings(duration_s=args.duration, clients=args.clients,
                                                                 node_args=tuple(a for p in args.node_param for a in ("-p", p))))
+    if "soak" in suites:
+        from mace_ros.bench import load_bench
+
+        load_bench.soak(args.report_dir, args.minutes)
     return 0
 
 
@@ -121,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mace-ros", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    gen = sub.add_parser("gen-data", help="sample self-collision-free configurations and their tip positions")
+    gen = sub.add_parser("gen-data", help="sample self-collision-free configurations and their tip poses")
     gen.add_argument("--n", type=int, default=5_000_000)
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
@@ -129,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--out", required=True, help="output .npz")
     gen.set_defaults(func=_gen_data)
 
-    tr = sub.add_parser("train-prior", help="train the autoregressive GMM prior on a gen-data file")
+    tr = sub.add_parser("train-prior", help="train the autoregressive GMM prior (position or pose) on a gen-data file")
     tr.add_argument("--data", required=True)
     tr.add_argument("--out", required=True, help="checkpoint path (.pt); a '.last.pt' beside it allows --resume")
     tr.add_argument("--epochs", type=int, default=10)
@@ -142,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--device", default="cpu")
     tr.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
     tr.add_argument("--resume", action="store_true")
+    tr.add_argument("--condition", choices=["position", "pose"], default="position",
+                    help="condition on the tip position (the paper's prior) or the full pose")
     tr.set_defaults(func=_train_prior)
 
     sc = sub.add_parser("scene-targets", help="draw goals in the benchmark scenes' regions, certify them independently "
@@ -155,9 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
-    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "load"])
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "load", "soak"])
     be.add_argument("--duration", type=float, default=60.0, help="seconds of load for the load suite")
     be.add_argument("--clients", type=int, default=8, help="client threads for the load suite")
+    be.add_argument("--minutes", type=float, default=10.0, help="length of the soak suite")
     be.add_argument("--node-param", nargs="*", default=[], metavar="NAME:=VALUE",
                     help="node parameters for the load suite, e.g. --node-param max_batch:=4")
     be.add_argument("--prior", default=str(DEFAULT_PRIOR))

@@ -13,10 +13,13 @@ def test_dataset_is_deterministic_valid_and_round_trips(tmp_path, robot, world):
     assert robot.within_limits(q).all()
     assert not world.collides(q, include_world=False).any()
     np.testing.assert_allclose(robot.tip_position(q).numpy(), a.tip, atol=1e-5)
+    # Tip rotations too, so one file trains the position and the pose prior.
+    np.testing.assert_allclose(robot.link_poses(q)["panda_hand"][:, :3, :3].numpy(), a.rotation, atol=1e-5)
     assert a.meta["seed"] == 3 and a.meta["tip_link"] == "panda_hand"
     path = tmp_path / "d.npz"
     a.save(path)
     c = Dataset.load(path)
     np.testing.assert_array_equal(c.q, a.q)
+    np.testing.assert_array_equal(c.rotation, a.rotation)
     assert c.meta == a.meta
     assert not np.array_equal(generate(600, seed=4, workers=1, progress=False).q, a.q)

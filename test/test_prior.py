@@ -99,3 +99,58 @@ def test_checkpoint_round_trip_and_robot_mismatch(tmp_path, model, robot):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(Exception):
         load_prior(tmp_path / "junk.pt")
+
+
+@pytest.fixture()
+def pose_model(robot):
+    from mace_ros.prior.model import PriorConfig
+
+    torch.manual_seed(0)
+    return AutoregressiveGMM(robot.lower, robot.upper, torch.tensor([0.0, 0.0, 0.5]), torch.tensor([0.4, 0.4, 0.3]),
+                             PriorConfig(condition="pose"))
+
+
+def test_pose_prior_conditions_on_position_and_six_d_rotation(pose_model, robot):
+    q0 = torch.tensor([[0.3, 0.2, -0.2, -2.0, 0.1, 2.2, 0.5], [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]])
+    pose = robot.tip_pose(q0)
+    condition = pose_model.condition(pose[:, :3, 3], pose[:, :3, :3])
+    assert condition.shape == (2, 9)
+    torch.testing.assert_close(condition[:, 3:6], pose[:, :3, 0])
+    q = pose_model.sample(condition, 50, generator=torch.Generator().manual_seed(0))
+    assert q.shape == (2, 50, 7) and robot.within_limits(q.reshape(-1, 7)).all()
+    batched = pose_model.log_prob(q.reshape(-1, 7), condition.repeat_interleave(50, 0))
+    one = torch.cat([pose_model.log_prob(q[i], condition[i]) for i in range(2)])
+    torch.testing.assert_close(batched, one, rtol=1e-4, atol=1e-4)
+    # The rotation matters: the same position with another orientation is another distribution.
+    other = pose_model.condition(pose[:1, :3, 3], pose[1:, :3, :3])
+    assert not torch.allclose(pose_model.log_prob(q[0], other), pose_model.log_prob(q[0], condition[0]))
+    for bad in (pose[:, :3, 3], torch.zeros(2, 4), torch.full((9,), float("nan"))):
+        with pytest.raises(InvalidInputError):
+            pose_model.sample(bad, 4)
+    with pytest.raises(InvalidInputError):
+        pose_model.condition(pose[:, :3, 3])  # a pose prior needs the orientation
+    with pytest.raises(InvalidInputError):
+        pose_model.condition(pose[:, :3, 3], pose[:1, :3, :3])
+
+
+def test_pose_prior_is_autoregressive(pose_model):
+    """Joint i's mixture depends on the condition and joints before i only."""
+    condition = torch.randn(1, 9).expand(2, 9)
+    q = torch.zeros(2, 7)
+    q[1, 4] = 1.0  # differs in joint 5 only
+    x = pose_model._normalise(condition, q).unsqueeze(0).expand(7, -1, -1)
+    out = pose_model._hidden(x, slice(None))
+    torch.testing.assert_close(out[:5, 0], out[:5, 1])
+    assert not torch.allclose(out[5:, 0], out[5:, 1])
+
+
+def test_pose_checkpoint_round_trip(tmp_path, pose_model, robot):
+    path = tmp_path / "pose.pt"
+    save_prior(path, pose_model, robot.spec, training={})
+    loaded = load_prior(path, robot.spec)
+    assert loaded.config.condition == "pose"
+    c = torch.randn(9)
+    q = pose_model.sample(c, 4)
+    torch.testing.assert_close(loaded.log_prob(q, c), pose_model.log_prob(q, c))
+    copy = pose_model.copy()
+    torch.testing.assert_close(copy.log_prob(q, c), pose_model.log_prob(q, c))

@@ -1,6 +1,8 @@
+import pytest
 import torch
 
 from mace_ros.cli import main as cli
+from mace_ros.errors import InvalidInputError
 from mace_ros.prior.checkpoint import load_prior, read_checkpoint
 from mace_ros.prior.dataset import Dataset
 
@@ -23,3 +25,32 @@ def test_tiny_training_run_lowers_nll_checkpoints_and_resumes(tmp_path, robot):
     q, tip = torch.from_numpy(d.q[:256]), torch.from_numpy(d.tip[:256])
     untrained = type(prior)(robot.lower, robot.upper, prior.position_mean, prior.position_std)
     assert prior.log_prob(q, tip).mean() > untrained.log_prob(q, tip).mean() + 1.0
+
+
+def test_tiny_pose_prior_trains_and_its_samples_come_closer_to_the_pose(tmp_path, robot):
+    """`train-prior --condition pose` on a small gen-data file: samples for held-out poses land nearer
+    in position and orientation than an untrained pose prior's; the position prior is untouched."""
+    from mace_ros.prior.dataset import generate
+    from mace_ros.world.rotation import rotation_error
+
+    data, out = tmp_path / "d.npz", tmp_path / "pose.pt"
+    assert cli(["gen-data", "--n", "20000", "--seed", "1", "--workers", "1", "--out", str(data)]) == 0
+    assert cli(["train-prior", "--data", str(data), "--out", str(out), "--batch-size", "256", "--lr", "3e-3",
+                "--threads", "1", "--epochs", "6", "--condition", "pose"]) == 0
+    prior = load_prior(out, robot.spec)
+    assert prior.config.condition == "pose" and read_checkpoint(out)["architecture"]["condition"] == "pose"
+    held_out = generate(200, seed=5, workers=1, progress=False)
+    position, rotation = torch.from_numpy(held_out.tip), torch.from_numpy(held_out.rotation)
+    untrained = type(prior)(robot.lower, robot.upper, prior.position_mean, prior.position_std, prior.config)
+    errors = []
+    for model in (untrained, prior):
+        q = model.sample(model.condition(position, rotation), 8, generator=torch.Generator().manual_seed(0)).reshape(-1, 7)
+        pose = robot.tip_pose(q)
+        errors.append(((pose[:, :3, 3] - position.repeat_interleave(8, 0)).norm(dim=1).median().item(),
+                       rotation_error(rotation.repeat_interleave(8, 0), pose[:, :3, :3]).norm(dim=1).median().item()))
+    (p0, r0), (p1, r1) = errors
+    assert p1 < 0.5 * p0 and r1 < 0.85 * r0, errors
+    # A pose prior refuses a position-only condition; the shipped position prior loads as before.
+    with pytest.raises(InvalidInputError):
+        prior.condition(position)
+    assert load_prior(robot=robot.spec).config.condition == "position"

@@ -1,4 +1,7 @@
-"""Training data for the prior: random self-collision-free configurations and their tip positions.
+"""Training data for the priors: random self-collision-free configurations and their tip poses.
+
+Each file stores the tip position and rotation, so one generated file trains both the position and
+the pose prior.
 
 The work is cut into fixed-size chunks, each with its own seed derived from the run's seed, so the
 result is the same whatever the number of worker processes.
@@ -27,14 +30,17 @@ class Dataset:
     q: np.ndarray  # (N, dof) float32
     tip: np.ndarray  # (N, 3) float32
     meta: dict
+    rotation: np.ndarray | None = None  # (N, 3, 3) float32 tip rotations; None in files made before poses
 
     def save(self, path: str | os.PathLike) -> None:
-        np.savez_compressed(path, q=self.q, tip=self.tip, meta=np.array(json.dumps(self.meta)))
+        extra = {} if self.rotation is None else {"rotation": self.rotation}
+        np.savez_compressed(path, q=self.q, tip=self.tip, meta=np.array(json.dumps(self.meta)), **extra)
 
     @staticmethod
     def load(path: str | os.PathLike) -> "Dataset":
         with np.load(path) as f:
-            return Dataset(f["q"], f["tip"], json.loads(str(f["meta"])))
+            rotation = f["rotation"] if "rotation" in f.files else None
+            return Dataset(f["q"], f["tip"], json.loads(str(f["meta"])), rotation)
 
 
 _worker_state: dict = {}
@@ -79,7 +85,7 @@ def generate(
             chunks.append(chunk)
     q = np.concatenate(chunks)
     robot = RobotModel.from_config(robot_config)
-    tips = [robot.tip_position(torch.from_numpy(part)).numpy() for part in np.array_split(q, max(1, len(q) // 100_000))]
+    poses = torch.cat([robot.tip_pose(torch.from_numpy(part)) for part in np.array_split(q, max(1, len(q) // 100_000))])
     meta = {
         **robot.spec.identity(),
         "n": int(n),
@@ -91,4 +97,4 @@ def generate(
         "seconds": round(time.perf_counter() - start, 1),
         "workers": workers,
     }
-    return Dataset(q, np.concatenate(tips).astype(np.float32), meta)
+    return Dataset(q, poses[:, :3, 3].numpy().astype(np.float32), meta, poses[:, :3, :3].numpy().astype(np.float32))

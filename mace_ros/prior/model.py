@@ -1,4 +1,9 @@
-"""The paper's autoregressive IK prior: p(q | p_tip) = prod_i p(q_i | p_tip, q_1..q_{i-1}).
+"""The paper's autoregressive IK prior: p(q | c) = prod_i p(q_i | c, q_1..q_{i-1}).
+
+The condition c is the tip position (3, the paper's prior) or the tip pose: position and the 6-D
+rotation representation (the first two columns of R, continuous where quaternions and Euler angles
+are not), 9 values. Positions are standardised with the training data's statistics; the 6-D part is
+already of unit scale.
 
 Each joint has its own 5 x 200 LeakyReLU net that outputs a 2-component 1-D Gaussian mixture,
 truncated to the joint's limits so that every sample is valid and `log_prob` is the density the
@@ -11,14 +16,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
 from mace_ros.errors import InvalidInputError
+from mace_ros.world.rotation import six_d
 
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
+CONDITION_DIMS = {"position": 3, "pose": 9}
 
 
 @dataclass(frozen=True)
@@ -30,6 +38,11 @@ class PriorConfig:
     min_std: float = 0.0025  # radians: keeps the likelihood bounded on near-duplicate data
     mean_range: float = 1.1  # mixture means live within 1.1 x the joint half-range around its centre
     leaky_slope: float = 0.01
+    condition: Literal["position", "pose"] = "position"  # what the prior is conditioned on
+
+    @property
+    def condition_dim(self) -> int:
+        return CONDITION_DIMS[self.condition]
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -51,7 +64,7 @@ def native_bfloat16(device: torch.device) -> bool:
 
 
 class AutoregressiveGMM(nn.Module):
-    """Joint configurations given tip positions; batched over targets and samples."""
+    """Joint configurations given tip positions or poses; batched over targets and samples."""
 
     def __init__(
         self,
@@ -65,16 +78,19 @@ class AutoregressiveGMM(nn.Module):
         d, h, k = config.dof, config.hidden, config.components
         if lower.shape != (d,) or upper.shape != (d,):
             raise InvalidInputError(f"limits must have shape ({d},)")
+        if config.condition not in CONDITION_DIMS:
+            raise InvalidInputError(f"condition must be one of {sorted(CONDITION_DIMS)}, got {config.condition!r}")
         self.config = config
-        in_dim = 3 + d - 1
+        c = config.condition_dim
+        in_dim = c + d - 1
         self.register_buffer("lower", lower.float().clone())
         self.register_buffer("upper", upper.float().clone())
         self.register_buffer("position_mean", position_mean.float().clone())
         self.register_buffer("position_std", position_std.float().clone())
-        # Net i sees the target and joints 1..i-1 only.
+        # Net i sees the condition and joints 1..i-1 only.
         mask = torch.zeros(d, in_dim, 1)
         for i in range(d):
-            mask[i, : 3 + i] = 1
+            mask[i, : c + i] = 1
         self.register_buffer("input_mask", mask)
         self.w_in = nn.Parameter(self._init(d, in_dim, h))
         self.b_in = nn.Parameter(torch.zeros(d, 1, h))
@@ -84,6 +100,13 @@ class AutoregressiveGMM(nn.Module):
         self.b_hidden = nn.ParameterList(nn.Parameter(torch.zeros(d, 1, h)) for _ in range(config.layers - 1))
         self.w_out = nn.Parameter(self._init(d, h, 3 * k) * 0.1)
         self.b_out = nn.Parameter(torch.zeros(d, 1, 3 * k))
+        if config.condition == "pose":
+            # Start the mixtures wide (std ~0.7 x the half-range, softplus unsaturated). A pose fixes
+            # all but one degree of freedom, so the conditionals are narrow; from the paper's narrow
+            # start, training first flattens every joint to the uniform density and then stalls there
+            # for hundreds of steps. The position prior keeps the paper's start (its retrain reproduces).
+            with torch.no_grad():
+                self.b_out[..., 2 * k :] = 2.0
         self.compute_dtype = torch.float32
 
     def set_precision(self, precision: str) -> "AutoregressiveGMM":
@@ -111,6 +134,10 @@ class AutoregressiveGMM(nn.Module):
         return self.config.dof
 
     @property
+    def condition_dim(self) -> int:
+        return self.config.condition_dim
+
+    @property
     def half_range(self) -> torch.Tensor:
         return (self.upper - self.lower) / 2
 
@@ -119,20 +146,41 @@ class AutoregressiveGMM(nn.Module):
         return (self.upper + self.lower) / 2
 
     # ---- input handling ----------------------------------------------------------------------
+    def condition(self, position: torch.Tensor, rotation: torch.Tensor | None = None) -> torch.Tensor:
+        """This prior's condition vectors for targets: positions (T, 3) and, for a pose prior,
+        rotation matrices (T, 3, 3) → (T, condition_dim). A position prior ignores `rotation`."""
+        position = torch.as_tensor(position, dtype=torch.float32, device=self.lower.device)
+        if position.shape[-1:] != (3,):
+            raise InvalidInputError(f"target positions must have shape (T, 3), got {tuple(position.shape)}")
+        position = position.reshape(-1, 3)
+        if self.config.condition == "position":
+            return position
+        if rotation is None:
+            raise InvalidInputError("a pose prior needs the target orientation")
+        rotation = torch.as_tensor(rotation, dtype=torch.float32, device=self.lower.device)
+        if rotation.shape[-2:] != (3, 3) or rotation.reshape(-1, 3, 3).shape[0] != position.shape[0]:
+            raise InvalidInputError(f"target rotations must have shape (T, 3, 3) for {position.shape[0]} positions, got {tuple(rotation.shape)}")
+        return torch.cat([position, six_d(rotation.reshape(-1, 3, 3))], dim=1)
+
     def check_targets(self, target: torch.Tensor) -> torch.Tensor:
+        """Condition vectors (T, condition_dim) or one (condition_dim,), validated, as a (T, c) batch."""
         target = torch.as_tensor(target, dtype=torch.float32, device=self.lower.device)
+        c = self.condition_dim
         if target.ndim == 1:
             target = target.unsqueeze(0)
-        if target.ndim != 2 or target.shape[1] != 3:
-            raise InvalidInputError(f"targets must have shape (T, 3), got {tuple(target.shape)}")
+        if target.ndim != 2 or target.shape[1] != c:
+            raise InvalidInputError(f"targets must have shape (T, {c}) for a {self.config.condition} prior, got {tuple(target.shape)}")
         if not torch.isfinite(target).all():
             raise InvalidInputError("targets contain NaN or inf")
         return target
 
+    def _normalise_condition(self, target: torch.Tensor) -> torch.Tensor:
+        pos = (target[:, :3] - self.position_mean) / self.position_std
+        return torch.cat([pos, target[:, 3:]], dim=1) if target.shape[1] > 3 else pos
+
     def _normalise(self, target: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-        pos = (target - self.position_mean) / self.position_std
         joints = (q[:, : self.dof - 1] - self.centre[: self.dof - 1]) / self.half_range[: self.dof - 1]
-        return torch.cat([pos, joints], dim=1)
+        return torch.cat([self._normalise_condition(target), joints], dim=1)
 
     def _mixture(self, out: torch.Tensor, joint: slice) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Raw net outputs (J, B, 3K) → log-weights, means, stds (each (J, B, K)) in radians."""
@@ -168,11 +216,11 @@ class AutoregressiveGMM(nn.Module):
 
     # ---- density -----------------------------------------------------------------------------
     def log_prob(self, q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """log p(q | target) for q (B, dof) and target (B, 3) or (3,) broadcast; returns (B,)."""
+        """log p(q | target) for q (B, dof) and target (B, c) or (c,) broadcast; returns (B,)."""
         q = torch.as_tensor(q, dtype=torch.float32, device=self.lower.device)
         if q.ndim != 2 or q.shape[1] != self.dof:
             raise InvalidInputError(f"configurations must have shape (B, {self.dof}), got {tuple(q.shape)}")
-        target = self.check_targets(target).expand(q.shape[0], 3)
+        target = self.check_targets(target).expand(q.shape[0], self.condition_dim)
         x = self._normalise(target, q).unsqueeze(0).expand(self.dof, -1, -1)
         out = self._hidden(x, slice(None))
         return self._joint_log_prob(out, q.T, slice(None)).sum(dim=0)
@@ -188,14 +236,14 @@ class AutoregressiveGMM(nn.Module):
     # ---- sampling ----------------------------------------------------------------------------
     @torch.no_grad()
     def sample(self, target: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """n samples per target: (T, 3) → (T, n, dof); a single (3,) target gives (n, dof)."""
+        """n samples per target: (T, c) → (T, n, dof); a single (c,) target gives (n, dof)."""
         single = torch.as_tensor(target).ndim == 1
         target = self.check_targets(target)
         if n < 1:
             raise InvalidInputError(f"number of samples must be positive, got {n}")
-        t, device, dtype = target.shape[0], self.lower.device, self.compute_dtype
-        x = torch.zeros(1, t * n, 3 + self.dof - 1, device=device, dtype=dtype)
-        x[0, :, :3] = ((target - self.position_mean) / self.position_std).repeat_interleave(n, dim=0)
+        t, c, device, dtype = target.shape[0], self.condition_dim, self.lower.device, self.compute_dtype
+        x = torch.zeros(1, t * n, c + self.dof - 1, device=device, dtype=dtype)
+        x[0, :, :c] = self._normalise_condition(target).repeat_interleave(n, dim=0)
         # Cast the weights once per call, not once per matmul as autocast would.
         layers = self._weights(dtype)
         q = torch.empty(t * n, self.dof, device=device)
@@ -203,7 +251,7 @@ class AutoregressiveGMM(nn.Module):
             out = self._layers(x, slice(i, i + 1), layers).float()
             q[:, i] = self._sample_joint(out, i, generator)
             if i < self.dof - 1:
-                x[0, :, 3 + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
+                x[0, :, c + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
         q = q.view(t, n, self.dof)
         return q[0] if single else q
 

@@ -1,4 +1,5 @@
-"""Maximum-likelihood training of the prior, with validation NLL, checkpoints and resume."""
+"""Maximum-likelihood training of a prior (position- or pose-conditioned), with validation NLL,
+checkpoints and resume."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from mace_ros.errors import InvalidInputError
 from mace_ros.prior.checkpoint import check_robot, load_prior, read_checkpoint, save_prior
 from mace_ros.prior.dataset import Dataset
 from mace_ros.prior.model import AutoregressiveGMM, PriorConfig
@@ -29,13 +31,14 @@ class TrainConfig:
     max_minutes: float | None = None
     device: str = "cpu"
     robot_config: str = str(DEFAULT_ROBOT_CONFIG)
+    condition: str = "position"  # "position" (the paper's prior) or "pose" (position + 6-D rotation)
 
 
 @torch.no_grad()
-def validation_nll(model: AutoregressiveGMM, q: torch.Tensor, tip: torch.Tensor, batch: int = 8192) -> float:
+def validation_nll(model: AutoregressiveGMM, q: torch.Tensor, condition: torch.Tensor, batch: int = 8192) -> float:
     total = 0.0
     for start in range(0, len(q), batch):
-        total += -model.log_prob(q[start : start + batch], tip[start : start + batch]).sum().item()
+        total += -model.log_prob(q[start : start + batch], condition[start : start + batch]).sum().item()
     return total / len(q)
 
 
@@ -46,16 +49,20 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     data = Dataset.load(config.data)
     spec = RobotSpec.from_yaml(config.robot_config)
     check_robot(data.meta, spec, config.data)
+    if config.condition == "pose" and data.rotation is None:
+        raise InvalidInputError(f"{config.data} has no tip rotations (made before poses): regenerate it with gen-data")
     gen = torch.Generator().manual_seed(config.seed)
     order = torch.randperm(len(data.q), generator=gen)
     n_val = max(1, int(len(order) * config.val_fraction))
     q_all, tip_all = torch.from_numpy(data.q), torch.from_numpy(data.tip)
-    q_val, tip_val = q_all[order[:n_val]].to(device), tip_all[order[:n_val]].to(device)
-    q_train, tip_train = q_all[order[n_val:]].to(device), tip_all[order[n_val:]].to(device)
-
+    tip_train = tip_all[order[n_val:]]
     model = AutoregressiveGMM(
-        torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0).cpu(), tip_train.std(0).cpu(), PriorConfig()
+        torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0), tip_train.std(0), PriorConfig(condition=config.condition)
     ).to(device)
+    rotation = torch.from_numpy(data.rotation) if config.condition == "pose" else None
+    cond_all = model.condition(tip_all, rotation).cpu()
+    q_val, cond_val = q_all[order[:n_val]].to(device), cond_all[order[:n_val]].to(device)
+    q_train, cond_train = q_all[order[n_val:]].to(device), cond_all[order[n_val:]].to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, fused=True)
     steps_per_epoch = math.ceil(len(q_train) / config.batch_size)
     total_steps = steps_per_epoch * config.epochs
@@ -86,7 +93,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
         running = 0.0
         for step in bar:
             idx = perm[step * config.batch_size : (step + 1) * config.batch_size]
-            loss = -model.log_prob(q_train[idx], tip_train[idx]).mean()
+            loss = -model.log_prob(q_train[idx], cond_train[idx]).mean()
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -98,7 +105,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
                 stopped_early = True
                 break
         model.eval()
-        val = validation_nll(model, q_val, tip_val)
+        val = validation_nll(model, q_val, cond_val)
         seconds = elapsed_before + time.perf_counter() - started
         history.append({"epoch": epoch + 1, "train_nll": round(running, 4), "val_nll": round(val, 4), "seconds": round(seconds, 1)})
         print(f"epoch {epoch + 1}: train NLL {running:.4f}  val NLL {val:.4f}  ({seconds:.0f} s)")

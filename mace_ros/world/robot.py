@@ -293,6 +293,10 @@ class RobotModel:
         """(B, dof) → (B, 3) tip position in the base frame."""
         return self._forward(self.as_batch(q))[0][:, :3, 3]
 
+    def tip_pose(self, q: torch.Tensor) -> torch.Tensor:
+        """(B, dof) → (B, 4, 4) tip transforms in the base frame (rotation and position)."""
+        return self._forward(self.as_batch(q))[0]
+
     def position_jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, dof) → (tip positions (B, 3), positional Jacobians (B, 3, dof)): column j = z_j x (p_tip - p_j)."""
         transform, joints = self._forward(self.as_batch(q))
