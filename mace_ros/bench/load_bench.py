@@ -330,3 +330,52 @@ def _table(r: dict, s: LoadSettings) -> str:
     ]
     return "\n".join(lines)
 
+
+
+def soak(report_dir: str | os.PathLike = "bench/reports", minutes: float = 10.0, settings: LoadSettings = LoadSettings()) -> dict:
+    """RSS of the node over `minutes` of 10 Hz scene churn, back-to-back tunes and a paced client:
+    a leak shows as growth after the first minute (allocator warm-up and caches fill in that one)."""
+    s = settings
+    scene = load_scene(s.scene)
+    targets = scene.targets.numpy()
+    server = ServerProcess(["--ros-args", *s.node_args])
+    samples: list[tuple[float, float]] = []
+    try:
+        requests, driver, tuner = IKClient(timeout=120), IKClient(timeout=30), IKClient(timeout=30)
+        log = SceneLog()
+        requests.clear()
+        log.place_of[requests.apply(scene_objects(scene.obstacles)).scene_version] = -1
+        tunes: list[str] = []
+        start = time.perf_counter()
+
+        def watch(stop: threading.Event) -> None:
+            while True:
+                samples.append((time.perf_counter() - start, _rss_mb(server.process.pid)))
+                if stop.wait(10.0):
+                    return
+
+        background = [lambda stop: _churn(driver, log, s.churn_hz, stop),
+                      lambda stop: _tune_loop(tuner, targets[0].tolist(), s.tune_budget_s, stop, tunes), watch]
+        calls, elapsed = _phase([requests], None, targets, LoadSettings(**{**vars(s), "clients": 1, "bad_every": 10}),
+                                minutes * 60, background)
+        samples.append((time.perf_counter() - start, _rss_mb(server.process.pid)))
+        for client in (requests, driver, tuner):
+            client.close()
+    finally:
+        node_log = server.stop()
+    warm = next(mb for t, mb in samples if t >= 60.0) if any(t >= 60.0 for t, _ in samples) else samples[0][1]
+    result = {
+        "minutes": minutes, "edits": log.edits, "tunes": {o: tunes.count(o) for o in sorted(set(tunes))},
+        "requests": len(calls), "rss_mb": samples, "rss_start_mb": samples[0][1], "rss_after_1_min_mb": warm,
+        "rss_end_mb": samples[-1][1], "growth_after_1_min_mb": samples[-1][1] - warm,
+        "node_alive_to_the_end": "Traceback" not in node_log,
+    }
+    text = (f"| minutes | scene edits | tunes (status:code) | RSS start / after 1 min / end MB | growth after 1 min |\n"
+            f"|---|---|---|---|---|\n| {minutes:g} | {log.edits} | {result['tunes']} | {samples[0][1]:.0f} / {warm:.0f} / "
+            f"{samples[-1][1]:.0f} | {result['growth_after_1_min_mb']:+.1f} MB |")
+    print(text)
+    write_report(report_dir, "soak", result,
+                 f"# Soak: node memory under churn and tuning\n\n`mace-ros bench soak --minutes {minutes:g}`: `ik_server` as a "
+                 f"subprocess; {s.churn_hz:g} Hz scene churn (service and topic alternating), {s.tune_budget_s:g} s tunes back "
+                 f"to back, one paced client with bad requests mixed in; RSS sampled every 10 s.\n\n{text}\n")
+    return result
