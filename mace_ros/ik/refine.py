@@ -5,17 +5,24 @@ sphere model's penetration cost projected into the task's null space: position-o
 Panda four redundant degrees of freedom, and moving in them does not undo the task to first order.
 The null-space step is a Gauss-Newton step along the projected gradient, so a candidate 1 cm in
 contact moves about 1 cm out of it per step. Joints stay inside their limits.
+
+`refine_pose` runs the same loop on the full pose: the 6-D task stacks the position error over the
+rotation error (the log map of R_target R^T) scaled by `rotation_scale` metres per radian, and the
+geometric Jacobian (angular rows: the joint axes). A 7-DoF arm then has a one-dimensional null
+space left for the collision descent.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
 from mace_ros.world.robot import RobotModel
+from mace_ros.world.rotation import rotation_error
 from mace_ros.world.spheres import ObstacleField, RobotSpheres
 
 
@@ -28,6 +35,8 @@ class RefineOptions:
     clearance: float = 0.005  # m: the sphere model's margin to obstacles that refinement aims for
     max_null_step: float = 0.5  # rad, norm of one null-space (collision) step
     polish: int = 6  # final iterations on the position task alone
+    orientation_tolerance: float = 0.01  # rad: refine_pose's convergence on the rotation
+    rotation_scale: float = 0.1  # m per rad: weight of the rotation error against the position error (refine_pose)
 
 
 @dataclass
@@ -35,6 +44,11 @@ class Refined:
     q: torch.Tensor  # (B, dof)
     error: torch.Tensor  # (B,) m, tip distance to the target
     contact: torch.Tensor  # (B,) the sphere model's penetration cost (0: clear by the margin)
+
+
+@dataclass
+class RefinedPose(Refined):
+    rotation_error: torch.Tensor  # (B,) rad, angle between the tip's rotation and the target's
 
 
 def contact_cost(spheres: RobotSpheres, field: ObstacleField, centres: torch.Tensor, clearance: float) -> torch.Tensor:
@@ -64,6 +78,54 @@ def _contact_and_gradient(
     return cost, gradient
 
 
+# A task maps one forward pass (tip, positional Jacobian, link poses, joint axes) to its residual
+# (B, m), Jacobian (B, m, dof) and which candidates have converged (B,).
+Task = Callable[[torch.Tensor, torch.Tensor, dict[str, torch.Tensor], torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def _descend(
+    robot: RobotModel, q: torch.Tensor, task: Task, options: RefineOptions, spheres: RobotSpheres | None,
+    field: ObstacleField | None, deadline: float, enough: int,
+) -> torch.Tensor:
+    """The refinement loop for any task: damped least squares plus the null-space contact descent."""
+    aware = spheres is not None and field is not None and not field.empty
+    identity = torch.eye(robot.dof, dtype=q.dtype, device=q.device)
+    q = q.detach().clone()
+    contact = torch.zeros(len(q), dtype=q.dtype, device=q.device)
+    for iteration in range(options.iterations + options.polish):
+        avoiding = aware and iteration < options.iterations
+        tip, jac, links, origins, axes = robot.kinematics(q)
+        residual, jac, converged = task(tip, jac, links, axes)
+        if avoiding:
+            contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
+        active = ~converged | (contact > 0) if avoiding else ~converged
+        if enough and avoiding and int((~active).sum()) >= enough:
+            break
+        if not active.any() or time.perf_counter() > deadline:
+            if avoiding:
+                continue  # nothing in contact: go on to the polish
+            break
+        eye = torch.eye(residual.shape[1], dtype=q.dtype, device=q.device)
+        jjt = jac @ jac.transpose(1, 2) + options.damping**2 * eye
+        pinv = jac.transpose(1, 2) @ torch.linalg.inv(jjt)  # (B, dof, m)
+        step = (pinv @ residual.unsqueeze(-1)).squeeze(-1)
+        step = step * (options.max_step / step.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
+        if avoiding:
+            projected = ((identity - pinv @ jac) @ gradient.unsqueeze(-1)).squeeze(-1)
+            null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
+            null = null * (options.max_null_step / null.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
+            step = step + null
+        q = torch.where(active.unsqueeze(1), robot.clamp(q + step), q)
+    return q
+
+
+def _final_contact(spheres: RobotSpheres | None, field: ObstacleField | None, links: dict[str, torch.Tensor],
+                   options: RefineOptions, like: torch.Tensor) -> torch.Tensor:
+    if spheres is not None and field is not None and not field.empty:
+        return contact_cost(spheres, field, spheres.place(links), options.clearance)
+    return torch.zeros(len(like), dtype=like.dtype, device=like.device)
+
+
 @torch.no_grad()
 def refine(
     robot: RobotModel,
@@ -82,37 +144,41 @@ def refine(
     stops as soon as that many candidates are converged and clear: a request for one answer need
     not wait for the hardest candidates of the batch.
     """
-    aware = spheres is not None and field is not None and not field.empty
-    eye = torch.eye(3, dtype=q.dtype, device=q.device)
-    identity = torch.eye(robot.dof, dtype=q.dtype, device=q.device)
-    q = q.detach().clone()
-    contact = torch.zeros(len(q), dtype=q.dtype, device=q.device)
-    for iteration in range(options.iterations + options.polish):
-        avoiding = aware and iteration < options.iterations
-        tip, jac, links, origins, axes = robot.kinematics(q)
+
+    def position(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         residual = target - tip
-        if avoiding:
-            contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
-        converged = residual.norm(dim=1) <= options.position_tolerance * 0.5
-        active = ~converged | (contact > 0) if avoiding else ~converged
-        if enough and avoiding and int((~active).sum()) >= enough:
-            break
-        if not active.any() or time.perf_counter() > deadline:
-            if avoiding:
-                continue  # nothing in contact: go on to the polish
-            break
-        jjt = jac @ jac.transpose(1, 2) + options.damping**2 * eye
-        pinv = jac.transpose(1, 2) @ torch.linalg.inv(jjt)  # (B, dof, 3)
-        step = (pinv @ residual.unsqueeze(-1)).squeeze(-1)
-        step = step * (options.max_step / step.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
-        if avoiding:
-            projected = ((identity - pinv @ jac) @ gradient.unsqueeze(-1)).squeeze(-1)
-            null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
-            null = null * (options.max_null_step / null.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
-            step = step + null
-        q = torch.where(active.unsqueeze(1), robot.clamp(q + step), q)
+        return residual, jac, residual.norm(dim=1) <= options.position_tolerance * 0.5
+
+    q = _descend(robot, q, position, options, spheres, field, deadline, enough)
     tip, _, links, _, _ = robot.kinematics(q)
-    error = (tip - target).norm(dim=1)
-    if aware:
-        contact = contact_cost(spheres, field, spheres.place(links), options.clearance)
-    return Refined(q, error, contact)
+    return Refined(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q))
+
+
+@torch.no_grad()
+def refine_pose(
+    robot: RobotModel,
+    q: torch.Tensor,
+    target: torch.Tensor,
+    rotation: torch.Tensor,
+    options: RefineOptions = RefineOptions(),
+    spheres: RobotSpheres | None = None,
+    field: ObstacleField | None = None,
+    deadline: float = math.inf,
+    enough: int = 0,
+) -> RefinedPose:
+    """Refine a batch toward the pose (`target` (B, 3) or (3,), `rotation` (B, 3, 3) or (3, 3)), as `refine` does
+    for a position: converged when within `position_tolerance` and `orientation_tolerance`."""
+    tip_link, scale = robot.spec.tip_link, options.rotation_scale
+
+    def pose(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        position_error = target - tip
+        angular_error = rotation_error(rotation, links[tip_link][:, :3, :3])
+        converged = (position_error.norm(dim=1) <= options.position_tolerance * 0.5) & (
+            angular_error.norm(dim=1) <= options.orientation_tolerance * 0.5)
+        residual = torch.cat([position_error, scale * angular_error], dim=1)
+        return residual, torch.cat([jac, scale * axes.transpose(1, 2)], dim=1), converged
+
+    q = _descend(robot, q, pose, options, spheres, field, deadline, enough)
+    tip, _, links, _, _ = robot.kinematics(q)
+    angle = rotation_error(rotation, links[tip_link][:, :3, :3]).norm(dim=1)
+    return RefinedPose(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q), angle)

@@ -4,6 +4,8 @@
 scale, so a posterior tuned on it learns "near and collision-free", which is what Table 1 measures.
 `RefinedIKScore` scores what a request needs: each sample is refined as the solver refines it and
 counts as a success only if it becomes a valid exact answer (converged, collision-free on the meshes).
+Given a target rotation it scores full-pose answers: refined with `refine_pose`, converged in position
+and orientation, and ranked by a distance that counts `rotation_scale` metres per radian.
 """
 
 from __future__ import annotations
@@ -13,26 +15,34 @@ from typing import Literal
 import torch
 from torch import nn
 
-from mace_ros.ik.refine import RefineOptions, refine
+from mace_ros.errors import InvalidInputError
+from mace_ros.ik.refine import RefineOptions, refine, refine_pose
 from mace_ros.mace.tuner import Scores
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
+from mace_ros.world.rotation import rotation_error
 
 
 class TargetConditioned(nn.Module):
-    """p(q | target) as an unconditional model: what MACE samples from and fine-tunes."""
+    """p(q | target) as an unconditional model: what MACE samples from and fine-tunes.
 
-    def __init__(self, prior: AutoregressiveGMM, target: torch.Tensor):
+    `target` is the tip position (3,); a pose prior also needs the target `rotation` (3, 3), which a
+    position prior ignores.
+    """
+
+    def __init__(self, prior: AutoregressiveGMM, target: torch.Tensor, rotation: torch.Tensor | None = None):
         super().__init__()
         self.prior = prior
-        self.register_buffer("target", prior.check_targets(target)[0].clone())
+        condition = prior.check_targets(prior.condition(target, rotation))[0]
+        self.register_buffer("target", condition[:3].clone())
+        self.register_buffer("condition", condition.clone())
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        return self.prior.sample(self.target, n, generator=generator)
+        return self.prior.sample(self.condition, n, generator=generator)
 
     def log_prob(self, q: torch.Tensor) -> torch.Tensor:
-        return self.prior.log_prob(q, self.target)
+        return self.prior.log_prob(q, self.condition)
 
 
 class IKScore:
@@ -61,25 +71,36 @@ class RefinedIKScore:
     sample's tip distance and depth the sphere model's penetration after refinement. The elite then
     holds the samples that become answers, and the posterior learns to start near them; a sample that
     fails still ranks by how close it came, so a batch with few successes has a useful elite too.
+    With `rotation`, d adds `rotation_scale` x the raw sample's orientation error (rad), and a valid
+    answer must also be within `orientation_tolerance`.
     """
 
     def __init__(
         self, robot: RobotModel, world: CollisionWorld, target: torch.Tensor, avoid_collisions: bool = True,
-        refine_options: RefineOptions = RefineOptions(), sigma: float = 0.02,
+        refine_options: RefineOptions = RefineOptions(), sigma: float = 0.02, rotation: torch.Tensor | None = None,
     ):
         self.robot = robot
         self.world = world
         self.scene = world.scene  # tune against one scene version, as a solve does
         self.target = torch.as_tensor(target, dtype=robot.dtype, device=robot.device).reshape(3)
+        self.rotation = None if rotation is None else torch.as_tensor(rotation, dtype=robot.dtype, device=robot.device).reshape(3, 3)
         self.avoid_collisions = avoid_collisions
         self.refine_options = refine_options
         self.sigma = sigma
 
     def __call__(self, q: torch.Tensor) -> Scores:
-        raw_error = (self.robot.tip_position(q) - self.target).norm(dim=1)
         spheres, field = (self.world.spheres, self.scene.field) if self.avoid_collisions else (None, None)
-        refined = refine(self.robot, q, self.target, self.refine_options, spheres, field)
-        valid = refined.error <= self.refine_options.position_tolerance
+        options = self.refine_options
+        if self.rotation is None:
+            raw_error = (self.robot.tip_position(q) - self.target).norm(dim=1)
+            refined = refine(self.robot, q, self.target, options, spheres, field)
+            valid = refined.error <= options.position_tolerance
+        else:
+            pose = self.robot.tip_pose(q)
+            raw_error = (pose[:, :3, 3] - self.target).norm(dim=1) + options.rotation_scale * rotation_error(
+                self.rotation, pose[:, :3, :3]).norm(dim=1)
+            refined = refine_pose(self.robot, q, self.target, self.rotation, options, spheres, field)
+            valid = (refined.error <= options.position_tolerance) & (refined.rotation_error <= options.orientation_tolerance)
         if valid.any():
             checked = torch.from_numpy(self.world.verify(refined.q[valid], self.avoid_collisions, self.scene)).to(valid.device)
             valid[valid.clone()] = checked
@@ -93,8 +114,18 @@ ScoreKind = Literal["refined", "paper"]
 SCORES: dict[str, type] = {"refined": RefinedIKScore, "paper": IKScore}
 
 
-def tuning_score(kind: ScoreKind, robot: RobotModel, world: CollisionWorld, target: torch.Tensor, **options) -> IKScore | RefinedIKScore:
-    """The score a tune uses: `refined` (exact answers, the node's default) or `paper` (Table 1's)."""
+def tuning_score(
+    kind: ScoreKind, robot: RobotModel, world: CollisionWorld, target: torch.Tensor, rotation: torch.Tensor | None = None, **options
+) -> IKScore | RefinedIKScore:
+    """The score a tune uses: `refined` (exact answers, the node's default) or `paper` (Table 1's).
+
+    With a target `rotation` (3, 3), `refined` scores exact full-pose answers; the paper's score is
+    position-only and refuses one.
+    """
     if kind not in SCORES:
         raise ValueError(f"unknown score {kind!r}; expected one of {sorted(SCORES)}")
-    return SCORES[kind](robot, world, target, **options)
+    if rotation is None:
+        return SCORES[kind](robot, world, target, **options)
+    if kind != "refined":
+        raise InvalidInputError(f"the {kind!r} score is position-only; a pose target needs the 'refined' score")
+    return RefinedIKScore(robot, world, target, rotation=rotation, **options)
