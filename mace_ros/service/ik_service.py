@@ -348,12 +348,14 @@ class IKService:
         # solver up, and the next one starts later still (earliest deadline first collapses). Start
         # only those with the typical solve time (a running mean of successful solves) and the guard
         # left; the rest are answered TIMED_OUT at once. Capped, so that a fresh request always starts.
+        # What a request needs is the time to its first answer (a request for many answers uses all
+        # of its budget by design); one that ran out of time without any needed more than it had.
         if result.ok:
-            self._solve_time = 0.8 * self._solve_time + 0.2 * result.elapsed_s
-        elif result.status in (Status.NOT_CONVERGED, Status.NO_COLLISION_FREE):  # ran out of time: it needed more
-            self._solve_time = 0.8 * self._solve_time + 0.2 * 1.5 * budget
+            self._solve_time = 0.8 * self._solve_time + 0.2 * result.time_to_first_s
+        elif result.status in (Status.NOT_CONVERGED, Status.NO_COLLISION_FREE):
+            self._solve_time = 0.8 * self._solve_time + 0.2 * min(1.5 * budget, self.config.default_timeout_s)
         need = max(self.config.min_solve_s, self._solve_time) + self._overrun
-        self.scheduler.min_start_s = min(need, 0.6 * self.config.default_timeout_s)
+        self.scheduler.min_start_s = min(need, 0.5 * self.config.default_timeout_s)
 
     # ---- tuning ------------------------------------------------------------------------------
     def tuner_config(self, time_budget_s: float = 0.0, max_iterations: int = 0, target_success_rate: float = -1.0) -> TunerConfig:
