@@ -1,0 +1,364 @@
+"""Every `ros2 ...` line of README.md, sent to a running node the way the real ros2 CLI sends it.
+
+There is no ros2cli on PyPI, so each line is parsed here and its message built with the CLI's rules:
+the type imported by its name (`pkg/srv/Name`), the quoted argument read with `yaml.safe_load`,
+the request filled field by field as `rosidl_runtime_py.set_message_fields` (Jazzy) does, and
+`ros2 param set` values typed with `rclpy.parameter.get_parameter_value` (what ros2param uses).
+`rosidl_runtime_py` is not on PyPI either, so `set_fields` below follows its rules (see there).
+Each command's documented effect is then checked through the node.
+"""
+
+from __future__ import annotations
+
+import array
+import importlib
+import re
+import shlex
+import threading
+import time
+from pathlib import Path
+
+import numpy
+import pytest
+import yaml
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.srv import GetParameters, SetParameters
+from rclpy.action import ActionClient
+from rclpy.parameter import get_parameter_value, parameter_value_to_python
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosidl_parser.definition import AbstractNestedType, NamespacedType
+
+from mace_ros.ros.client import IKClient, ServerProcess
+from mace_ros_interfaces.msg import IKSolutions, MoveItErrorCodes
+
+pytestmark = pytest.mark.timeout(120)
+README = Path(__file__).resolve().parent.parent / "README.md"
+NODE = "/mace_ik_server"
+SUCCEEDED = 4
+# A point inside the README's wall (a 0.02 x 0.8 x 0.4 box centred at (0.4, 0, 0.2)).
+IN_WALL = (0.4, 0.0, 0.2)
+HANDLED = {("service", "call"), ("topic", "pub"), ("topic", "echo"), ("action", "send_goal"), ("param", "set"), ("run", None)}
+
+
+# ---- the README's commands, as a shell would split them ----------------------------------------
+def _split_comment(line: str) -> tuple[str, str]:
+    """Split off a trailing shell comment: an unquoted `#` at the start of a word."""
+    quote = None
+    for i, ch in enumerate(line):
+        if quote:
+            quote = None if ch == quote else quote
+        elif ch in "'\"":
+            quote = ch
+        elif ch == "#" and (i == 0 or line[i - 1].isspace()):
+            return line[:i].rstrip(), line[i + 1:].strip()
+    return line, ""
+
+
+def readme_commands() -> list[tuple[list[str], str]]:
+    """(argv, trailing comment) of every `ros2 ...` line in the README's bash blocks."""
+    commands = []
+    for block in re.findall(r"```bash\n(.*?)```", README.read_text(), re.S):
+        for line in re.sub(r"\\\n", " ", block).splitlines():  # backslash continuations
+            code, comment = _split_comment(line.strip())
+            if code.startswith("ros2 "):
+                commands.append((shlex.split(code), comment))
+            elif "&& ros2 " in code:  # e.g. `colcon build ... && source install/setup.bash`
+                commands.append((shlex.split(code[code.index("&& ros2 ") + 3:]), comment))
+    return commands
+
+
+def _args(argv: list[str], flags: set[str]) -> tuple[list[str], set[str]]:
+    """Positional arguments and the flags given (only flags that take no value appear in the README)."""
+    given = {a for a in argv if a.startswith("-")}
+    assert given <= flags, f"{argv}: options {given - flags} are not handled here"
+    return [a for a in argv if not a.startswith("-")], given
+
+
+# ---- ros2cli's semantics ------------------------------------------------------------------------
+def import_type(name: str):
+    """`pkg/msg/Name`, `pkg/srv/Name`, `pkg/action/Name` as rosidl_runtime_py.utilities imports them."""
+    package, kind, leaf = name.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), leaf)
+
+
+def set_fields(msg, values) -> None:
+    """rosidl_runtime_py.set_message_fields (Jazzy), without the header/time expansions the verbs used here leave off.
+
+    For each key: an `array.array` field is rebuilt with its typecode, a numpy field with its dtype; a value
+    already of the field's Python type is taken as it is; anything else goes through the field type's
+    constructor (so YAML `1` for a `byte` field becomes `bytes(1)`, i.e. b'\\x00'; `!!binary AQ==` is already
+    bytes), and a message field whose constructor refuses the value is filled recursively from it. Elements of
+    a sequence of messages are filled recursively too.
+    """
+    if not hasattr(values, "items"):
+        raise TypeError(f"Value '{values}' is expected to be a dictionary but is a {type(values).__name__}")
+    slot_types = dict(zip(msg.get_fields_and_field_types(), msg.SLOT_TYPES))
+    for name, given in values.items():
+        field = getattr(msg, name)
+        field_type = type(field)
+        if field_type is array.array:
+            value = array.array(field.typecode, given)
+        elif field_type is numpy.ndarray:
+            value = numpy.array(given, dtype=field.dtype)
+        elif type(given) is field_type:
+            value = given
+        else:
+            try:
+                value = field_type(given)
+            except TypeError:
+                value = field_type()
+                set_fields(value, given)
+        rosidl_type = slot_types[name]
+        if isinstance(rosidl_type, AbstractNestedType) and isinstance(rosidl_type.value_type, NamespacedType):
+            element = getattr(importlib.import_module(".".join(rosidl_type.value_type.namespaces)), rosidl_type.value_type.name)
+            for i in range(len(value)):
+                sub = element()
+                set_fields(sub, value[i])
+                value[i] = sub
+        setattr(msg, name, value)
+
+
+def cli_message(type_name: str, values: str | None, part: str | None = None):
+    """The message the CLI builds from `values` (default '{}'), of `type_name` or its `part` (Request, Goal)."""
+    cls = import_type(type_name)
+    msg = getattr(cls, part)() if part else cls()
+    loaded = yaml.safe_load(values if values is not None else "{}")
+    set_fields(msg, loaded)
+    return cls, msg
+
+
+# ---- the running node ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def server():
+    proc = ServerProcess()
+    try:
+        client = IKClient(timeout=90)
+    except Exception:
+        print(proc.stop())
+        raise
+    yield proc, client
+    client.close()
+    print(proc.stop()[-3000:])
+
+
+def wait(future, timeout: float = 30.0):
+    done = threading.Event()
+    future.add_done_callback(lambda _: done.set())
+    assert done.wait(timeout), "no answer in time"
+    return future.result()
+
+
+def wait_for(predicate, timeout: float = 10.0, period: float = 0.02) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        time.sleep(period)
+
+
+class Cli:
+    """What each verb does with its arguments, on the test's node (the CLI makes one node per command)."""
+
+    def __init__(self, client: IKClient):
+        self.client = client
+        self.node = client.node
+        self.echoed: dict[str, list] = {}
+
+    def service_call(self, argv):
+        (name, type_name, *values), _ = _args(argv, set())
+        cls, request = cli_message(type_name, values[0] if values else None, "Request")
+        service = self.node.create_client(cls, name)
+        try:
+            assert service.wait_for_service(timeout_sec=10), f"service {name} not available"
+            return request, wait(service.call_async(request))
+        finally:
+            self.node.destroy_client(service)
+
+    def topic_pub(self, argv):
+        (name, type_name, *values), flags = _args(argv, {"--once", "-1"})
+        assert flags, "the README publishes once"
+        cls, msg = cli_message(type_name, values[0] if values else None)
+        # ros2 topic pub's default QoS (reliable, transient local, depth 1); with --once it waits for a subscriber.
+        pub = self.node.create_publisher(cls, name, QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                                               durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        wait_for(lambda: pub.get_subscription_count() >= 1)
+        pub.publish(msg)
+        time.sleep(0.1)  # --keep-alive's default
+        self.node.destroy_publisher(pub)
+        return msg
+
+    def topic_echo(self, argv):
+        (name,), _ = _args(argv, set())
+        wait_for(lambda: any(n == name for n, _ in self.node.get_topic_names_and_types()))
+        (type_name,) = dict(self.node.get_topic_names_and_types())[name]
+        cls = import_type(type_name)
+        # echo adapts its QoS to the publishers: this one is reliable and transient local.
+        publishers = self.node.get_publishers_info_by_topic(name)
+        assert publishers and all(p.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in publishers)
+        received = self.echoed.setdefault(name, [])
+        self.node.create_subscription(cls, name, received.append, QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        return cls, received
+
+    def action_send_goal(self, argv):
+        (name, type_name, values), flags = _args(argv, {"--feedback", "-f"})
+        cls, goal = cli_message(type_name, values, "Goal")
+        action = ActionClient(self.node, cls, name)
+        feedback = []
+        try:
+            assert action.wait_for_server(timeout_sec=10)
+            handle = wait(action.send_goal_async(goal, feedback_callback=lambda m: feedback.append(m.feedback) if flags else None))
+            if not handle.accepted:
+                return goal, False, None, None, feedback
+            outcome = wait(handle.get_result_async(), 60)
+            return goal, True, outcome.status, outcome.result, feedback
+        finally:
+            action.destroy()
+
+    def param_set(self, argv):
+        """`ros2 param set NODE NAME VALUE`: what it prints (ros2param's set verb, one pair)."""
+        node_name, name, value = argv  # no options in the README's lines (a value like -1.0 is positional)
+        request = SetParameters.Request(parameters=[ParameterMsg(name=name, value=get_parameter_value(value))])
+        service = self.node.create_client(SetParameters, f"{node_name}/set_parameters")
+        try:
+            assert service.wait_for_service(timeout_sec=10)
+            (result,) = wait(service.call_async(request)).results
+        finally:
+            self.node.destroy_client(service)
+        if result.successful:
+            return "Set parameter successful" + (": " + result.reason if result.reason else "")
+        return "Setting parameter failed" + (": " + result.reason if result.reason else "")
+
+    def get_param(self, name: str):
+        service = self.node.create_client(GetParameters, f"{NODE}/get_parameters")
+        try:
+            assert service.wait_for_service(timeout_sec=10)
+            (value,) = wait(service.call_async(GetParameters.Request(names=[name]))).values
+        finally:
+            self.node.destroy_client(service)
+        return parameter_value_to_python(value)
+
+
+def verb(argv):
+    return (argv[1], argv[2] if argv[1] != "run" else None)
+
+
+def target(argv) -> str:
+    """The service, topic, action or node a line names: its first positional argument after the verb."""
+    return next(a for a in argv[3:] if not a.startswith("-"))
+
+
+def test_every_readme_ros2_line_is_covered():
+    commands = readme_commands()
+    found = {verb(argv) for argv, _ in commands}
+    assert found <= HANDLED, f"README ros2 verbs not checked here: {found - HANDLED}"
+    assert {("service", "call"), ("topic", "pub"), ("action", "send_goal"), ("param", "set")} <= found
+    # every message argument is YAML the CLI accepts, and fills its type
+    for argv, _ in commands:
+        if verb(argv) in {("service", "call"), ("topic", "pub"), ("action", "send_goal")}:
+            positional = [a for a in argv[3:] if not a.startswith("-")]
+            part = {"service": "Request", "action": "Goal"}.get(argv[1])
+            cli_message(positional[1], positional[2] if len(positional) > 2 else None, part)
+
+
+def test_cli_byte_semantics():
+    """Why the README writes `operation: !!binary AQ==`: the CLI turns YAML `1` into bytes(1) == b'\\x00' (ADD)."""
+    _, plain = cli_message("mace_ros_interfaces/msg/CollisionObject", "{operation: 1}")
+    _, binary = cli_message("mace_ros_interfaces/msg/CollisionObject", "{operation: !!binary AQ==}")
+    assert plain.operation == b"\x00" and binary.operation == b"\x01"
+
+
+def test_readme_ros2_install_lines(server):
+    proc, client = server
+    cli = Cli(client)
+    assert client.clear().success
+    lines = [argv for argv, _ in readme_commands() if verb(argv) in {("service", "call"), ("topic", "pub"), ("topic", "echo"), ("action", "send_goal")}]
+    by_target = {}
+    for argv in lines:
+        by_target.setdefault(target(argv), argv)
+
+    def blocked():
+        r = client.compute_ik(IN_WALL, timeout=0.3)
+        return r.error_code.val == MoveItErrorCodes.NO_IK_SOLUTION and "inside obstacle 'wall'" in r.error_code.message
+
+    echoed, before = None, 0
+    for argv in lines:
+        kind, name = verb(argv), target(argv)
+        if kind == ("service", "call") and name == "/compute_ik":
+            for _ in range(3):  # 0.1 s on two shared cores: allow a slow spell
+                request, r = cli.service_call(argv[3:])
+                if r.error_code.val == MoveItErrorCodes.SUCCESS:
+                    break
+            assert request.ik_request.pose_stamped.pose.position.x == 0.5 and request.ik_request.timeout.nanosec == 100_000_000
+            assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
+            assert len(r.solution.joint_state.position) == 7
+        elif kind == ("service", "call") and name.endswith("/sample_ik"):
+            request, r = cli.service_call(argv[3:])
+            assert request.num_solutions == 8 and request.use_tuned and request.avoid_collisions
+            assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
+            assert 1 <= len(r.solutions) <= 8
+        elif kind == ("topic", "pub") and name == "/collision_object":
+            v0 = client.scene_version()
+            msg = cli.topic_pub(argv[3:])
+            assert msg.operation == b"\x00" and msg.id == "wall"  # ADD
+            wait_for(lambda: client.scene_version() == v0 + 1)
+            assert blocked(), "the wall is not in the scene"
+        elif kind == ("service", "call") and name.endswith("/apply_collision_objects"):
+            assert blocked()
+            v0 = client.scene_version()
+            request, r = cli.service_call(argv[3:])
+            assert request.objects[0].operation == b"\x01"  # REMOVE
+            assert r.success, r.message
+            assert r.scene_version == v0 + 1 and not blocked(), "the wall was not removed"
+        elif kind == ("service", "call") and name.endswith("/clear_scene"):
+            cli.topic_pub(by_target["/collision_object"][3:])  # put the wall back, so there is something to clear
+            wait_for(blocked)
+            v0 = client.scene_version()
+            _, r = cli.service_call(argv[3:])
+            assert r.success, r.message
+            assert client.scene_version() > v0 and not blocked(), "clear_scene left the wall"
+        elif kind == ("topic", "pub") and name.endswith("/goal"):
+            echoed = cli.topic_echo(by_target[f"{NODE}/solutions"][3:]) if f"{NODE}/solutions" in by_target else None
+            before = len(echoed[1]) if echoed else 0
+            msg = cli.topic_pub(argv[3:])
+            assert msg.header.frame_id == "panda_link0" and msg.point.x == 0.6
+        elif kind == ("topic", "echo"):
+            cls, received = echoed if echoed else cli.topic_echo(argv[3:])
+            assert cls is IKSolutions
+            wait_for(lambda: len(received) > before, timeout=30)  # the goal job's verified solutions
+            last = received[-1]
+            assert len(last.solutions) > 0 and abs(last.target.x - 0.6) < 1e-6  # the node keeps targets in float32
+        elif kind == ("action", "send_goal"):
+            goal, accepted, status, result, feedback = cli.action_send_goal(argv[3:])
+            assert goal.time_budget.sec == 3 and goal.target_success_rate == 0.95
+            assert accepted, "Goal was rejected."
+            assert status == SUCCEEDED and result.error_code.val in (MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT), result.error_code.message
+            assert feedback and result.iterations == len(feedback)
+        else:
+            pytest.fail(f"no check for README line {shlex.join(argv)}")
+    assert proc.alive()
+
+
+def test_readme_param_set_lines(server):
+    proc, client = server
+    cli = Cli(client)
+    lines = [(argv, comment) for argv, comment in readme_commands() if verb(argv) == ("param", "set")]
+    assert len(lines) >= 4
+    for argv, comment in lines:
+        node_name, name, value = argv[3:6]
+        assert node_name == NODE
+        before = cli.get_param(name)
+        printed = cli.param_set(argv[3:])
+        if comment:  # the README says what it prints; `(...)` elides the rest of the line
+            expected = re.escape(comment).replace(re.escape("(...)"), r"\(.+")
+            assert re.fullmatch(expected, printed), (printed, comment)
+            assert cli.get_param(name) == before, f"{name} changed though refused"
+        else:
+            assert printed == "Set parameter successful", printed
+            assert cli.get_param(name) == parameter_value_to_python(get_parameter_value(value))
+    # the effects: max_solutions 64 now bounds num_solutions
+    if any(argv[4:6] == ["max_solutions", "64"] for argv, _ in lines):
+        r = client.sample_ik((0.5, 0.1, 0.4), num_solutions=65, timeout=0.1)
+        assert r.error_code.val == MoveItErrorCodes.FAILURE and "[1, 64]" in r.error_code.message, r.error_code.message
+    # the README's note: a double parameter needs a decimal point
+    assert cli.param_set([NODE, "collision_padding", "1"]).startswith("Setting parameter failed")
+    assert proc.alive()
