@@ -8,6 +8,7 @@ from pathlib import Path
 PACKAGE_DIR = Path(__file__).resolve().parent
 MODELS_DIR = PACKAGE_DIR / "models"
 DEFAULT_PRIOR = MODELS_DIR / "panda_prior.pt"
+DEFAULT_POSE_PRIOR = MODELS_DIR / "panda_pose_prior.pt"  # conditioned on position and orientation
 
 
 def ament_prefix(package: str = "mace_ros") -> Path | None:

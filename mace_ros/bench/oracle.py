@@ -128,6 +128,11 @@ class Oracle:
             return self._tip(self._full(q))
         return np.stack([self._tip(self._full(c)) for c in q]) if len(q) else np.empty((0, 3))
 
+    def tip_pose(self, q: Sequence[float]) -> np.ndarray:
+        """(7,) → (4, 4): panda_hand's pose in the base frame, for judging full-pose answers."""
+        pin.framesForwardKinematics(self.model, self.data, self._full(q))
+        return (self.data.oMf[self.base].inverse() * self.data.oMf[self.tip]).homogeneous.copy()
+
     def position_jacobian(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """(tip position (3,), d tip / d arm joints (3, 7)) in the base frame, for the certifier's DLS."""
         full = self._full(q)

@@ -85,9 +85,13 @@ Task = Callable[[torch.Tensor, torch.Tensor, dict[str, torch.Tensor], torch.Tens
 
 def _descend(
     robot: RobotModel, q: torch.Tensor, task: Task, options: RefineOptions, spheres: RobotSpheres | None,
-    field: ObstacleField | None, deadline: float, enough: int,
+    field: ObstacleField | None, deadline: float, enough: int, enough_in_free_space: bool = False,
 ) -> torch.Tensor:
-    """The refinement loop for any task: damped least squares plus the null-space contact descent."""
+    """The refinement loop for any task: damped least squares plus the null-space contact descent.
+
+    `enough` stops it once that many candidates are converged and clear; among no obstacles only
+    with `enough_in_free_space`.
+    """
     aware = spheres is not None and field is not None and not field.empty
     identity = torch.eye(robot.dof, dtype=q.dtype, device=q.device)
     q = q.detach().clone()
@@ -99,7 +103,7 @@ def _descend(
         if avoiding:
             contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
         active = ~converged | (contact > 0) if avoiding else ~converged
-        if enough and avoiding and int((~active).sum()) >= enough:
+        if enough and (avoiding or enough_in_free_space and not aware) and int((~active).sum()) >= enough:
             break
         if not active.any() or time.perf_counter() > deadline:
             if avoiding:
@@ -167,7 +171,11 @@ def refine_pose(
     enough: int = 0,
 ) -> RefinedPose:
     """Refine a batch toward the pose (`target` (B, 3) or (3,), `rotation` (B, 3, 3) or (3, 3)), as `refine` does
-    for a position: converged when within `position_tolerance` and `orientation_tolerance`."""
+    for a position: converged when within `position_tolerance` and `orientation_tolerance`.
+
+    `enough` applies in free space too: with one redundant degree of freedom some candidates end at
+    a joint limit and never converge, so without it every call would run all its iterations.
+    """
     tip_link, scale = robot.spec.tip_link, options.rotation_scale
 
     def pose(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -178,7 +186,7 @@ def refine_pose(
         residual = torch.cat([position_error, scale * angular_error], dim=1)
         return residual, torch.cat([jac, scale * axes.transpose(1, 2)], dim=1), converged
 
-    q = _descend(robot, q, pose, options, spheres, field, deadline, enough)
+    q = _descend(robot, q, pose, options, spheres, field, deadline, enough, enough_in_free_space=True)
     tip, _, links, _, _ = robot.kinematics(q)
     angle = rotation_error(rotation, links[tip_link][:, :3, :3]).norm(dim=1)
     return RefinedPose(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q), angle)

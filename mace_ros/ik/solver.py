@@ -5,6 +5,11 @@ cheap stages run on tensors over the whole batch (FK screen, refinement against 
 only the best refined candidates pay for the exact check on the robot's meshes, which decides. The
 loop draws new batches until it has enough distinct verified solutions or the budget is spent, and
 returns what it has then.
+
+A request with an orientation is a full-pose request: its candidates come from the pose prior when
+the solver has one (else the position prior at the target position), are screened by position error
+plus `rotation_scale` x orientation error, refined with `refine_pose`, and answer only within both
+tolerances. Position-only requests take the position path unchanged.
 """
 
 from __future__ import annotations
@@ -18,10 +23,11 @@ from enum import Enum
 import torch
 
 from mace_ros.errors import InvalidInputError
-from mace_ros.ik.refine import RefineOptions, refine
+from mace_ros.ik.refine import RefineOptions, refine, refine_pose
 from mace_ros.ik.score import TargetConditioned
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld, Scene
+from mace_ros.world.rotation import as_rotation_matrix, rotation_error
 
 
 class Status(str, Enum):
@@ -37,6 +43,7 @@ class SolveOptions:
     batch_size: int = 256  # candidates drawn per round
     refine_top_k: int = 64  # closest candidates refined per round
     position_tolerance: float = 1e-3  # metres
+    orientation_tolerance: float = 0.01  # rad, for requests with an orientation
     refine: RefineOptions = RefineOptions()
     distinct_threshold: float = 0.1  # rad, joint-space L2 distance between returned solutions
     avoid_collisions: bool = True
@@ -48,11 +55,11 @@ class SolveOptions:
             raise InvalidInputError("batch_size and refine_top_k must be positive")
         if not 0 <= self.fallback_fraction < 1:
             raise InvalidInputError("fallback_fraction must be in [0, 1)")
-        if not self.position_tolerance > 0 or not self.distinct_threshold >= 0:
-            raise InvalidInputError("position_tolerance must be positive and distinct_threshold non-negative")
+        if not self.position_tolerance > 0 or not self.orientation_tolerance > 0 or not self.distinct_threshold >= 0:
+            raise InvalidInputError("position_tolerance and orientation_tolerance must be positive and distinct_threshold non-negative")
 
     def refine_options(self) -> RefineOptions:
-        return replace(self.refine, position_tolerance=self.position_tolerance)
+        return replace(self.refine, position_tolerance=self.position_tolerance, orientation_tolerance=self.orientation_tolerance)
 
 
 @dataclass
@@ -65,6 +72,7 @@ class SolveResult:
     time_to_first_s: float = math.nan
     stats: dict[str, int] = field(default_factory=dict)
     scene_version: int = -1  # the scene every solution was verified in
+    orientation_errors: torch.Tensor | None = None  # (k,) rad; None for a position-only request
 
     @property
     def ok(self) -> bool:
@@ -86,25 +94,33 @@ class SolveRequest:
     model: TargetConditioned | None = None  # a posterior tuned for this target; None: the prior alone
     avoid_collisions: bool = True
     raw_check: int = 0  # first-round draws followed through refinement: how many become valid answers
+    orientation: torch.Tensor | None = None  # unit quaternion (x, y, z, w) or 3x3 matrix: a full-pose request
 
 
 class _Job:
     """The solver's working state for one request of a batch."""
 
-    def __init__(self, request: SolveRequest, prior: AutoregressiveGMM, options: SolveOptions, start: float, scene_version: int):
+    def __init__(self, request: SolveRequest, rotation: torch.Tensor | None, prior: AutoregressiveGMM,
+                 pose_prior: AutoregressiveGMM | None, options: SolveOptions, start: float, scene_version: int):
         self.request = request
         self.target = request.target
+        self.rotation = rotation  # (3, 3) for a full-pose request
         self.start = start
         self.deadline = start + request.budget_s
         self.scene_version = scene_version
         self.n = request.n_solutions
+        self.rotation_scale = options.refine.rotation_scale  # m per rad, to rank full-pose answers
         self.sampler = request.model
-        self.backup = TargetConditioned(prior, self.target) if request.model is not None else None
+        # The prior that draws (or backs up) this request's candidates, and its condition vector.
+        self.prior = pose_prior if rotation is not None and pose_prior is not None else prior
+        self.condition = self.prior.condition(self.target, rotation)[0]
+        self.backup = TargetConditioned(self.prior, self.target, rotation) if request.model is not None else None
         # One answer wanted: half batches, so the first round (and the first answer) comes sooner.
         self.batch, self.top_k = (options.batch_size, options.refine_top_k) if self.n > 1 else (
             max(1, options.batch_size // 2), max(1, options.refine_top_k // 2))
         self.found: list[torch.Tensor] = []
         self.errors: list[float] = []
+        self.angles: list[float] = []
         self.time_to_first = math.nan
         self.stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
                       "raw_checked": 0, "raw_answers": 0}
@@ -118,12 +134,13 @@ class _Job:
     def wanted(self) -> int:
         return max(4, 2 * (self.n - len(self.found)))
 
-    def add(self, q: torch.Tensor, error: float, distinct: float) -> None:
+    def add(self, q: torch.Tensor, error: float, distinct: float, angle: float = 0.0) -> None:
         if self.found and torch.stack(self.found).sub(q).norm(dim=1).min() <= distinct:
             return
         self.stats["verified"] += 1
         self.found.append(q)
         self.errors.append(error)
+        self.angles.append(angle)
         if len(self.found) == 1:
             self.time_to_first = time.perf_counter() - self.start
 
@@ -131,11 +148,13 @@ class _Job:
         order: list[int] = list(range(len(self.found)))
         if self.found:
             seed = self.request.seed_q
-            rank = torch.stack(self.found).sub(seed).norm(dim=1) if seed is not None else torch.tensor(self.errors)
+            rank = torch.stack(self.found).sub(seed).norm(dim=1) if seed is not None else (
+                torch.tensor(self.errors) + self.rotation_scale * torch.tensor(self.angles))
             order = torch.argsort(rank).tolist()
         q = torch.stack([self.found[i] for i in order]) if self.found else torch.empty(0, dof, device=device)
+        angles = torch.tensor([self.angles[i] for i in order]) if self.rotation is not None else None
         self.result = SolveResult(status, message, q, torch.tensor([self.errors[i] for i in order]),
-                                  time.perf_counter() - self.start, self.time_to_first, self.stats, self.scene_version)
+                                  time.perf_counter() - self.start, self.time_to_first, self.stats, self.scene_version, angles)
         return self.result
 
     def conclude(self, options: SolveOptions, dof: int, device: torch.device) -> SolveResult:
@@ -144,15 +163,20 @@ class _Job:
         if self.found:
             return self.finish(Status.SUCCESS, f"{len(self.found)} of {self.n} solutions in {elapsed:.3f} s (scene {version})", dof, device)
         if s["converged"] == 0:
-            return self.finish(Status.NOT_CONVERGED, f"no candidate converged to {options.position_tolerance * 1000:.1f} mm "
+            angle = f" and {options.orientation_tolerance:.3f} rad" if self.rotation is not None else ""
+            return self.finish(Status.NOT_CONVERGED, f"no candidate converged to {options.position_tolerance * 1000:.1f} mm{angle} "
                                f"in {self.request.budget_s:.3f} s ({s['sampled']} sampled)", dof, device)
         return self.finish(Status.NO_COLLISION_FREE, f"all {s['checked']} checked of {s['converged']} converged candidates "
                            f"collide on the robot's meshes ({s['sampled']} sampled in {self.request.budget_s:.3f} s, scene {version})",
                            dof, device)
 
 
-def check_request(robot_dof: int, request: SolveRequest) -> None:
-    """The solver's own contract on a request (the ROS edge validates messages before this)."""
+def check_request(robot_dof: int, request: SolveRequest) -> torch.Tensor | None:
+    """The solver's own contract on a request (the ROS edge validates messages before this).
+
+    Returns the request's target rotation (3, 3), None for a position-only request; a quaternion is
+    normalised, one that cannot be (zero, NaN) raises InvalidInputError.
+    """
     if request.target.shape != (3,) or not torch.isfinite(request.target).all():
         raise InvalidInputError(f"target must be 3 finite coordinates, got {request.target.tolist()}")
     if request.n_solutions < 1:
@@ -161,6 +185,9 @@ def check_request(robot_dof: int, request: SolveRequest) -> None:
         raise InvalidInputError(f"budget must be a positive number of seconds, got {request.budget_s}")
     if request.seed_q is not None and request.seed_q.shape != (robot_dof,):
         raise InvalidInputError(f"seed must have {robot_dof} joints, got shape {tuple(request.seed_q.shape)}")
+    if request.orientation is None:
+        return None
+    return as_rotation_matrix(request.orientation, dtype=request.target.dtype, device=request.target.device)
 
 
 class BatchSolver:
@@ -174,9 +201,10 @@ class BatchSolver:
     """
 
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, options: SolveOptions = SolveOptions(),
-                 generator: torch.Generator | None = None, max_rows: int = 256):
+                 generator: torch.Generator | None = None, max_rows: int = 256, pose_prior: AutoregressiveGMM | None = None):
         options.validate()
         self.world, self.prior, self.options, self.generator = world, prior, options, generator
+        self.pose_prior = pose_prior  # draws full-pose requests' candidates; None: the position prior does
         self.max_rows = max_rows  # refined candidates per round, over all requests: bounds a round's time
         self._jobs: list[tuple[_Job, Scene, Callable[[SolveResult], None] | None]] = []
         self._round_s = 0.02  # running estimate of one round's wall time
@@ -188,9 +216,9 @@ class BatchSolver:
     def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None] | None = None) -> _Job:
         """Start a request now (its budget counts from here); `on_done(result)` once it is answered."""
         robot = self.world.robot
-        check_request(robot.dof, request)
+        rotation = check_request(robot.dof, request)
         scene = self.world.scene
-        job = _Job(request, self.prior, self.options, time.perf_counter(), scene.version)
+        job = _Job(request, rotation, self.prior, self.pose_prior, self.options, time.perf_counter(), scene.version)
         spec = robot.spec
         reach = (job.target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()
         inside = scene.obstacle_containing(tuple(job.target.tolist())) if request.avoid_collisions else None
@@ -216,14 +244,14 @@ class BatchSolver:
                 job.conclude(self.options, self.world.robot.dof, self.world.robot.device)
         self._retire()
         open_jobs = [(job, scene) for job, scene, _ in self._jobs if job.open]
-        groups: dict[tuple[int, bool], list[_Job]] = {}
+        groups: dict[tuple[int, bool, bool], list[_Job]] = {}
         scenes: dict[int, Scene] = {}
         for job, scene in open_jobs:
-            groups.setdefault((scene.version, job.request.avoid_collisions), []).append(job)
+            groups.setdefault((scene.version, job.request.avoid_collisions, job.rotation is not None), []).append(job)
             scenes[scene.version] = scene
         share = max(4, self.max_rows // max(1, len(open_jobs)))
-        for (version, avoid), jobs in groups.items():
-            _round(jobs, self.world, scenes[version], self.prior, self.options, self.options.refine_options(), avoid,
+        for (version, avoid, _), jobs in groups.items():
+            _round(jobs, self.world, scenes[version], self.options, self.options.refine_options(), avoid,
                    self.generator, share)
         if open_jobs:
             self._round_s = 0.7 * self._round_s + 0.3 * (time.perf_counter() - started)
@@ -252,9 +280,10 @@ def solve_batch(
     prior: AutoregressiveGMM,
     options: SolveOptions = SolveOptions(),
     generator: torch.Generator | None = None,
+    pose_prior: AutoregressiveGMM | None = None,
 ) -> list[SolveResult]:
     """Solve several requests together (a `BatchSolver` run to completion); results in request order."""
-    solver = BatchSolver(world, prior, options, generator)
+    solver = BatchSolver(world, prior, options, generator, pose_prior=pose_prior)
     jobs = [solver.admit(r) for r in requests]
     while solver.active:
         solver.step()
@@ -262,21 +291,26 @@ def solve_batch(
 
 
 def _round(
-    jobs: list[_Job], world: CollisionWorld, scene: Scene, prior: AutoregressiveGMM, options: SolveOptions,
+    jobs: list[_Job], world: CollisionWorld, scene: Scene, options: SolveOptions,
     refine_options: RefineOptions, avoid: bool, generator: torch.Generator | None, share: int,
 ) -> None:
-    """One round for a group of requests in one scene: sample, screen, refine together, check per request.
+    """One round for a group of requests in one scene, all position-only or all full-pose: sample,
+    screen, refine together, check per request.
 
     Each request refines at most `share` candidates (and draws four times as many), so that a
     round over many requests takes about as long as one over a few.
     """
     robot = world.robot
-    plain = [j for j in jobs if j.sampler is None]
+    pose = jobs[0].rotation is not None
     drawn: dict[int, torch.Tensor] = {}
     sizes = {id(j): min(j.batch, 4 * share) for j in jobs}
-    if plain:  # the prior batches over targets: one pass for every request it serves
+    by_prior: dict[int, list[_Job]] = {}
+    for job in jobs:
+        if job.sampler is None:
+            by_prior.setdefault(id(job.prior), []).append(job)
+    for plain in by_prior.values():  # a prior batches over targets: one pass for every request it serves
         batch = max(sizes[id(j)] for j in plain)
-        samples = prior.sample(torch.stack([j.target for j in plain]), batch, generator=generator)
+        samples = plain[0].prior.sample(torch.stack([j.condition for j in plain]), batch, generator=generator)
         for job, q in zip(plain, samples):
             drawn[id(job)] = q[: sizes[id(job)]]
     for job in jobs:
@@ -284,12 +318,17 @@ def _round(
             n_backup = round(sizes[id(job)] * options.fallback_fraction)
             q = job.sampler.sample(sizes[id(job)] - n_backup, generator=generator)
             drawn[id(job)] = torch.cat([q, job.backup.sample(n_backup, generator=generator)]) if n_backup else q
-    rows, targets, raw_rows = [], [], []
+    rows, targets, rotations, raw_rows = [], [], [], []
+    scale = refine_options.rotation_scale
     for job in jobs:
         candidates = drawn[id(job)]
         job.stats["rounds"] += 1
         job.stats["sampled"] += len(candidates)
-        error = (robot.tip_position(candidates) - job.target).norm(dim=1)
+        if pose:  # screen by the pose distance refinement descends: metres plus rotation_scale x radians
+            tip = robot.tip_pose(candidates)
+            error = (tip[:, :3, 3] - job.target).norm(dim=1) + scale * rotation_error(job.rotation, tip[:, :3, :3]).norm(dim=1)
+        else:
+            error = (robot.tip_position(candidates) - job.target).norm(dim=1)
         picked = torch.topk(error, min(job.top_k, share, len(error)), largest=False).indices
         raw = torch.empty(0, dtype=torch.long, device=picked.device)
         if job.stats["rounds"] == 1 and job.request.raw_check:
@@ -299,34 +338,43 @@ def _round(
         raw_rows.append(len(raw))
         rows.append(candidates[picked])
         targets.append(job.target.expand(len(picked), 3))
+        if pose:
+            rotations.append(job.rotation.expand(len(picked), 3, 3))
     spheres, field = (world.spheres, scene.field) if avoid else (None, None)
     deadline = min(j.deadline for j in jobs)  # refinement yields at the earliest deadline; the rest go on next round
     # A single request may stop refining once it has enough clear candidates; a batch refines on.
     enough = jobs[0].wanted if len(jobs) == 1 else 0
-    refined = refine(robot, torch.cat(rows), torch.cat(targets), refine_options, spheres, field, deadline, enough=enough)
+    if pose:
+        refined = refine_pose(robot, torch.cat(rows), torch.cat(targets), torch.cat(rotations), refine_options, spheres, field,
+                              deadline, enough=enough)
+        angle = refined.rotation_error
+        converged = (refined.error <= options.position_tolerance) & (angle <= options.orientation_tolerance)
+    else:
+        refined = refine(robot, torch.cat(rows), torch.cat(targets), refine_options, spheres, field, deadline, enough=enough)
+        angle = torch.zeros_like(refined.error)
+        converged = refined.error <= options.position_tolerance
     offset = 0
     for job, part, n_raw in zip(jobs, rows, raw_rows):
         span = slice(offset, offset + len(part))
         offset += len(part)
         if n_raw:
-            q, error = refined.q[span][:n_raw], refined.error[span][:n_raw]
-            answers = q[error <= options.position_tolerance]
+            answers = refined.q[span][:n_raw][converged[span][:n_raw]]
             job.stats["raw_checked"] = n_raw
             job.stats["raw_answers"] = int(world.verify(answers, include_world=avoid, scene=scene).sum()) if len(answers) else 0
-        _check(job, refined.q[span], refined.error[span], refined.contact[span], world, scene, options, avoid)
+        _check(job, refined.q[span], refined.error[span], angle[span], converged[span], refined.contact[span], world, scene,
+               options, avoid)
 
 
-def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, contact: torch.Tensor, world: CollisionWorld, scene,
-           options: SolveOptions, avoid: bool) -> None:
-    """Exact checks for one request's refined candidates: lazily, best-ranked first, in chunks."""
-    converged = error <= options.position_tolerance
+def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor, converged: torch.Tensor, contact: torch.Tensor,
+           world: CollisionWorld, scene, options: SolveOptions, avoid: bool) -> None:
+    """Exact checks for one request's converged candidates: lazily, best-ranked first, in chunks."""
     job.stats["converged"] += int(converged.sum())
-    q, error, contact = q[converged], error[converged], contact[converged]
+    q, error, angle, contact = q[converged], error[converged], angle[converged], contact[converged]
     job.stats["clear"] += int((contact == 0).sum())
     if len(q) == 0:
         return
     seed = job.request.seed_q
-    rank = (q - seed).norm(dim=1) if seed is not None else error
+    rank = (q - seed).norm(dim=1) if seed is not None else error + job.rotation_scale * angle
     # Candidates the sphere model sees clear go first: they are the likeliest to pass.
     order = torch.argsort(rank + (contact > 0).to(rank.dtype) * 1e3)
     position = 0
@@ -336,7 +384,7 @@ def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, contact: torch.Tenso
         job.stats["checked"] += len(chunk)
         valid = world.verify(q[chunk], include_world=avoid, scene=scene)
         for i in chunk[torch.from_numpy(valid)].tolist():
-            job.add(q[i], float(error[i]), options.distinct_threshold)
+            job.add(q[i], float(error[i]), options.distinct_threshold, float(angle[i]))
             if len(job.found) >= job.n:
                 break
 
@@ -351,11 +399,14 @@ def solve(
     options: SolveOptions = SolveOptions(),
     generator: torch.Generator | None = None,
     fallback: AutoregressiveGMM | TargetConditioned | None = None,
+    orientation: torch.Tensor | None = None,
 ) -> SolveResult:
-    """Up to `n_solutions` distinct, verified IK solutions for a tip position, within `budget_s` seconds.
+    """Up to `n_solutions` distinct, verified IK solutions for a tip position (with `orientation`, a
+    quaternion x, y, z, w or a 3x3 matrix: for the full pose), within `budget_s` seconds.
 
     A batch of one (`solve_batch`). With a tuned posterior as `model`, pass the prior as `fallback`:
-    a share of prior samples keeps the rest of the solution set in play.
+    a share of prior samples keeps the rest of the solution set in play. For a full pose, `model` is
+    best the pose prior (a position prior samples at the target position only).
     """
     robot = world.robot
     target = robot.as_point(target)
@@ -367,5 +418,5 @@ def solve(
         posterior = model
         if prior is None:
             raise InvalidInputError("a posterior needs the prior as fallback")
-    request = SolveRequest(target, n_solutions, budget_s, seed, posterior, options.avoid_collisions, options.raw_check)
+    request = SolveRequest(target, n_solutions, budget_s, seed, posterior, options.avoid_collisions, options.raw_check, orientation)
     return solve_batch([request], world, prior, options, generator)[0]
