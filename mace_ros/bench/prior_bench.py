@@ -1,11 +1,14 @@
-"""Quality and speed of an IK prior on held-out targets (issue 'core' targets).
+"""Quality and speed of an IK prior on held-out targets (issue 'core' targets; issue 9's for a pose prior).
 
-Held-out targets are tip positions of random self-collision-free configurations drawn with a seed
-the training data never used.
+Held-out targets are tip positions (for a pose prior, tip poses) of random self-collision-free
+configurations drawn with a seed the training data never used. Orientation errors are scipy's
+rotation distance, not the pipeline's log map. A pose prior's best of 256 is the sample nearest in
+the pose distance refinement uses (metres + 0.1 m/rad x radians); its two errors are reported.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import statistics
@@ -13,12 +16,14 @@ import time
 from pathlib import Path
 
 import torch
+from scipy.spatial.transform import Rotation
 
 from mace_ros.bench import write_report
 from mace_ros.paths import DEFAULT_PRIOR
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.prior.dataset import generate
 from mace_ros.world.collision import CollisionWorld
+from mace_ros.ik.refine import RefineOptions
 from mace_ros.world.robot import RobotModel
 
 TARGETS = {
@@ -29,6 +34,20 @@ TARGETS = {
     "sample 1,024 configurations": ("<= 15 ms", lambda r: r["sample_1024_ms"] <= 15),
     "Adam step on log_prob of 64": ("<= 5 ms", lambda r: r["adam_step_64_ms"] <= 5),
 }
+POSE_TARGETS = {
+    "single-sample median tip error": ("<= 2 cm", lambda r: r["single_median_error_m"] <= 0.02),
+    "single-sample median orientation error": ("<= 10°", lambda r: r["single_median_rotation_rad"] <= math.radians(10)),
+    "best-of-256 median tip error": ("<= 3 mm", lambda r: r["best256_median_error_m"] <= 0.003),
+    "best-of-256 median orientation error": ("<= 1°", lambda r: r["best256_median_rotation_rad"] <= math.radians(1)),
+    **{k: v for k, v in TARGETS.items() if not k.endswith("tip error")},
+}
+ROTATION_SCALE = RefineOptions().rotation_scale  # m per rad in the pose distance
+
+
+def _rotation_distance(rotation: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """(N, 3, 3) x (N, 3, 3) → (N,) radians, by scipy (independent of the pipeline's rotation code)."""
+    a, b = (Rotation.from_matrix(m.detach().double().numpy()) for m in (rotation, target))
+    return torch.from_numpy((a * b.inv()).magnitude()).float()
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -45,21 +64,42 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
     torch.set_num_threads(threads)
     robot = RobotModel.from_config()
     prior = load_prior(checkpoint, robot.spec)
+    pose = prior.config.condition == "pose"
     held_out = generate(n_targets, seed=seed, progress=False)
-    targets = torch.from_numpy(held_out.tip)
+    positions, rotations = torch.from_numpy(held_out.tip), torch.from_numpy(held_out.rotation)
+    targets = prior.condition(positions, rotations)  # the positions themselves for a position prior
     gen = torch.Generator().manual_seed(seed)
+    rotation_errors: dict[str, float] = {}
     with torch.no_grad():
         single = prior.sample(targets, 1, generator=gen)[:, 0]
-        single_err = (robot.tip_position(single) - targets).norm(dim=1)
-        best = []
+        single_err = (robot.tip_position(single) - positions).norm(dim=1)
+        best, best_rot = [], []
         in_limits = []
-        for chunk in targets.split(100):
+        for chunk, chunk_rot in zip(targets.split(100), rotations.split(100)):
             q = prior.sample(chunk, 256, generator=gen)
-            err = (robot.tip_position(q.reshape(-1, robot.dof)).view(len(chunk), 256, 3) - chunk[:, None]).norm(dim=2)
-            best.append(err.min(dim=1).values)
-            in_limits.append(robot.within_limits(q.reshape(-1, robot.dof)))
+            flat = q.reshape(-1, robot.dof)
+            if not pose:
+                err = (robot.tip_position(flat).view(len(chunk), 256, 3) - chunk[:, None]).norm(dim=2)
+                best.append(err.min(dim=1).values)
+            else:
+                tip = robot.tip_pose(flat)
+                err = (tip[:, :3, 3].view(len(chunk), 256, 3) - chunk[:, None, :3]).norm(dim=2)
+                rot = _rotation_distance(tip[:, :3, :3], chunk_rot.repeat_interleave(256, 0)).view(len(chunk), 256)
+                pick = (err + ROTATION_SCALE * rot).argmin(dim=1, keepdim=True)
+                best.append(err.gather(1, pick)[:, 0])
+                best_rot.append(rot.gather(1, pick)[:, 0])
+            in_limits.append(robot.within_limits(flat))
         best_err = torch.cat(best)
         within = torch.cat(in_limits).float().mean().item()
+        if pose:
+            single_rot = _rotation_distance(robot.tip_pose(single)[:, :3, :3], rotations)
+            best_rot_err = torch.cat(best_rot)
+            rotation_errors = {
+                "single_median_rotation_rad": single_rot.median().item(),
+                "single_mean_rotation_rad": single_rot.mean().item(),
+                "best256_median_rotation_rad": best_rot_err.median().item(),
+                "best256_p90_rotation_rad": best_rot_err.quantile(0.9).item(),
+            }
         # Self-collision on the official meshes, by the exact check (FCL on the triangles, SRDF pairs).
         world = CollisionWorld(robot, padding=0.0)
         checked = prior.sample(targets, 10, generator=gen).reshape(-1, robot.dof)
@@ -83,15 +123,17 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
         with torch.no_grad():
             k = min(200, len(targets))
             q = model.sample(targets[:k], 256, generator=torch.Generator().manual_seed(seed))
-            err = (robot.tip_position(q.reshape(-1, robot.dof)).view(k, 256, 3) - targets[:k, None]).norm(dim=2)
+            err = (robot.tip_position(q.reshape(-1, robot.dof)).view(k, 256, 3) - positions[:k, None]).norm(dim=2)
             timings[f"best256_median_error_m_{precision}_200"] = err.min(dim=1).values.median().item()
     return {
         "checkpoint": str(checkpoint),
+        "condition": prior.config.condition,
         "n_targets": n_targets,
         "single_median_error_m": single_err.median().item(),
         "single_mean_error_m": single_err.mean().item(),
         "best256_median_error_m": best_err.median().item(),
         "best256_p90_error_m": best_err.quantile(0.9).item(),
+        **rotation_errors,
         "self_collision_free": self_free,
         "within_limits": within,
         **timings,
@@ -104,16 +146,21 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
 
 
 def table(result: dict) -> str:
+    pose = result.get("condition") == "pose"
     values = {
         "single-sample median tip error": f"{result['single_median_error_m'] * 100:.2f} cm",
         "best-of-256 median tip error": f"{result['best256_median_error_m'] * 1000:.2f} mm",
+        **({
+            "single-sample median orientation error": f"{math.degrees(result['single_median_rotation_rad']):.2f}°",
+            "best-of-256 median orientation error": f"{math.degrees(result['best256_median_rotation_rad']):.2f}°",
+        } if pose else {}),
         "samples free of self-collision": f"{result['self_collision_free'] * 100:.1f} %",
         "samples within official limits": f"{result['within_limits'] * 100:.1f} %",
         "sample 1,024 configurations": f"{result['sample_1024_ms_float32']:.1f} ms fp32 / {result['sample_1024_ms_bfloat16']:.1f} ms bf16",
         "Adam step on log_prob of 64": f"{result['adam_step_64_ms_float32']:.1f} ms fp32 / {result['adam_step_64_ms_bfloat16']:.1f} ms bf16",
     }
     lines = ["| metric | measured | target | met |", "|---|---|---|---|"]
-    for name, (goal, check) in TARGETS.items():
+    for name, (goal, check) in (POSE_TARGETS if pose else TARGETS).items():
         lines.append(f"| {name} | {values[name]} | {goal} | {'yes' if check(result) else 'NO'} |")
     return "\n".join(lines)
 
@@ -122,16 +169,26 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
     result = measure(checkpoint, n_targets)
     text = table(result)
     print(text)
+    pose = result["condition"] == "pose"
     write_report(
-        report_dir, "prior", result,
-        f"# Prior benchmark\n\n`mace-ros bench prior` on {result['machine']}, {result['threads']} threads, "
-        f"{n_targets} held-out targets.\n\n{text}\n\nbest-of-256 p90 error: {result['best256_p90_error_m'] * 1000:.2f} mm; "
-        f"single-sample mean error: {result['single_mean_error_m'] * 100:.2f} cm. Quality rows use float32; "
+        report_dir, "pose_prior" if pose else "prior", result,
+        f"# {'Pose prior' if pose else 'Prior'} benchmark\n\n`mace-ros bench prior --prior {checkpoint}` on {result['machine']}, "
+        f"{result['threads']} threads, {n_targets} held-out {'poses' if pose else 'targets'}.\n\n{text}\n\n{_spread(result)} Quality rows use float32; "
         f"with bfloat16 hidden layers the best-of-256 median error on the first 200 targets is "
         f"{result['best256_median_error_m_bfloat16_200'] * 1000:.2f} mm (float32: {result['best256_median_error_m_float32_200'] * 1000:.2f} mm). "
         f"'met' uses the faster precision.\n"
     )
     return result
+
+
+def _spread(result: dict) -> str:
+    """The p90 and mean figures beside the table's medians."""
+    text = (f"best-of-256 p90 tip error {result['best256_p90_error_m'] * 1000:.2f} mm; single-sample mean tip error "
+            f"{result['single_mean_error_m'] * 100:.2f} cm.")
+    if result.get("condition") == "pose":
+        text += (f" Orientation: best-of-256 p90 {math.degrees(result['best256_p90_rotation_rad']):.2f}°, single-sample mean "
+                 f"{math.degrees(result['single_mean_rotation_rad']):.2f}°.")
+    return text
 
 
 def write_model_card(checkpoint: str | os.PathLike, result: dict, command: str) -> Path:
@@ -142,16 +199,19 @@ def write_model_card(checkpoint: str | os.PathLike, result: dict, command: str) 
     history = "\n".join(
         f"| {h['epoch']} | {h['train_nll']:.4f} | {h['val_nll']:.4f} | {h['seconds'] / 60:.1f} |" for h in training["history"]
     )
-    card = f"""# Panda IK prior — model card
+    pose = result["condition"] == "pose"
+    fed = ("the target pose of `{tip}` (in `{base}`: position and the 6-D rotation representation, the first two "
+           "columns of the rotation matrix)" if pose else "the target position of `{tip}` (in\n`{base}`)").format(
+        tip=payload["robot"]["tip_link"], base=payload["robot"]["base_link"])
+    card = f"""# Panda IK {'pose ' if pose else ''}prior — model card
 
 The autoregressive IK prior of MACE (Krupnik et al., CoRL 2023, appendix B): joint *i* of the Panda
 from a 2-component 1-D Gaussian mixture, truncated to the official limits, whose parameters come from
-a 5 x 200 LeakyReLU net fed the target position of `{payload['robot']['tip_link']}` (in
-`{payload['robot']['base_link']}`) and joints 1..i-1. {sum(v.numel() for v in load_prior(checkpoint).parameters()):,} parameters.
+a 5 x 200 LeakyReLU net fed {fed} and joints 1..i-1. {sum(v.numel() for v in load_prior(checkpoint).parameters()):,} parameters.
 
 ## How it was made
 ```bash
-mace-ros gen-data --n {data['n']} --seed {data['seed']} --out data/panda_{data['n'] // 1_000_000}m.npz
+mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers']} --out {config['data']}
 {command}
 ```
 - data: {data['n']:,} uniform random configurations within the official limits, free of self-collision
@@ -159,17 +219,16 @@ mace-ros gen-data --n {data['n']} --seed {data['seed']} --out data/panda_{data['
   on {data['workers']} workers; {training['n_train']:,} train / {training['n_val']:,} validation.
 - training: Adam, lr {config['lr']} with warm-up and cosine decay over {config['epochs']} epochs, batch
   {config['batch_size']}, seed {config['seed']}, {training['epochs_done']} epochs done in
-  {training['seconds'] / 60:.1f} min wall time on 2 CPU cores{' (stopped at the --max-minutes limit)' if training['stopped_early'] else ''}.
+  {training['seconds'] / 60:.1f} min wall time on {config['threads'] or 'all'} CPU thread(s){' (stopped at the --max-minutes limit)' if training['stopped_early'] else ''}.
 
 | epoch | train NLL | val NLL | minutes |
 |---|---|---|---|
 {history}
 
-## Quality (`mace-ros bench prior`, {result['n_targets']} held-out targets)
+## Quality (`mace-ros bench prior --prior {checkpoint}`, {result['n_targets']} held-out targets)
 {table(result)}
 
-best-of-256 p90 error {result['best256_p90_error_m'] * 1000:.2f} mm; single-sample mean error
-{result['single_mean_error_m'] * 100:.2f} cm. Machine: {result['machine']}, {result['threads']} threads.
+{_spread(result)} Machine: {result['machine']}, {result['threads']} threads.
 """
     path = Path(str(checkpoint).removesuffix(".pt") + ".md")
     path.write_text(card)
