@@ -70,6 +70,9 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
     # General and near-identity: skew * angle / (2 sin), with angle / sin ~ 1 + angle^2 / 6.
     scale = torch.where(angle < _SMALL, 0.5 + angle.square() / 12, angle / (2 * sin).clamp(min=1e-12))
     general = skew * scale.unsqueeze(-1)
+    near = angle > math.pi - _NEAR_PI
+    if not bool(near.any()):  # the usual case in refinement: skip the half-turn branch
+        return general
     # Near pi: (R + R^T)/2 - cos I = (1 - cos) a a^T; its largest diagonal gives a well-scaled column.
     sym = (rotation + rotation.transpose(-1, -2)) / 2 - cos[..., None, None] * torch.eye(3, dtype=rotation.dtype, device=rotation.device)
     column = torch.diagonal(sym, dim1=-2, dim2=-1).argmax(dim=-1)
@@ -77,7 +80,7 @@ def so3_log(rotation: torch.Tensor) -> torch.Tensor:
     axis = axis / axis.norm(dim=-1, keepdim=True).clamp(min=1e-12)
     sign = torch.where((axis * skew).sum(dim=-1, keepdim=True) < 0, -1.0, 1.0).to(rotation.dtype)
     near_pi = (sign * axis) * angle.unsqueeze(-1)
-    return torch.where((angle > math.pi - _NEAR_PI).unsqueeze(-1), near_pi, general)
+    return torch.where(near.unsqueeze(-1), near_pi, general)
 
 
 def rotation_error(target: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
