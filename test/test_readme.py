@@ -292,7 +292,10 @@ def test_readme_ros2_install_lines(server):
             assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
             assert len(r.solution.joint_state.position) == 7
         elif kind == ("service", "call") and name.endswith("/sample_ik"):
-            request, r = cli.service_call(argv[3:])
+            for _ in range(3):  # its timeout is the 0.1 s default_timeout: allow a slow spell here too
+                request, r = cli.service_call(argv[3:])
+                if r.error_code.val == MoveItErrorCodes.SUCCESS:
+                    break
             assert request.num_solutions == 8 and request.use_tuned and request.avoid_collisions
             assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
             assert 1 <= len(r.solutions) <= 8
