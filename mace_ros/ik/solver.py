@@ -201,7 +201,7 @@ class BatchSolver:
     """
 
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, options: SolveOptions = SolveOptions(),
-                 generator: torch.Generator | None = None, max_rows: int = 256, pose_prior: AutoregressiveGMM | None = None):
+                 generator: torch.Generator | None = None, max_rows: int = 128, pose_prior: AutoregressiveGMM | None = None):
         options.validate()
         self.world, self.prior, self.options, self.generator = world, prior, options, generator
         self.pose_prior = pose_prior  # draws full-pose requests' candidates; None: the position prior does

@@ -309,7 +309,7 @@ class IKService:
         now = time.monotonic()
         guard = self._overrun
         for ticket in arrived:
-            if ticket.deadline - now < self.scheduler.min_start_s:
+            if now > ticket.start_by(self.scheduler.min_start_s, self.scheduler.floor_s):
                 ticket.finish(self._expired(ticket, "could not start before its deadline: too little time left for a solve "
                                                     f"({(ticket.deadline - now) * 1000:.0f} ms)"))
                 continue

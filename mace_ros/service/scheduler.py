@@ -54,6 +54,12 @@ class Ticket:
                 return
         _call(callback, self.outcome)
 
+    def start_by(self, min_start_s: float, floor_s: float = 0.0) -> float:
+        """The latest time this request may start: `min_start_s` before its deadline, but no more than
+        half its timeout before it (a fresh request starts however slow solves have lately been),
+        and never less than `floor_s` before it (a solve needs at least that)."""
+        return self.deadline - max(floor_s, min(min_start_s, 0.5 * (self.deadline - self.submitted)))
+
     def done(self) -> bool:
         return self._done.is_set()
 
@@ -91,6 +97,7 @@ class DeadlineScheduler:
             raise ValueError("max_batch must be >= 1 and min_start_s >= 0")
         self._step, self._expire = step, expire
         self.min_start_s, self.max_batch = min_start_s, max_batch
+        self.floor_s = min_start_s  # the fixed part; `min_start_s` may be raised by a caller that learns
         self._heap: list[tuple[float, int, Ticket]] = []
         self._order = itertools.count()
         self._cv = threading.Condition()
@@ -148,7 +155,7 @@ class DeadlineScheduler:
                 arrived, late = [], []
                 while self._heap and in_progress + len(arrived) < self.max_batch:
                     ticket = heapq.heappop(self._heap)[2]
-                    (late if ticket.deadline - now < self.min_start_s else arrived).append(ticket)
+                    (late if now > ticket.start_by(self.min_start_s, self.floor_s) else arrived).append(ticket)
                 causes = [self._cause(t, now) for t in late]
                 self._running = in_progress + len(arrived)
             for ticket, cause in zip(late, causes):
@@ -173,11 +180,11 @@ class DeadlineScheduler:
                     return
                 now = time.monotonic()
                 expired = []
-                while self._heap and self._heap[0][0] - now < self.min_start_s:
+                while self._heap and now > self._heap[0][2].start_by(self.min_start_s, self.floor_s):
                     expired.append(heapq.heappop(self._heap)[2])
                 causes = [self._cause(t, now) for t in expired]
                 if not expired:
-                    wake = self._heap[0][0] - self.min_start_s - now if self._heap else None
+                    wake = self._heap[0][2].start_by(self.min_start_s, self.floor_s) - now if self._heap else None
                     self._cv.wait(wake)
                     continue
             for ticket, cause in zip(expired, causes):
