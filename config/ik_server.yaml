@@ -17,7 +17,7 @@ mace_ik_server:
     max_solutions: 256
     cache_size: 16              # tuned posteriors kept (LRU), keyed by (scene version, target)
     tune_queue_size: 2          # tune goals that may wait behind the running one; more are refused
-    max_batch: 1                # waiting IK requests solved together in one sampling/refinement pass (1: one at a time)
+    max_batch: 8                # IK requests solved together, round by round (continuous batching; 1: one at a time)
     static_frames: [""]         # "name x y z": a frame whose origin is at (x, y, z) in the base frame
     mace:
       n_samples: 256
@@ -26,4 +26,5 @@ mace_ik_server:
       learning_rate: 0.0005
       default_time_budget: 3.0  # s, for ~/goal and a tune goal with a zero budget
       default_target_success_rate: 0.95
+      score: refined            # what a tune optimises: refined (samples that refine into valid exact answers) | paper (Table 1's)
     goal_solutions: 8           # verified solutions published on ~/solutions after a goal job

@@ -344,6 +344,10 @@ def test_runtime_parameter_changes_are_validated_and_applied(client):
     assert not ok and "position_tolerance must be > 0" in reason
     (ok, reason), = set_parameters(client, **{"mace.quantile": 0.001})
     assert not ok and "quantile" in reason
+    (ok, reason), = set_parameters(client, **{"mace.score": "closest"})
+    assert not ok and "mace.score must be one of ['paper', 'refined']" in reason
+    assert set_parameters(client, **{"mace.score": "paper"}) == [(True, "")]
+    assert set_parameters(client, **{"mace.score": "refined"}) == [(True, "")]
     (ok, reason), = set_parameters(client, device="cuda")
     assert not ok and "launch only" in reason
     (ok, reason), = set_parameters(client, robot_config="/elsewhere.yaml")

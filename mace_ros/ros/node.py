@@ -72,7 +72,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "max_solutions": (256, ""),
     "cache_size": (16, ""),
     "tune_queue_size": (2, ""),
-    "max_batch": (1, ""),
+    "max_batch": (8, ""),
     "goal_solutions": (8, ""),
     "static_frames": ([""], ""),
     "mace.n_samples": (256, ""),
@@ -81,6 +81,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "mace.learning_rate": (0.0005, ""),
     "mace.default_time_budget": (3.0, ""),
     "mace.default_target_success_rate": (0.95, ""),
+    "mace.score": ("refined", ""),
 }
 
 
@@ -134,6 +135,7 @@ def settings_from(p: dict[str, Any], base_link: str) -> Settings:
         goal_solutions=p["goal_solutions"],
         tune_queue_size=p["tune_queue_size"],
         max_batch=p["max_batch"],
+        tuning_score=p["mace.score"],
     )
     service.validate()
     return Settings(service, parse_frames(p["static_frames"], base_link), p["group_name"], p["torch_threads"], p["collision_padding"])
@@ -246,10 +248,11 @@ class IKServerNode(Node):
         """Pay one-off costs (optimiser imports, first allocations) before the first request."""
         target = self.robot.tip_position(torch.tensor([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]))[0]
         self.service.solve(target, timeout_s=0.5)
-        from mace_ros.ik.score import IKScore, TargetConditioned
+        from mace_ros.ik.score import TargetConditioned, tuning_score
         from mace_ros.mace import MaceTuner
 
-        MaceTuner(TunerConfig(n_samples=16, max_iterations=1)).tune(TargetConditioned(self.service.prior, target), IKScore(self.robot, self.service.world, target))
+        score = tuning_score(self.service.config.tuning_score, self.robot, self.service.world, target)
+        MaceTuner(TunerConfig(n_samples=16, max_iterations=1)).tune(TargetConditioned(self.service.prior, target), score)
 
     # ---- conversions -------------------------------------------------------------------------
     def _to_base(self, frame_id: str) -> tuple[float, float, float]:
