@@ -216,6 +216,11 @@ class BatchSolver:
     def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None] | None = None) -> _Job:
         """Start a request now (its budget counts from here); `on_done(result)` once it is answered."""
         robot = self.world.robot
+        # The edge builds requests on the CPU; the solver works on the robot's device (cpu or cuda).
+        request = replace(
+            request, target=request.target.to(robot.device, robot.dtype),
+            seed_q=request.seed_q.to(robot.device, robot.dtype) if request.seed_q is not None else None,
+        )
         rotation = check_request(robot.dof, request)
         scene = self.world.scene
         job = _Job(request, rotation, self.prior, self.pose_prior, self.options, time.perf_counter(), scene.version)
@@ -383,7 +388,7 @@ def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor,
         position += len(chunk)
         job.stats["checked"] += len(chunk)
         valid = world.verify(q[chunk], include_world=avoid, scene=scene)
-        for i in chunk[torch.from_numpy(valid)].tolist():
+        for i in chunk[torch.from_numpy(valid).to(chunk.device)].tolist():
             job.add(q[i], float(error[i]), options.distinct_threshold, float(angle[i]))
             if len(job.found) >= job.n:
                 break
