@@ -26,6 +26,9 @@ from mace_ros.world.rotation import rotation_error
 from mace_ros.world.spheres import ObstacleField, RobotSpheres
 
 
+MIN_POLISH = 3  # task-only steps taken even past the deadline: a candidate pushed off the target returns
+
+
 @dataclass(frozen=True)
 class RefineOptions:
     position_tolerance: float = 1e-3  # m: converged when the tip is this close
@@ -34,7 +37,7 @@ class RefineOptions:
     max_step: float = 0.5  # rad, norm of one step
     clearance: float = 0.005  # m: the sphere model's margin to obstacles that refinement aims for
     max_null_step: float = 0.5  # rad, norm of one null-space (collision) step
-    polish: int = 6  # final iterations on the position task alone
+    polish: int = 6  # final iterations on the task alone (no collision term)
     orientation_tolerance: float = 0.01  # rad: refine_pose's convergence on the rotation
     rotation_scale: float = 0.1  # m per rad: weight of the rotation error against the position error (refine_pose)
 
@@ -87,40 +90,49 @@ def _descend(
     robot: RobotModel, q: torch.Tensor, task: Task, options: RefineOptions, spheres: RobotSpheres | None,
     field: ObstacleField | None, deadline: float, enough: int, enough_in_free_space: bool = False,
 ) -> torch.Tensor:
-    """The refinement loop for any task: damped least squares plus the null-space contact descent.
+    """The refinement loop for any task: damped least squares plus the null-space contact descent,
+    then a polish on the task alone.
 
     `enough` stops it once that many candidates are converged and clear; among no obstacles only
-    with `enough_in_free_space`.
+    with `enough_in_free_space`. At the deadline the contact descent stops; the polish still takes
+    `MIN_POLISH` steps, so that candidates pushed off the target come back to it.
     """
     aware = spheres is not None and field is not None and not field.empty
     identity = torch.eye(robot.dof, dtype=q.dtype, device=q.device)
     q = q.detach().clone()
-    contact = torch.zeros(len(q), dtype=q.dtype, device=q.device)
-    for iteration in range(options.iterations + options.polish):
-        avoiding = aware and iteration < options.iterations
+    for iteration in range(options.iterations if aware else 0):
         tip, jac, links, origins, axes = robot.kinematics(q)
         residual, jac, converged = task(tip, jac, links, axes)
-        if avoiding:
-            contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
-        active = ~converged | (contact > 0) if avoiding else ~converged
-        if enough and (avoiding or enough_in_free_space and not aware) and int((~active).sum()) >= enough:
-            break
+        contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
+        active = ~converged | (contact > 0)
+        if enough and int((~active).sum()) >= enough:
+            return q
         if not active.any() or time.perf_counter() > deadline:
-            if avoiding:
-                continue  # nothing in contact: go on to the polish
             break
-        eye = torch.eye(residual.shape[1], dtype=q.dtype, device=q.device)
-        jjt = jac @ jac.transpose(1, 2) + options.damping**2 * eye
-        pinv = jac.transpose(1, 2) @ torch.linalg.inv(jjt)  # (B, dof, m)
-        step = (pinv @ residual.unsqueeze(-1)).squeeze(-1)
-        step = step * (options.max_step / step.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
-        if avoiding:
-            projected = ((identity - pinv @ jac) @ gradient.unsqueeze(-1)).squeeze(-1)
-            null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
-            null = null * (options.max_null_step / null.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
-            step = step + null
-        q = torch.where(active.unsqueeze(1), robot.clamp(q + step), q)
+        pinv, step = _task_step(jac, residual, options)
+        projected = ((identity - pinv @ jac) @ gradient.unsqueeze(-1)).squeeze(-1)
+        null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
+        null = null * (options.max_null_step / null.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
+        q = torch.where(active.unsqueeze(1), robot.clamp(q + step + null), q)
+    polish = options.polish if aware else options.iterations + options.polish
+    for iteration in range(polish):
+        tip, jac, links, _, axes = robot.kinematics(q)
+        residual, jac, converged = task(tip, jac, links, axes)
+        if enough and enough_in_free_space and not aware and int(converged.sum()) >= enough:
+            break
+        if not (~converged).any() or (iteration >= MIN_POLISH and time.perf_counter() > deadline):
+            break
+        _, step = _task_step(jac, residual, options)
+        q = torch.where((~converged).unsqueeze(1), robot.clamp(q + step), q)
     return q
+
+
+def _task_step(jac: torch.Tensor, residual: torch.Tensor, options: RefineOptions) -> tuple[torch.Tensor, torch.Tensor]:
+    """Damped least squares: the task's pseudo-inverse (B, dof, m) and its step (B, dof), norm-capped."""
+    eye = torch.eye(residual.shape[1], dtype=jac.dtype, device=jac.device)
+    pinv = jac.transpose(1, 2) @ torch.linalg.inv(jac @ jac.transpose(1, 2) + options.damping**2 * eye)
+    step = (pinv @ residual.unsqueeze(-1)).squeeze(-1)
+    return pinv, step * (options.max_step / step.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
 
 
 def _final_contact(spheres: RobotSpheres | None, field: ObstacleField | None, links: dict[str, torch.Tensor],

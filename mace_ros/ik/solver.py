@@ -30,6 +30,9 @@ from mace_ros.world.collision import CollisionWorld, Scene
 from mace_ros.world.rotation import as_rotation_matrix, rotation_error
 
 
+CHECK_RESERVE_S = 0.008  # of a request's time, kept for exact checks after refinement (a chunk takes a few ms)
+
+
 class Status(str, Enum):
     SUCCESS = "success"
     UNREACHABLE = "unreachable"
@@ -346,7 +349,9 @@ def _round(
         if pose:
             rotations.append(job.rotation.expand(len(picked), 3, 3))
     spheres, field = (world.spheres, scene.field) if avoid else (None, None)
-    deadline = min(j.deadline for j in jobs)  # refinement yields at the earliest deadline; the rest go on next round
+    # Refinement yields shortly before the earliest deadline, leaving that request time for its exact
+    # checks; the others go on next round.
+    deadline = min(j.deadline for j in jobs) - CHECK_RESERVE_S
     # A single request may stop refining once it has enough clear candidates; a batch refines on.
     enough = jobs[0].wanted if len(jobs) == 1 else 0
     if pose:
@@ -362,11 +367,22 @@ def _round(
     for job, part, n_raw in zip(jobs, rows, raw_rows):
         span = slice(offset, offset + len(part))
         offset += len(part)
+        candidates = converged[span]
         if n_raw:
-            answers = refined.q[span][:n_raw][converged[span][:n_raw]]
-            job.stats["raw_checked"] = n_raw
-            job.stats["raw_answers"] = int(world.verify(answers, include_world=avoid, scene=scene).sum()) if len(answers) else 0
-        _check(job, refined.q[span], refined.error[span], angle[span], converged[span], refined.contact[span], world, scene,
+            # The raw draws' verdicts are the model's answer rate; the valid ones are answers too.
+            raw = torch.zeros_like(candidates)
+            raw[:n_raw] = candidates[:n_raw]
+            q, error, raw_angle = refined.q[span][raw], refined.error[span][raw], angle[span][raw]
+            valid = torch.from_numpy(world.verify(q, include_world=avoid, scene=scene)).to(q.device) if len(q) else raw[:0]
+            job.stats.update(raw_checked=n_raw, raw_answers=int(valid.sum()))
+            job.stats["converged"] += len(q)
+            job.stats["checked"] += len(q)
+            for i in torch.nonzero(valid).flatten().tolist():
+                if len(job.found) >= job.n:
+                    break
+                job.add(q[i], float(error[i]), options.distinct_threshold, float(raw_angle[i]))
+            candidates = candidates & ~raw
+        _check(job, refined.q[span], refined.error[span], angle[span], candidates, refined.contact[span], world, scene,
                options, avoid)
 
 
