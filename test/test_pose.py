@@ -1,10 +1,14 @@
 """Full-pose IK: refinement on the 6-D task, the pose score, and the solver's full-pose path."""
 
+import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
+from mace_ros.errors import InvalidInputError
 from mace_ros.ik.refine import RefineOptions, contact_cost, refine, refine_pose
 from mace_ros.ik.score import RefinedIKScore, TargetConditioned, tuning_score
+from mace_ros.ik.solver import SolveOptions, SolveRequest, solve, solve_batch
 from mace_ros.prior.model import AutoregressiveGMM, PriorConfig
 from mace_ros.world.rotation import rotation_error
 from mace_ros.world.shapes import box
@@ -93,3 +97,124 @@ def test_pose_score_counts_the_orientation(world, robot):
     assert scores.score[1] < 0.51
     with pytest.raises(ValueError):
         tuning_score("paper", robot, world, pose[:3, 3], rotation=pose[:3, :3])
+
+
+# ---- the solver's full-pose path -----------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def shipped_pose_prior(robot) -> AutoregressiveGMM:
+    from mace_ros.paths import DEFAULT_POSE_PRIOR
+    from mace_ros.prior.checkpoint import load_prior
+
+    return load_prior(DEFAULT_POSE_PRIOR, robot.spec)
+
+
+@pytest.fixture(scope="module")
+def oracle():
+    from mace_ros.bench.oracle import Oracle
+
+    return Oracle()
+
+
+@pytest.fixture(scope="module")
+def free_poses(robot) -> torch.Tensor:
+    """Goal poses (4, 4) of random configurations free of self-collision: reachable by construction."""
+    from mace_ros.world.collision import CollisionWorld
+
+    world = CollisionWorld(robot)
+    q = robot.uniform(64, torch.Generator().manual_seed(11))
+    q = q[torch.from_numpy(world.verify(q, include_world=False))][:6]
+    world.close()
+    return robot.tip_pose(q)
+
+
+def _judge(oracle, q: torch.Tensor, goal: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Pinocchio FK and scipy's rotation distance: position (m) and orientation (rad) errors, shared with nothing."""
+    poses = np.stack([oracle.tip_pose(c) for c in q.double().numpy()])
+    goal = goal.double().numpy()
+    position = np.linalg.norm(poses[:, :3, 3] - goal[:3, 3], axis=1)
+    angle = (Rotation.from_matrix(poses[:, :3, :3]) * Rotation.from_matrix(goal[:3, :3]).inv()).magnitude()
+    return position, angle
+
+
+def test_full_pose_answers_meet_both_tolerances_judged_independently(world, robot, shipped_pose_prior, oracle, free_poses):
+    for i, goal in enumerate(free_poses):
+        quaternion = Rotation.from_matrix(goal[:3, :3].double().numpy()).as_quat()  # x, y, z, w
+        result = solve(goal[:3, 3], world, shipped_pose_prior, n_solutions=4, budget_s=2.0, orientation=torch.tensor(quaternion),
+                       generator=torch.Generator().manual_seed(i))
+        assert result.ok, result.message
+        position, angle = _judge(oracle, result.solutions, goal)
+        assert (position <= 1e-3).all() and (angle <= 0.01).all(), (position, angle)
+        np.testing.assert_allclose(result.errors.numpy(), position, atol=2e-5)
+        np.testing.assert_allclose(result.orientation_errors.numpy(), angle, atol=2e-4)
+        assert all(oracle.within_limits(q) and not oracle.collides(q) for q in result.solutions.double().numpy())
+        assert (torch.pdist(result.solutions) > 0.1).all()
+
+
+def test_orientation_input_forms_and_invalid_quaternions(world, robot, shipped_pose_prior, free_poses):
+    goal = free_poses[0]
+    quaternion = torch.tensor(Rotation.from_matrix(goal[:3, :3].double().numpy()).as_quat(), dtype=torch.float32)
+    answers = []
+    for orientation in (goal[:3, :3], quaternion, -3.0 * quaternion):  # matrix, unit, non-unit with the other sign
+        result = solve(goal[:3, 3], world, shipped_pose_prior, budget_s=2.0, orientation=orientation,
+                       generator=torch.Generator().manual_seed(0))
+        assert result.ok and result.orientation_errors.max() <= 0.01
+        answers.append(result.solutions)
+    torch.testing.assert_close(answers[0], answers[1])
+    torch.testing.assert_close(answers[1], answers[2])
+    for bad in (torch.zeros(4), torch.tensor([float("nan"), 0.0, 0.0, 1.0]), torch.zeros(3)):
+        with pytest.raises(InvalidInputError):
+            solve(goal[:3, 3], world, shipped_pose_prior, orientation=bad)
+    with pytest.raises(InvalidInputError, match="orientation"):
+        solve(goal[:3, 3], world, shipped_pose_prior)  # a pose prior needs the orientation
+
+
+def test_a_batch_mixes_position_and_pose_requests(world, robot, prior, shipped_pose_prior, oracle, free_poses):
+    """One solve_batch: position-only requests go the position way (no orientation errors reported),
+    pose requests the pose way, each answered within its own tolerances."""
+    requests = [SolveRequest(free_poses[0, :3, 3], 2, budget_s=2.0),
+                SolveRequest(free_poses[1, :3, 3], 2, budget_s=2.0, orientation=free_poses[1, :3, :3]),
+                SolveRequest(free_poses[2, :3, 3], 1, budget_s=2.0, orientation=free_poses[2, :3, :3])]
+    results = solve_batch(requests, world, prior, generator=torch.Generator().manual_seed(0), pose_prior=shipped_pose_prior)
+    assert all(r.ok for r in results), [r.message for r in results]
+    assert results[0].orientation_errors is None
+    assert (np.array([np.linalg.norm(oracle.fk(q) - free_poses[0, :3, 3].numpy()) for q in results[0].solutions.double().numpy()]) <= 1e-3).all()
+    for result, goal in zip(results[1:], free_poses[1:3]):
+        position, angle = _judge(oracle, result.solutions, goal)
+        assert (position <= 1e-3).all() and (angle <= 0.01).all()
+
+
+def test_without_a_pose_prior_the_position_prior_still_answers_a_pose(world, prior, oracle, free_poses):
+    goal = free_poses[3]
+    result = solve(goal[:3, 3], world, prior, n_solutions=2, budget_s=3.0, orientation=goal[:3, :3],
+                   generator=torch.Generator().manual_seed(0))
+    assert result.ok, result.message
+    position, angle = _judge(oracle, result.solutions, goal)
+    assert (position <= 1e-3).all() and (angle <= 0.01).all()
+    assert solve(goal[:3, 3], world, prior, budget_s=1.0).orientation_errors is None
+
+
+def test_orientation_tolerance_is_an_option(world, shipped_pose_prior, oracle, free_poses):
+    goal = free_poses[4]
+    loose = SolveOptions(orientation_tolerance=0.05)
+    result = solve(goal[:3, 3], world, shipped_pose_prior, n_solutions=2, budget_s=2.0, orientation=goal[:3, :3], options=loose,
+                   generator=torch.Generator().manual_seed(0))
+    assert result.ok and (_judge(oracle, result.solutions, goal)[1] <= 0.05).all()
+    with pytest.raises(InvalidInputError):
+        SolveOptions(orientation_tolerance=0.0).validate()
+
+
+def test_mace_tunes_the_pose_prior_toward_exact_full_pose_answers(world, robot, shipped_pose_prior, free_poses):
+    """On the goal the prior serves worst of these, the tuned posterior's samples refine into valid
+    full-pose answers more often. The pose prior's conditionals are sharp: a learning rate of 5e-4
+    (the position prior's) degrades it within a few iterations; 5e-5 tunes it."""
+    from mace_ros.mace.tuner import MaceTuner, TunerConfig
+
+    goal = free_poses[5]
+    base = TargetConditioned(shipped_pose_prior, goal[:3, 3], goal[:3, :3])
+    score = tuning_score("refined", robot, world, goal[:3, 3], rotation=goal[:3, :3])
+    result = MaceTuner(TunerConfig(n_samples=128, max_iterations=5, time_budget_s=60.0, lr=5e-5)).tune(base, score)
+    before = score(base.sample(256, generator=torch.Generator().manual_seed(1)))
+    after = score(result.model.sample(256, generator=torch.Generator().manual_seed(1)))
+    assert after.score.mean() > before.score.mean() + 0.02, (before.score.mean(), after.score.mean())
+    assert after.valid.float().mean() >= before.valid.float().mean()
