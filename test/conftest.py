@@ -38,3 +38,4 @@ def prior(robot):
     from mace_ros.prior.checkpoint import load_prior
 
     return load_prior(robot=robot.spec)
+

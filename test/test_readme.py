@@ -28,7 +28,7 @@ from rclpy.parameter import get_parameter_value, parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosidl_parser.definition import AbstractNestedType, NamespacedType
 
-from mace_ros.ros.client import IKClient, ServerProcess
+from mace_ros.ros.client import IKClient, running_server
 from mace_ros_interfaces.msg import IKSolutions, MoveItErrorCodes
 
 pytestmark = pytest.mark.timeout(120)
@@ -130,14 +130,8 @@ def cli_message(type_name: str, values: str | None, part: str | None = None):
 # ---- the running node ---------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def server():
-    proc = ServerProcess()
-    try:
-        client = IKClient(timeout=90)
-    except Exception:
-        print(proc.stop())
-        raise
-    yield proc, client
-    client.close()
+    with running_server() as (proc, client):
+        yield proc, client
     print(proc.stop()[-3000:])
 
 

@@ -10,6 +10,7 @@ and orientation, and ranked by a distance that counts `rotation_scale` metres pe
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -20,6 +21,7 @@ from mace_ros.ik.refine import RefineOptions, refine, refine_pose
 from mace_ros.mace.tuner import Scores
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.exact import ExactChecker
 from mace_ros.world.robot import RobotModel
 from mace_ros.world.rotation import rotation_error
 
@@ -78,7 +80,14 @@ class RefinedIKScore:
     def __init__(
         self, robot: RobotModel, world: CollisionWorld, target: torch.Tensor, avoid_collisions: bool = True,
         refine_options: RefineOptions = RefineOptions(), sigma: float = 0.02, rotation: torch.Tensor | None = None,
+        pause: Callable[[], object] | None = None, chunk: int = 16, checker: ExactChecker | None = None,
     ):
+        """`pause` is called before refining each 4 x `chunk` samples and before each `chunk` exact
+        checks, so a server's requests wait for little of a tuning iteration; `checker`, an exact checker of the
+        tuning thread's own (`CollisionWorld.exact_checker`), keeps its checks off the solver's lock."""
+        self.pause = pause
+        self.chunk = chunk
+        self.checker = checker
         self.robot = robot
         self.world = world
         self.scene = world.scene  # tune against one scene version, as a solve does
@@ -88,7 +97,26 @@ class RefinedIKScore:
         self.refine_options = refine_options
         self.sigma = sigma
 
+    def _yield(self) -> None:
+        if self.pause is not None:
+            self.pause()
+
+    def _verify(self, q: torch.Tensor) -> torch.Tensor:
+        """Exact checks in chunks, yielding between them."""
+        verdicts = []
+        for start in range(0, len(q), self.chunk):
+            self._yield()
+            verdicts.append(torch.from_numpy(self.world.verify(q[start : start + self.chunk], self.avoid_collisions, self.scene,
+                                                               self.checker)))
+        return torch.cat(verdicts).to(q.device)
+
     def __call__(self, q: torch.Tensor) -> Scores:
+        parts = [self._score(q[start : start + 4 * self.chunk]) for start in range(0, len(q), 4 * self.chunk)]
+        return Scores(*(torch.cat([getattr(p, name) for p in parts]) for name in ("score", "valid", "error")))
+
+    def _score(self, q: torch.Tensor) -> Scores:
+        """Refine `q` (a yield before it) and check the converged ones (a yield before each chunk)."""
+        self._yield()
         spheres, field = (self.world.spheres, self.scene.field) if self.avoid_collisions else (None, None)
         options = self.refine_options
         if self.rotation is None:
@@ -102,8 +130,7 @@ class RefinedIKScore:
             refined = refine_pose(self.robot, q, self.target, self.rotation, options, spheres, field)
             valid = (refined.error <= options.position_tolerance) & (refined.rotation_error <= options.orientation_tolerance)
         if valid.any():
-            checked = torch.from_numpy(self.world.verify(refined.q[valid], self.avoid_collisions, self.scene)).to(valid.device)
-            valid[valid.clone()] = checked
+            valid[valid.clone()] = self._verify(refined.q[valid])
         closeness = torch.exp(-raw_error / self.sigma)
         depth = refined.contact.sqrt()
         score = torch.where(valid, 0.5 + 0.5 * closeness, 0.5 * closeness * torch.exp(-depth / self.sigma))

@@ -6,6 +6,7 @@ live in one process and none touches the global context.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -13,7 +14,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import rclpy
 from builtin_interfaces.msg import Duration
@@ -211,3 +212,19 @@ class ServerProcess:
                 os.killpg(self.process.pid, signal.SIGKILL)
         self.log.seek(0)
         return self.log.read()
+
+
+@contextlib.contextmanager
+def running_server(args: Sequence[str] = ()) -> Iterator[tuple[ServerProcess, IKClient]]:
+    """`ik_server` as a subprocess and a client connected to it; if the node does not come up, what it
+    printed is shown. The caller stops the process (and may keep its log)."""
+    proc = ServerProcess(args)
+    try:
+        client = IKClient(timeout=90)
+    except Exception:
+        print(proc.stop())
+        raise
+    try:
+        yield proc, client
+    finally:
+        client.close()

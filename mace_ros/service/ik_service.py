@@ -193,6 +193,7 @@ class IKService:
         self._overrun = 0.0  # how far past its deadline the solver last ran, decaying (see _answered)
         self._solve_time = config.min_solve_s  # running mean of successful solves' durations (see _answered)
         self._solver = BatchSolver(world, prior, config.solve)
+        self._tuning_checker = world.exact_checker()  # the tuner's exact checks never wait for the solver's
         self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
         self.scheduler = DeadlineScheduler(self._step, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch)
         self._worker = threading.Thread(target=self._run_jobs, name="mace-tuner", daemon=True)
@@ -201,6 +202,7 @@ class IKService:
     def set_padding(self, padding: float) -> None:
         """A new clearance from obstacles; cached posteriors were tuned for the old one and are dropped."""
         self.world.set_padding(padding)
+        self._tuning_checker.padding = self.world.padding
         with self._cache_lock:
             self._cache.clear()
 
@@ -481,9 +483,15 @@ class IKService:
             if job.cancel_requested:
                 tuner.cancel()
         model = TargetConditioned(self.prior, job.target)
-        score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target)
         stop = job._cancel
-        result = tuner.tune(model, score, job.on_progress, pause=lambda: self.scheduler.wait_idle(stop))
+
+        def pause() -> None:
+            """Tuning yields to requests: between iterations, Adam steps and the refined score's chunks."""
+            self.scheduler.wait_idle(stop)
+
+        extra = {"pause": pause, "checker": self._tuning_checker} if self.config.tuning_score == "refined" else {}
+        score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target, **extra)
+        result = tuner.tune(model, score, job.on_progress, pause=pause)
         cached = not result.cancelled and job.scene_version == self.world.version
         if cached:
             self._store(job.target, Posterior(result.model, job.scene_version, result.success_rate, result.mean_score))

@@ -314,11 +314,20 @@ class CollisionWorld:
                     return True
         return False
 
-    def verify(self, q: torch.Tensor | np.ndarray, include_world: bool = True, scene: Scene | None = None) -> np.ndarray:
-        """(B,) bool: True where FCL on the real meshes finds q collision-free (in `scene`, default the latest)."""
+    def verify(self, q: torch.Tensor | np.ndarray, include_world: bool = True, scene: Scene | None = None,
+               checker: ExactChecker | None = None) -> np.ndarray:
+        """(B,) bool: True where FCL on the real meshes finds q collision-free (in `scene`, default the latest).
+
+        `checker`: one made by `exact_checker()` for another thread, so that its checks never wait
+        for this world's (the robot's FCL objects are moved for every configuration, under a lock).
+        """
         if self._exact is None:
             raise RuntimeError("this world was built with exact=False: it cannot verify")
-        return ~self._exact.collides(q, include_world=include_world, obstacles=(scene or self._scene).exact)
+        return ~(checker or self._exact).collides(q, include_world=include_world, obstacles=(scene or self._scene).exact)
+
+    def exact_checker(self) -> ExactChecker:
+        """A second exact checker on the same meshes and padding, for a thread of its own (tuning)."""
+        return ExactChecker(self.robot, padding=self.padding)
 
     def obstacle_at(self, point: tuple[float, float, float]) -> str | None:
         """The id of an obstacle containing `point` (base frame), if any: such a target has no IK answer."""
