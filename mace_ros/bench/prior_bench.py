@@ -215,7 +215,8 @@ mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers
 {command}
 ```
 - data: {data['n']:,} uniform random configurations within the official limits, free of self-collision
-  (the 20 checked pairs of `config/panda.yaml`, fingers open), PyBullet; generated in {data['seconds']:.0f} s
+  in PyBullet on the description of the day (`{data['urdf']}`, {len(data['self_collision_pairs'])} checked pairs, fingers
+  open); generated in {data['seconds']:.0f} s
   on {data['workers']} workers; {training['n_train']:,} train / {training['n_val']:,} validation.
 - training: Adam, lr {config['lr']} with warm-up and cosine decay over {config['epochs']} epochs, batch
   {config['batch_size']}, seed {config['seed']}, {training['epochs_done']} epochs done in
@@ -229,6 +230,8 @@ mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers
 {table(result)}
 
 {_spread(result)} Machine: {result['machine']}, {result['threads']} threads.
+The self-collision share above is measured on the robot description in use now (`config/panda.yaml`:
+franka_description's meshes and SRDF pairs) by the exact check, FCL on the triangles.
 """
     path = Path(str(checkpoint).removesuffix(".pt") + ".md")
     path.write_text(card)
