@@ -15,8 +15,8 @@ robot:
   fixed_joints:
     panda_finger_joint1: 0.04
     panda_finger_joint2: 0.04
-  # Self-collision: every pair of links with collision geometry except the SRDF's disable_collisions
-  # (MoveIt's rule); for the Panda that leaves 20 checked pairs.
+  # Self-collision pairs are not listed here: every pair of links with collision geometry is checked
+  # except the SRDF's disable_collisions (MoveIt's rule); for the Panda that leaves 20.
   # The tip stays inside this sphere (max distance over 5 M random configurations: 0.858 m).
   # A target outside it is reported unreachable without sampling.
   reach_center: [0.0, 0.0, 0.333]
