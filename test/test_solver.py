@@ -76,7 +76,7 @@ def test_obstacles_are_avoided_and_can_be_ignored(world, robot, prior, target):
     assert world.collides(free).item()
     avoided = solve(target, world, prior, n_solutions=3, budget_s=2.0)
     assert avoided.ok and world.verify(avoided.solutions).all()
-    ignored = solve(target, world, prior, n_solutions=1, budget_s=2.0, options=SolveOptions(avoid_collisions=False))
+    ignored = solve(target, world, prior, n_solutions=1, budget_s=2.0, avoid_collisions=False)
     assert ignored.ok and robot.within_limits(ignored.solutions).all()
 
 

@@ -49,9 +49,7 @@ class SolveOptions:
     orientation_tolerance: float = 0.01  # rad, for requests with an orientation
     refine: RefineOptions = RefineOptions()
     distinct_threshold: float = 0.1  # rad, joint-space L2 distance between returned solutions
-    avoid_collisions: bool = True
     fallback_fraction: float = 0.25  # share of each batch drawn from the fallback model (the prior), if given
-    raw_check: int = 0  # first-round draws followed through refinement: how many the model's raw samples answer
 
     def validate(self) -> None:
         if self.batch_size < 1 or self.refine_top_k < 1 or self.refine.iterations < 0:
@@ -421,6 +419,8 @@ def solve(
     generator: torch.Generator | None = None,
     fallback: AutoregressiveGMM | TargetConditioned | None = None,
     orientation: torch.Tensor | None = None,
+    avoid_collisions: bool = True,
+    raw_check: int = 0,
 ) -> SolveResult:
     """Up to `n_solutions` distinct, verified IK solutions for a tip position (with `orientation`, a
     quaternion x, y, z, w or a 3x3 matrix: for the full pose), within `budget_s` seconds.
@@ -439,5 +439,5 @@ def solve(
         posterior = model
         if prior is None:
             raise InvalidInputError("a posterior needs the prior as fallback")
-    request = SolveRequest(target, n_solutions, budget_s, seed, posterior, options.avoid_collisions, options.raw_check, orientation)
+    request = SolveRequest(target, n_solutions, budget_s, seed, posterior, avoid_collisions, raw_check, orientation)
     return solve_batch([request], world, prior, options, generator)[0]
