@@ -56,6 +56,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     n_val = max(1, int(len(order) * config.val_fraction))
     q_all, tip_all = torch.from_numpy(data.q), torch.from_numpy(data.tip)
     tip_train = tip_all[order[n_val:]]
+    torch.manual_seed(config.seed)  # the initial weights too: a run is the same whatever ran before it
     model = AutoregressiveGMM(
         torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0), tip_train.std(0), PriorConfig(condition=config.condition)
     ).to(device)
