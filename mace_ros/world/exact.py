@@ -127,10 +127,6 @@ class ExactChecker:
         self._self_pairs = [(a, b) for a, b in robot.spec.self_collision_pairs if a in self._links and b in self._links]
         self.obstacles = ObstacleSet(0)
 
-    @property
-    def link_names(self) -> list[str]:
-        return list(self._links)
-
     def set_obstacles(self, obstacles: ObstacleSet) -> None:
         self.obstacles = obstacles
 
