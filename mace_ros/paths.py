@@ -51,3 +51,14 @@ def share_dir() -> Path:
 
 def config_path(name: str) -> Path:
     return share_dir() / "config" / name
+
+
+def portable(path: str | Path) -> str:
+    """A path as reports and checkpoints record it: relative to the package's or the share folder's
+    parent when it lies inside (`mace_ros/models/panda_prior.pt`, `config/panda.yaml`), else as given,
+    so that nothing written depends on where this machine keeps the checkout or the venv."""
+    resolved = Path(path).resolve()
+    for root, base in ((PACKAGE_DIR, PACKAGE_DIR.parent), (share_dir(), share_dir())):
+        if resolved.is_relative_to(root):
+            return str(resolved.relative_to(base))
+    return str(path)

@@ -19,7 +19,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from mace_ros.bench import write_report
-from mace_ros.paths import DEFAULT_PRIOR
+from mace_ros.paths import DEFAULT_PRIOR, portable
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.prior.dataset import generate
 from mace_ros.world.collision import CollisionWorld
@@ -126,7 +126,7 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
             err = (robot.tip_position(q.reshape(-1, robot.dof)).view(k, 256, 3) - positions[:k, None]).norm(dim=2)
             timings[f"best256_median_error_m_{precision}_200"] = err.min(dim=1).values.median().item()
     return {
-        "checkpoint": str(checkpoint),
+        "checkpoint": portable(checkpoint),
         "condition": prior.config.condition,
         "n_targets": n_targets,
         "single_median_error_m": single_err.median().item(),
@@ -172,7 +172,7 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
     pose = result["condition"] == "pose"
     write_report(
         report_dir, "pose_prior" if pose else "prior", result,
-        f"# {'Pose prior' if pose else 'Prior'} benchmark\n\n`mace-ros bench prior --prior {checkpoint}` on {result['machine']}, "
+        f"# {'Pose prior' if pose else 'Prior'} benchmark\n\n`mace-ros bench prior --prior {portable(checkpoint)}` on {result['machine']}, "
         f"{result['threads']} threads, {n_targets} held-out {'poses' if pose else 'targets'}.\n\n{text}\n\n{_spread(result)} Quality rows use float32; "
         f"with bfloat16 hidden layers the best-of-256 median error on the first 200 targets is "
         f"{result['best256_median_error_m_bfloat16_200'] * 1000:.2f} mm (float32: {result['best256_median_error_m_float32_200'] * 1000:.2f} mm). "
@@ -226,7 +226,7 @@ mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers
 |---|---|---|---|
 {history}
 
-## Quality (`mace-ros bench prior --prior {checkpoint}`, {result['n_targets']} held-out targets)
+## Quality (`mace-ros bench prior --prior {portable(checkpoint)}`, {result['n_targets']} held-out targets)
 {table(result)}
 
 {_spread(result)} Machine: {result['machine']}, {result['threads']} threads.

@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from mace_ros.errors import InvalidInputError
 from mace_ros.prior.checkpoint import check_robot, load_prior, read_checkpoint, save_prior
+from mace_ros.paths import portable
 from mace_ros.prior.dataset import Dataset
 from mace_ros.prior.model import AutoregressiveGMM, PriorConfig
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotSpec
@@ -111,7 +112,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
         history.append({"epoch": epoch + 1, "train_nll": round(running, 4), "val_nll": round(val, 4), "seconds": round(seconds, 1)})
         print(f"epoch {epoch + 1}: train NLL {running:.4f}  val NLL {val:.4f}  ({seconds:.0f} s)")
         training = {
-            "config": asdict(config),
+            "config": {**asdict(config), "robot_config": portable(config.robot_config)},
             "data": data.meta,
             "n_train": len(q_train),
             "n_val": n_val,

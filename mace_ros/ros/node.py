@@ -35,7 +35,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from mace_ros.errors import InvalidInputError, MaceError, UnknownFrameError, UnknownObjectError
 from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace import Progress, TunerConfig
-from mace_ros.paths import DEFAULT_PRIOR
+from mace_ros.paths import DEFAULT_PRIOR, portable
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.ros.conversions import duration_to_seconds, edit_from_msg, joint_state, seed_from_joint_state
 from mace_ros.service.ik_service import (
@@ -200,7 +200,7 @@ class IKServerNode(Node):
         self._publish_markers()
         self.get_logger().info(
             f"ready: {self.robot.spec.name} {self.robot.spec.base_link}->{self.robot.spec.tip_link}, prior "
-            f"{p['prior_checkpoint'] or DEFAULT_PRIOR} ({prior.compute_dtype}), device {p['device']}"
+            f"{portable(p['prior_checkpoint'] or DEFAULT_PRIOR)} ({prior.compute_dtype}), device {p['device']}"
         )
 
     # ---- parameters --------------------------------------------------------------------------
