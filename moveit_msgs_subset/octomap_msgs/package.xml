@@ -1,0 +1,22 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>octomap_msgs</name>
+  <version>2.0.1</version>
+  <description>mace_ros wire-identical subset of octomap_msgs (github.com/OctoMap/octomap_msgs, ros2 branch): only the types mace_ros needs, with upstream's names, fields and constants. Not the real package; built only where no real octomap_msgs exists.</description>
+  <maintainer email="dev@mace-ros.invalid">mace_ros developers</maintainer>
+  <license>BSD-3-Clause</license>
+
+  <buildtool_depend>ament_cmake</buildtool_depend>
+  <buildtool_depend>rosidl_default_generators</buildtool_depend>
+
+  <depend>std_msgs</depend>
+  <depend>geometry_msgs</depend>
+
+  <exec_depend>rosidl_default_runtime</exec_depend>
+  <member_of_group>rosidl_interface_packages</member_of_group>
+
+  <export>
+    <build_type>ament_cmake</build_type>
+  </export>
+</package>
