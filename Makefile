@@ -1,4 +1,5 @@
 # `make test` and `make run` create or refresh .venv from the pinned requirements, build the
+# moveit_msgs subset (moveit_msgs_subset/, skipped where a real moveit_msgs exists) and the
 # interface package into it, install mace_ros, then test or run. Stamps make a second call a no-op.
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -11,6 +12,7 @@ export PYTHONDONTWRITEBYTECODE := 1
 
 PACKAGE_FILES := $(shell find mace_ros config scenes scripts -type f -not -name '*.pyc' 2>/dev/null) setup.py setup.cfg package.xml resource/mace_ros
 INTERFACE_FILES := $(shell find srv_defs -type f)
+MOVEIT_MSGS_FILES := $(shell find moveit_msgs_subset -type f)
 
 .PHONY: test run bench venv clean
 
@@ -21,7 +23,11 @@ $(STAMP).deps: requirements.txt requirements-core.txt constraints.txt
 	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.txt -c constraints.txt
 	touch $@
 
-$(STAMP).interfaces: $(STAMP).deps $(INTERFACE_FILES) tools/build_interfaces.sh
+$(STAMP).moveit_msgs: $(STAMP).deps $(MOVEIT_MSGS_FILES) tools/build_moveit_msgs.sh tools/ament_build.sh
+	tools/build_moveit_msgs.sh $(VENV)
+	touch $@
+
+$(STAMP).interfaces: $(STAMP).moveit_msgs $(INTERFACE_FILES) tools/build_interfaces.sh tools/ament_build.sh
 	tools/build_interfaces.sh $(VENV)
 	touch $@
 
