@@ -181,6 +181,7 @@ class RobotModel:
         self.lower = torch.tensor(spec.lower, dtype=dtype, device=self.device)
         self.upper = torch.tensor(spec.upper, dtype=dtype, device=self.device)
         self._frames = self._serial_frames()
+        self._anchors = self._link_anchors(urdf_bytes)
 
     def _serial_frames(self) -> list[tuple[torch.Tensor, torch.Tensor | None, int]]:
         """(static offset, unit joint axis or None if fixed, joint index) for each frame base→tip.
@@ -208,6 +209,34 @@ class RobotModel:
             else:
                 raise InvalidInputError(f"joint {frame.joint.name} is {frame.joint.joint_type}: only revolute arms are supported")
         return frames
+
+    def _link_anchors(self, urdf_bytes: bytes) -> dict[str, tuple[str, np.ndarray]]:
+        """Link → (chain link, fixed offset): links off the chain (the fingers) ride rigidly on their
+        nearest chain ancestor while the joints between are held at `fixed_joints`."""
+        full = pk.build_chain_from_urdf(urdf_bytes).to(dtype=torch.float64)
+        names = full.get_joint_parameter_names()
+        rest = full.forward_kinematics(torch.tensor([[self.spec.fixed_joints.get(n, 0.0) for n in names]], dtype=torch.float64))
+        parent_of = {joint.child: joint.parent for joint in self.urdf.robot.joints}
+        anchors = {}
+        for link in self.link_names:
+            ancestor = link
+            while ancestor not in self.chain_links and ancestor in parent_of:
+                ancestor = parent_of[ancestor]
+            if ancestor in self.chain_links:
+                offset = torch.linalg.inv(rest[ancestor].get_matrix()[0]) @ rest[link].get_matrix()[0]
+                anchors[link] = (ancestor, offset.numpy())
+        return anchors
+
+    def anchor(self, link: str) -> tuple[str, np.ndarray]:
+        """(chain link, (4, 4) offset) of any link that moves with the arm; InvalidInputError for others."""
+        if link not in self._anchors:
+            raise InvalidInputError(f"unknown robot link {link!r}; the arm's links are {', '.join(self._anchors)}")
+        return self._anchors[link]
+
+    def frame_pose(self, link: str, q: torch.Tensor | np.ndarray) -> np.ndarray:
+        """(dof,) → (4, 4) float64 pose of any link in the base frame (`anchor` says which links)."""
+        chain_link, offset = self.anchor(link)
+        return self.link_poses(self.as_batch(q).double())[chain_link][0].cpu().numpy() @ offset
 
     @classmethod
     def from_config(cls, path: str | os.PathLike = DEFAULT_ROBOT_CONFIG, device: str = "cpu", **overrides: object):
