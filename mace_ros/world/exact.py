@@ -23,7 +23,7 @@ import trimesh
 import yourdfpy
 
 from mace_ros.world.robot import RobotModel, resolve_mesh_uri
-from mace_ros.world.shapes import Obstacle, Primitive, TriangleMesh, cone_mesh
+from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive, TriangleMesh, cone_mesh
 
 
 @dataclass
@@ -66,10 +66,14 @@ def _primitive(shape: Primitive) -> tuple[fcl.CollisionGeometry, np.ndarray, flo
     return _bvh(*cone_mesh(d[0], d[1]))
 
 
+def _geometry(shape: Primitive | TriangleMesh) -> tuple[fcl.CollisionGeometry, np.ndarray, float]:
+    return _bvh(shape.vertices, shape.triangles) if isinstance(shape, TriangleMesh) else _primitive(shape)
+
+
 def obstacle_parts(obstacle: Obstacle) -> list[_Part]:
     parts = []
     for shape, pose in obstacle.shapes_in_base():
-        geom, centre, radius = _bvh(shape.vertices, shape.triangles) if isinstance(shape, TriangleMesh) else _primitive(shape)
+        geom, centre, radius = _geometry(shape)
         part = _Part(fcl.CollisionObject(geom), np.eye(4), centre, radius)
         part.place(pose.matrix())
         parts.append(part)
@@ -77,15 +81,38 @@ def obstacle_parts(obstacle: Obstacle) -> list[_Part]:
 
 
 @dataclass(frozen=True)
+class HeldGeometry:
+    """An attached object's FCL geometry in its link's frame. The geometry is shared; every check
+    makes its own FCL objects from it (`parts`), because they move with each configuration and two
+    checkers in two threads may check against the same set."""
+
+    id: str
+    link: str
+    allowed: frozenset[str]  # robot links it may touch
+    shapes: tuple[tuple[fcl.CollisionGeometry, np.ndarray, np.ndarray, float], ...]  # geometry, link → shape, centre, radius
+
+    @staticmethod
+    def build(attached: AttachedObject) -> "HeldGeometry":
+        shapes = tuple((geom, pose.matrix(), centre, radius) for shape, pose in attached.obstacle.shapes_in_base()
+                       for geom, centre, radius in [_geometry(shape)])
+        return HeldGeometry(attached.id, attached.link, attached.allowed, shapes)
+
+    def parts(self) -> list[_Part]:
+        return [_Part(fcl.CollisionObject(geom), origin, centre, radius) for geom, origin, centre, radius in self.shapes]
+
+
+@dataclass(frozen=True)
 class ObstacleSet:
-    """The placed FCL geometry of one scene version; never changed once built."""
+    """The FCL geometry of one scene version, world obstacles placed, held objects per link; never changed once built."""
 
     version: int
     parts: tuple[_Part, ...] = ()
+    held: tuple[HeldGeometry, ...] = ()
 
     @staticmethod
-    def build(version: int, obstacles: dict[str, Obstacle]) -> "ObstacleSet":
-        return ObstacleSet(version, tuple(p for o in obstacles.values() for p in obstacle_parts(o)))
+    def build(version: int, obstacles: dict[str, Obstacle], attached: dict[str, AttachedObject] | None = None) -> "ObstacleSet":
+        return ObstacleSet(version, tuple(p for o in obstacles.values() for p in obstacle_parts(o)),
+                           tuple(HeldGeometry.build(a) for a in (attached or {}).values()))
 
 
 def link_geometry(geometry: yourdfpy.Geometry, urdf_dir: Path) -> list[tuple[fcl.CollisionGeometry, np.ndarray, float]]:
@@ -130,8 +157,9 @@ class ExactChecker:
     def set_obstacles(self, obstacles: ObstacleSet) -> None:
         self.obstacles = obstacles
 
-    def link_poses(self, configs: np.ndarray) -> dict[str, np.ndarray]:
-        """(B, dof) → link name → (B, 4, 4) in the base frame, fixed joints at their configured values."""
+    def link_poses(self, configs: np.ndarray, extra: set[str] | frozenset[str] = frozenset()) -> dict[str, np.ndarray]:
+        """(B, dof) → link name → (B, 4, 4) in the base frame, fixed joints at their configured values:
+        every link with geometry, and the `extra` ones (links that hold an object but have no geometry)."""
         values = dict(self.robot.spec.fixed_joints)
         th = np.zeros((len(configs), len(self._chain_joints)))
         for k, name in enumerate(self._chain_joints):
@@ -140,7 +168,7 @@ class ExactChecker:
             else:
                 th[:, k] = values.get(name, 0.0)
         poses = self._chain.forward_kinematics(torch.from_numpy(th))
-        return {name: poses[name].get_matrix().numpy() for name in self._links}
+        return {name: poses[name].get_matrix().numpy() for name in {*self._links, *extra}}
 
     @staticmethod
     def _closer(a: _Part, b: _Part, threshold: float) -> bool:
@@ -153,32 +181,61 @@ class ExactChecker:
     def _any_closer(self, a: list[_Part], b: list[_Part] | tuple[_Part, ...], threshold: float) -> bool:
         return any(self._closer(pa, pb, threshold) for pa in a for pb in b)
 
+    def _holding(self, obstacles: ObstacleSet) -> list[_Holding]:
+        """This call's FCL objects for each held object, with the robot parts it must stay clear of."""
+        return [_Holding(h.link, h.parts(), [p for name, parts in self._links.items() if name not in h.allowed for p in parts])
+                for h in obstacles.held]
+
+    def _place(self, poses: dict[str, np.ndarray], held: list[_Holding], i: int) -> None:
+        for name, parts in self._links.items():
+            for part in parts:
+                part.place(poses[name][i])
+        for h in held:
+            for part in h.parts:
+                part.place(poses[h.link][i])
+
     def collides(
         self, q: torch.Tensor | np.ndarray, include_world: bool = True, obstacles: ObstacleSet | None = None
     ) -> np.ndarray:
         """(B,) bool: a checked self pair in contact, or an obstacle closer than `padding`.
 
-        `obstacles` pins the scene (a snapshot); by default the latest one set.
+        Held objects count as the robot: one in contact with a link it may not touch, or with an
+        object held on another link, collides; one closer than `padding` to an obstacle too (only
+        with `include_world`). `obstacles` pins the scene (a snapshot); by default the latest one set.
         """
         configs = self.robot.as_batch(q).detach().cpu().double().numpy()
-        scene = (obstacles or self.obstacles).parts if include_world else ()
-        poses = self.link_poses(configs)
+        obstacles = obstacles or self.obstacles
+        scene = obstacles.parts if include_world else ()
+        held = self._holding(obstacles)
+        poses = self.link_poses(configs, {h.link for h in held})
         out = np.zeros(len(configs), dtype=bool)
         with self._lock:
             for i in range(len(configs)):
-                for name, parts in self._links.items():
-                    for part in parts:
-                        part.place(poses[name][i])
-                out[i] = any(self._any_closer(self._links[a], self._links[b], 0.0) for a, b in self._self_pairs) or (
-                    bool(scene) and self._any_closer(self._all_parts, scene, self.padding)
+                self._place(poses, held, i)
+                out[i] = (
+                    any(self._any_closer(self._links[a], self._links[b], 0.0) for a, b in self._self_pairs)
+                    or (bool(scene) and self._any_closer(self._all_parts, scene, self.padding))
+                    or self._held_collides(held, scene)
                 )
         return out
 
+    def _held_collides(self, held: list[_Holding], scene: tuple[_Part, ...]) -> bool:
+        """MoveIt's rule for held objects: no link but their own and touch links, no object held on
+        another link (on the same link they may touch), and the scene kept at `padding`."""
+        for k, h in enumerate(held):
+            if self._any_closer(h.parts, h.robot, 0.0) or (scene and self._any_closer(h.parts, scene, self.padding)):
+                return True
+            if any(self._any_closer(h.parts, o.parts, 0.0) for o in held[k + 1 :] if o.link != h.link):
+                return True
+        return False
+
     def clearances(self, q: torch.Tensor | np.ndarray, include_world: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """(B, dof) → (self clearance, world clearance) per configuration, metres (negative = penetration)."""
+        """(B, dof) → (self clearance, world clearance) per configuration, metres (negative = penetration);
+        held objects count as the robot, as in `collides`."""
         configs = self.robot.as_batch(q).detach().cpu().double().numpy()
-        poses = self.link_poses(configs)
         scene = self.obstacles.parts if include_world else ()
+        held = self._holding(self.obstacles)
+        poses = self.link_poses(configs, {h.link for h in held})
         request = fcl.DistanceRequest(enable_signed_distance=True)
 
         def distance(a, b) -> float:
@@ -188,10 +245,22 @@ class ExactChecker:
         world_d = np.full(len(configs), np.inf)
         with self._lock:
             for i in range(len(configs)):
-                for name, parts in self._links.items():
-                    for part in parts:
-                        part.place(poses[name][i])
-                self_d[i] = min((distance(self._links[a], self._links[b]) for a, b in self._self_pairs), default=np.inf)
+                self._place(poses, held, i)
+                self_d[i] = min(
+                    [distance(self._links[a], self._links[b]) for a, b in self._self_pairs]
+                    + [distance(h.parts, h.robot) for h in held]
+                    + [distance(h.parts, o.parts) for k, h in enumerate(held) for o in held[k + 1 :] if o.link != h.link],
+                    default=np.inf,
+                )
                 if scene:
-                    world_d[i] = distance(self._all_parts, scene)
+                    world_d[i] = distance(self._all_parts + [p for h in held for p in h.parts], scene)
         return self_d, world_d
+
+
+@dataclass
+class _Holding:
+    """A held object during one check: its FCL objects and the robot parts it may not touch."""
+
+    link: str
+    parts: list[_Part]
+    robot: list[_Part]

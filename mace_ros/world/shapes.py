@@ -132,6 +132,35 @@ class Obstacle:
         return Obstacle(self.id, self.pose, self.primitives + prims, self.meshes + meshes)
 
 
+@dataclass(frozen=True)
+class AttachedObject:
+    """An object the robot holds (MoveIt's AttachedCollisionObject): `obstacle.pose` is its pose in
+    `link`'s frame, so it moves with that link; it may touch `link` and `touch_links` (MoveIt's
+    allowed contacts for a held object) but no other link, nor any world obstacle."""
+
+    link: str
+    obstacle: Obstacle
+    touch_links: frozenset[str] = frozenset()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.link, str) or not self.link:
+            raise InvalidInputError(f"attached object {self.obstacle.id!r} needs a link name")
+        object.__setattr__(self, "touch_links", frozenset(self.touch_links))
+
+    @property
+    def id(self) -> str:
+        return self.obstacle.id
+
+    @property
+    def allowed(self) -> frozenset[str]:
+        """The robot links it may touch: its own link and its touch links."""
+        return self.touch_links | {self.link}
+
+    def in_world(self, link_pose: np.ndarray) -> Obstacle:
+        """The object as a world obstacle, its link at `link_pose` (4, 4) in the base frame."""
+        return self.obstacle.moved(Pose.from_matrix(link_pose @ self.obstacle.pose.matrix()))
+
+
 def box(id: str, size: tuple[float, float, float], position: tuple[float, float, float], orientation=(0, 0, 0, 1)) -> Obstacle:
     """Shorthand for the common case: one box at a pose."""
     return Obstacle(id, Pose(position, orientation), (Primitive("box", size),))
