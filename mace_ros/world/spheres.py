@@ -10,16 +10,17 @@ boxes, spheres and cylinders exactly, cones and meshes by their bounding box.
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
-import pytorch_kinematics as pk
 import torch
 import trimesh
 from scipy.cluster.vq import kmeans2
 
 from mace_ros.world.robot import RobotModel, resolve_mesh_uri
-from mace_ros.world.shapes import Obstacle, TriangleMesh, cone_mesh
+from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive, TriangleMesh, cone_mesh
 
 SPHERE_SPACING = 0.035  # m: about one sphere per 3.5 cm of a link's longest extent
 SURFACE_POINTS = 2000
@@ -60,37 +61,47 @@ def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, seed: in
     return np.asarray(spheres)
 
 
+def _shape_mesh(shape: Primitive | TriangleMesh) -> trimesh.Trimesh:
+    """A shape as a surface in its own frame, for fitting spheres to it."""
+    if isinstance(shape, TriangleMesh):
+        return trimesh.Trimesh(shape.vertices, shape.triangles, process=False)
+    d = shape.dimensions
+    if shape.kind == "box":
+        return trimesh.creation.box(extents=d)
+    if shape.kind == "sphere":
+        return trimesh.creation.icosphere(radius=d[0])
+    if shape.kind == "cylinder":
+        return trimesh.creation.cylinder(radius=d[1], height=d[0])
+    return trimesh.Trimesh(*cone_mesh(d[0], d[1]), process=False)
+
+
 class RobotSpheres:
     """Spheres on the links of the robot, placed in the base frame for a batch of configurations."""
 
     def __init__(self, robot: RobotModel, skip_links: tuple[str, ...] | None = None, spacing: float = SPHERE_SPACING):
         self.robot = robot
+        self.spacing = spacing
         base = robot.spec.base_link
         # The base never moves: a sphere on it adds cost no joint can lower.
         skip = set(skip_links if skip_links is not None else (base,))
         urdf_dir = robot.spec.urdf_path.parent
-        chain = pk.build_chain_from_urdf(robot.spec.urdf_path.read_bytes()).to(dtype=torch.float64)
-        names = chain.get_joint_parameter_names()
-        th = torch.tensor([[robot.spec.fixed_joints.get(n, 0.0) for n in names]], dtype=torch.float64)
-        rest = chain.forward_kinematics(th)
-        tip = robot.spec.tip_link
         self.groups: list[tuple[str, torch.Tensor, torch.Tensor]] = []  # (chain link, offset, spheres (K, 4))
         for link in robot.urdf.robot.links:
             if link.name in skip:
                 continue
             meshes = [m for m in (_collision_mesh(c, urdf_dir) for c in link.collisions) if m is not None]
-            if not meshes:
-                continue
-            spheres = fit_spheres(trimesh.util.concatenate(meshes), spacing)
-            if link.name in robot.chain_links:
-                parent, offset = link.name, np.eye(4)
-            else:  # off the chain (the fingers): rigid relative to the tip while their joints are held
-                parent = tip
-                offset = (torch.linalg.inv(rest[tip].get_matrix()[0]) @ rest[link.name].get_matrix()[0]).numpy()
-            self.groups.append(
-                (parent, torch.tensor(offset, dtype=robot.dtype, device=robot.device),
-                 torch.tensor(spheres, dtype=robot.dtype, device=robot.device))
-            )
+            if meshes:
+                # Off the chain (the fingers): rigid on a chain link while their joints are held.
+                self._add_group(link.name, fit_spheres(trimesh.util.concatenate(meshes), spacing))
+        self._index()
+
+    def _add_group(self, link: str, spheres: np.ndarray) -> None:
+        parent, offset = self.robot.anchor(link)
+        device, dtype = self.robot.device, self.robot.dtype
+        self.groups.append((parent, torch.tensor(offset, dtype=dtype, device=device), torch.tensor(spheres, dtype=dtype, device=device)))
+
+    def _index(self) -> None:
+        robot = self.robot
         self.radii = torch.cat([s[:, 3] for _, _, s in self.groups])
         # (S, dof): 1 where joint j moves sphere s, for the point Jacobians of the sphere centres.
         moving = robot.joints_moving
@@ -98,6 +109,17 @@ class RobotSpheres:
             (torch.arange(robot.dof, device=robot.device) < moving[parent]).to(robot.dtype).expand(len(spheres), -1)
             for parent, _, spheres in self.groups
         ])
+
+    def holding(self, attached: Iterable[AttachedObject]) -> "RobotSpheres":
+        """This model plus spheres covering each held object on its link, so that refinement pushes
+        held objects out of obstacles as it does the links; this model is unchanged."""
+        out = copy.copy(self)
+        out.groups = list(self.groups)
+        for held in attached:
+            meshes = [_shape_mesh(shape).apply_transform(pose.matrix()) for shape, pose in held.obstacle.shapes_in_base()]
+            out._add_group(held.link, fit_spheres(trimesh.util.concatenate(meshes), self.spacing))
+        out._index()
+        return out
 
     @property
     def count(self) -> int:
