@@ -5,7 +5,9 @@
 - The sphere model and obstacle signed distances in torch: the clearance refinement descends.
 - FCL on the real triangle meshes: `verify`, the exact check that decides every answer.
 
-Every edit is validated in full before anything changes, so a refused edit leaves the world and its
+Objects the robot holds (`AttachObject`, `AttachWorldObject`, `DetachObject`: MoveIt's attached
+collision objects) ride on a link; the exact check and the sphere model see them (the PyBullet screen
+does not). Every edit is validated in full before anything changes, so a refused edit leaves the world and its
 version as they were. Each accepted edit publishes an immutable `Scene`; a solve that holds one checks
 against it to the end, while later edits build the next. One lock guards the PyBullet client: PyBullet
 is not thread-safe.
@@ -17,6 +19,7 @@ import hashlib
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from dataclasses import field as dataclass_field
 
 import numpy as np
 import pybullet as pb
@@ -25,7 +28,7 @@ import torch
 from mace_ros.errors import InvalidInputError, UnknownObjectError
 from mace_ros.world.exact import ExactChecker, ObstacleSet
 from mace_ros.world.robot import RobotModel, urdf_with_absolute_meshes
-from mace_ros.world.shapes import Obstacle, Pose, Primitive, TriangleMesh, cone_mesh
+from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive, TriangleMesh, cone_mesh
 from mace_ros.world.spheres import ObstacleField, RobotSpheres
 
 
@@ -54,18 +57,69 @@ class MoveObject:
     pose: Pose
 
 
-Edit = AddObject | AppendObject | RemoveObject | MoveObject
+def _joint_values(q: object) -> tuple[float, ...]:
+    """A configuration as plain floats (edits are immutable values); its length and finiteness are
+    checked when the edit is planned."""
+    try:
+        return tuple(float(v) for v in np.asarray(q, dtype=np.float64).reshape(-1))
+    except (TypeError, ValueError) as error:
+        raise InvalidInputError(f"a joint configuration must be numbers, got {q!r}") from error
+
+
+@dataclass(frozen=True)
+class AttachObject:
+    """Hold `obstacle` on robot link `link` (MoveIt's AttachedCollisionObject ADD), `obstacle.pose` in
+    the link's frame; it replaces an object held under the same id. It may touch `link` and `touch_links`."""
+
+    link: str
+    obstacle: Obstacle
+    touch_links: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class AttachWorldObject:
+    """Take world object `id` into the robot's hold where it is (MoveIt's attach by name, no shapes):
+    at configuration `q`, its pose in `link`'s frame becomes FK(q)⁻¹ · its world pose."""
+
+    id: str
+    link: str
+    q: tuple[float, ...]
+    touch_links: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "q", _joint_values(self.q))
+
+
+@dataclass(frozen=True)
+class DetachObject:
+    """Put held object `id` back in the world where it is at configuration `q`: FK(q) · its link-frame pose."""
+
+    id: str
+    q: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "q", _joint_values(self.q))
+
+
+Edit = AddObject | AppendObject | RemoveObject | MoveObject | AttachObject | AttachWorldObject | DetachObject
 PARKING = (0.0, 0.0, -1000.0)  # where bodies out of use wait: no query reaches this far
 
 
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """One version of the obstacles in every form the solver needs; never changed once published."""
+    """One version of the obstacles in every form the solver needs; never changed once published.
+
+    `attached`: the objects the robot holds (ids disjoint from `obstacles`'); `exact` checks them and
+    `spheres` (the robot's sphere model with spheres on the held objects) lets refinement push them
+    out of the obstacles in `field`.
+    """
 
     version: int
     obstacles: dict[str, Obstacle]
     exact: ObstacleSet
     field: ObstacleField
+    attached: dict[str, AttachedObject] = dataclass_field(default_factory=dict)
+    spheres: RobotSpheres | None = None
 
     def obstacle_containing(self, point: tuple[float, float, float]) -> str | None:
         """The id of an obstacle whose solid contains `point` (base frame), if any."""
@@ -97,26 +151,64 @@ def _contains(shape: Primitive | TriangleMesh, pose: Pose, point: np.ndarray) ->
     return radial <= d[1] * (0.5 - height / d[0])  # cone: radius shrinks to the apex at +height/2
 
 
-def plan_edits(current: dict[str, Obstacle], edits: Iterable[Edit]) -> dict[str, Obstacle]:
-    """The obstacle set after `edits`, or an error naming the first bad edit; `current` is untouched."""
-    after = dict(current)
+def _held(robot: RobotModel, link: str, obstacle: Obstacle, touch_links: Iterable[str]) -> AttachedObject:
+    robot.anchor(link)  # refuses a link that is not the robot's
+    unknown = sorted(set(touch_links) - set(robot.link_names))
+    if unknown:
+        raise InvalidInputError(f"cannot attach {obstacle.id!r}: unknown touch links {unknown}")
+    return AttachedObject(link, obstacle, frozenset(touch_links))
+
+
+def plan_edits(
+    current: dict[str, Obstacle], edits: Iterable[Edit], attached: dict[str, AttachedObject] | None = None,
+    robot: RobotModel | None = None,
+) -> tuple[dict[str, Obstacle], dict[str, AttachedObject]]:
+    """(world obstacles, held objects) after `edits`, or an error naming the first bad edit; the inputs
+    are untouched. An id names a world object or a held one, never both; attaching and detaching need
+    `robot` (link names, forward kinematics)."""
+    after, held = dict(current), dict(attached or {})
+
+    def world_object(edit_id: str, what: str) -> Obstacle:
+        if edit_id in after:
+            return after[edit_id]
+        where = f": it is held by {held[edit_id].link}, detach it first" if edit_id in held else ""
+        raise UnknownObjectError(f"cannot {what} unknown object {edit_id!r}{where}")
+
+    def kinematics() -> RobotModel:
+        if robot is None:
+            raise InvalidInputError("attaching or detaching an object needs the robot's kinematics")
+        return robot
+
     for edit in edits:
+        if isinstance(edit, (AddObject, AppendObject)) and edit.obstacle.id in held:
+            raise InvalidInputError(f"object {edit.obstacle.id!r} is held by {held[edit.obstacle.id].link}: detach it first")
         if isinstance(edit, AddObject):
             after[edit.obstacle.id] = edit.obstacle
         elif isinstance(edit, AppendObject):
             old = after.get(edit.obstacle.id)
             after[edit.obstacle.id] = old.appended(edit.obstacle) if old else edit.obstacle
         elif isinstance(edit, RemoveObject):
-            if edit.id not in after:
-                raise UnknownObjectError(f"cannot remove unknown object {edit.id!r}")
+            world_object(edit.id, "remove")
             del after[edit.id]
         elif isinstance(edit, MoveObject):
-            if edit.id not in after:
-                raise UnknownObjectError(f"cannot move unknown object {edit.id!r}")
-            after[edit.id] = after[edit.id].moved(edit.pose)
+            after[edit.id] = world_object(edit.id, "move").moved(edit.pose)
+        elif isinstance(edit, AttachObject):
+            if edit.obstacle.id in after:
+                raise InvalidInputError(f"cannot attach {edit.obstacle.id!r}: a world object has that id")
+            held[edit.obstacle.id] = _held(kinematics(), edit.link, edit.obstacle, edit.touch_links)
+        elif isinstance(edit, AttachWorldObject):
+            obstacle, link_pose = world_object(edit.id, "attach"), kinematics().frame_pose(edit.link, edit.q)
+            in_link = Pose.from_matrix(np.linalg.inv(link_pose) @ obstacle.pose.matrix())
+            held[edit.id] = _held(kinematics(), edit.link, obstacle.moved(in_link), edit.touch_links)
+            del after[edit.id]
+        elif isinstance(edit, DetachObject):
+            if edit.id not in held:
+                raise UnknownObjectError(f"cannot detach {edit.id!r}: the robot holds no such object")
+            after[edit.id] = held[edit.id].in_world(kinematics().frame_pose(held[edit.id].link, edit.q))
+            del held[edit.id]
         else:
             raise InvalidInputError(f"not a scene edit: {edit!r}")
-    return after
+    return after, held
 
 
 class CollisionWorld:
@@ -146,14 +238,15 @@ class CollisionWorld:
             ia, ib = self._link_index[a], self._link_index[b]
             self._checked_self_pairs |= {(ia, ib), (ib, ia)}
         self._obstacles: dict[str, Obstacle] = {}
+        self._attached: dict[str, AttachedObject] = {}
         self._bodies: dict[str, list[tuple[int, int]]] = {}  # obstacle id → (body, collision shape)
         self._body_owner: dict[int, str] = {}
         self._shapes: dict[tuple, int] = {}  # geometry → PyBullet collision shape
         self._parked: dict[int, list[int]] = {}  # shape → bodies out of use, far below the scene
         self._version = 0
         self._exact = ExactChecker(robot, padding=self.padding) if exact else None
-        self.spheres = RobotSpheres(robot) if exact else None
-        self._scene = self._publish({})
+        self._robot_spheres = RobotSpheres(robot) if exact else None
+        self._scene = self._publish({}, {})
 
     @staticmethod
     def _checked_padding(padding: float) -> float:
@@ -169,10 +262,13 @@ class CollisionWorld:
             if self._exact is not None:
                 self._exact.padding = padding
 
-    def _publish(self, obstacles: dict[str, Obstacle]) -> Scene:
+    def _publish(self, obstacles: dict[str, Obstacle], attached: dict[str, AttachedObject]) -> Scene:
         field = ObstacleField.build(obstacles, self.robot.device, self.robot.dtype)
-        exact = ObstacleSet.build(self._version, obstacles) if self._exact is not None else ObstacleSet(self._version)
-        return Scene(self._version, dict(obstacles), exact, field)
+        exact = ObstacleSet.build(self._version, obstacles, attached) if self._exact is not None else ObstacleSet(self._version)
+        spheres = self._robot_spheres
+        if spheres is not None and attached:
+            spheres = spheres.holding(attached.values())
+        return Scene(self._version, dict(obstacles), exact, field, dict(attached), spheres)
 
     def _base_link_name(self) -> str:
         return pb.getBodyInfo(self._robot_id, physicsClientId=self._client)[0].decode()
@@ -183,8 +279,20 @@ class CollisionWorld:
         return self._version
 
     def obstacles(self) -> dict[str, Obstacle]:
+        """The world obstacles (not the objects the robot holds)."""
         with self._lock:
             return dict(self._obstacles)
+
+    def attached(self) -> dict[str, AttachedObject]:
+        """The objects the robot holds, by id."""
+        with self._lock:
+            return dict(self._attached)
+
+    @property
+    def spheres(self) -> RobotSpheres | None:
+        """The latest scene's sphere model (the robot's, with spheres on what it holds); a solve that
+        holds a scene should use that scene's `spheres`."""
+        return self._scene.spheres
 
     def snapshot(self) -> tuple[int, dict[str, Obstacle]]:
         """Version and obstacles read together, so a caller never pairs one scene's id with another's."""
@@ -199,15 +307,15 @@ class CollisionWorld:
     def apply(self, edits: Sequence[Edit]) -> int:
         """Apply all edits atomically (all or none) and return the new version (+1 per accepted call)."""
         with self._lock:
-            after = plan_edits(self._obstacles, edits)
+            after, attached = plan_edits(self._obstacles, edits, self._attached, self.robot)
             changed = {i for i in set(after) | set(self._obstacles) if after.get(i) is not self._obstacles.get(i)}
             for obstacle_id in changed:
                 self._drop_bodies(obstacle_id)
                 if obstacle_id in after:
                     self._create_bodies(after[obstacle_id])
-            self._obstacles = after
+            self._obstacles, self._attached = after, attached
             self._version += 1
-            self._scene = self._publish(after)
+            self._scene = self._publish(after, attached)
             if self._exact is not None:
                 self._exact.set_obstacles(self._scene.exact)
             return self._version
@@ -222,6 +330,7 @@ class CollisionWorld:
         return self.apply([MoveObject(obstacle_id, pose)])
 
     def clear(self) -> int:
+        """Remove every world obstacle; held objects stay held (detach them to drop them)."""
         with self._lock:
             return self.apply([RemoveObject(i) for i in self._obstacles])
 
@@ -284,7 +393,9 @@ class CollisionWorld:
 
     # ---- queries -----------------------------------------------------------------------------
     def collides(self, q: torch.Tensor | np.ndarray, include_world: bool = True) -> torch.Tensor:
-        """(B, dof) → (B,) bool: True where the robot hits itself (checked pairs) or, optionally, an obstacle."""
+        """(B, dof) → (B,) bool: True where the robot hits itself (checked pairs) or, optionally, an obstacle.
+
+        A screen of the bare robot: held objects are left to `verify`."""
         q_np = self.robot.as_batch(q).detach().cpu().double().numpy()
         out = np.zeros(len(q_np), dtype=bool)
         with self._lock:
