@@ -3,9 +3,11 @@
 The bench must not trust the pipeline it measures, so this module shares no code with it: the robot
 comes from example-robot-data's URDF and SRDF through Pinocchio's own loaders (collision meshes as
 Coal BVH triangle models, the SRDF's disabled pairs removed), kinematics are Pinocchio's, and
-obstacles are rebuilt here from their raw numbers (position, quaternion, SolidPrimitive dimensions)
-with Pinocchio's own pose algebra. Zero padding: a configuration collides when any checked pair
-touches or overlaps.
+obstacles are rebuilt here from their raw numbers (position, quaternion, SolidPrimitive dimensions,
+mesh vertices and triangles) with Pinocchio's own pose algebra. Objects the robot holds ride on their
+link's frame and are checked with MoveIt's rule: against every obstacle, every link but their own and
+their touch links, and objects held on other links. Zero padding: a configuration collides when any
+checked pair touches or overlaps.
 """
 
 from __future__ import annotations
@@ -47,12 +49,27 @@ class _PrimitiveLike(Protocol):
     pose: _PoseLike
 
 
+class _MeshLike(Protocol):
+    vertices: np.ndarray  # (V, 3)
+    triangles: np.ndarray  # (T, 3)
+    pose: _PoseLike
+
+
 class ObstacleLike(Protocol):
     """What the oracle reads from an obstacle: plain numbers, in MoveIt CollisionObject semantics."""
 
     id: str
     pose: _PoseLike
     primitives: Sequence[_PrimitiveLike]
+    meshes: Sequence[_MeshLike]
+
+
+class AttachedLike(Protocol):
+    """An object the robot holds (MoveIt AttachedCollisionObject): `obstacle.pose` is in `link`'s frame."""
+
+    link: str
+    obstacle: ObstacleLike
+    touch_links: Iterable[str]
 
 
 def _se3(pose: _PoseLike) -> pin.SE3:
@@ -74,28 +91,60 @@ def _solid(kind: str, d: Sequence[float]) -> coal.ShapeBase:
     raise ValueError(f"the oracle knows no primitive {kind!r}")
 
 
+def _mesh(vertices: np.ndarray, triangles: np.ndarray) -> coal.BVHModelOBBRSS:
+    model = coal.BVHModelOBBRSS()
+    model.beginModel(len(triangles), len(vertices))
+    model.addVertices(np.asarray(vertices, dtype=float))
+    model.addTriangles(np.asarray(triangles, dtype=int))
+    model.endModel()
+    return model
+
+
+def _geometries(obstacle: ObstacleLike) -> list[tuple[pin.SE3, coal.CollisionGeometry]]:
+    """Each shape of an obstacle with its placement relative to the obstacle's pose."""
+    shapes = [(_se3(p.pose), _solid(p.kind, p.dimensions)) for p in obstacle.primitives]
+    return shapes + [(_se3(m.pose), _mesh(m.vertices, m.triangles)) for m in getattr(obstacle, "meshes", ())]
+
+
 class Oracle:
     """FK, limits and zero-padding collision checks of the official Panda among obstacles."""
 
-    def __init__(self, obstacles: Iterable[ObstacleLike] = (), finger_opening: float = FINGER_OPENING):
+    def __init__(self, obstacles: Iterable[ObstacleLike] = (), finger_opening: float = FINGER_OPENING,
+                 attached: Iterable[AttachedLike] = ()):
         urdf, srdf, package_dir = description_files()
         self.model, self.geom = pin.buildModelsFromUrdf(str(urdf), package_dirs=[str(package_dir)],
                                                         geometry_types=pin.GeometryType.COLLISION)
         self.geom.addAllCollisionPairs()
         pin.removeCollisionPairs(self.model, self.geom, str(srdf))
         robot_geoms = range(self.geom.ngeoms)
+        robot_link = [self.model.frames[g.parentFrame].name for g in self.geom.geometryObjects]
         self.obstacle_names: list[str] = []
+        obstacle_geoms = []
         for obstacle in obstacles:
-            if getattr(obstacle, "meshes", ()):
-                raise ValueError(f"obstacle {obstacle.id!r} has meshes: the oracle judges primitives only")
             placement = _se3(obstacle.pose)
-            for k, primitive in enumerate(obstacle.primitives):
+            for k, (pose, shape) in enumerate(_geometries(obstacle)):
                 name = f"obstacle:{obstacle.id}:{k}"
-                gid = self.geom.addGeometryObject(
-                    pin.GeometryObject(name, 0, 0, placement * _se3(primitive.pose), _solid(primitive.kind, primitive.dimensions)))
+                gid = self.geom.addGeometryObject(pin.GeometryObject(name, 0, 0, placement * pose, shape))
                 self.obstacle_names.append(name)
+                obstacle_geoms.append(gid)
                 for rid in robot_geoms:
                     self.geom.addCollisionPair(pin.CollisionPair(rid, gid))
+        held_geoms: list[tuple[str, int]] = []  # (link, geometry id)
+        for held in attached:
+            if not self.model.existFrame(held.link):
+                raise ValueError(f"the oracle's robot has no link {held.link!r}")
+            frame_id = self.model.getFrameId(held.link)
+            frame = self.model.frames[frame_id]
+            allowed = {held.link, *held.touch_links}
+            placement = frame.placement * _se3(held.obstacle.pose)  # in the frame's joint
+            for k, (pose, shape) in enumerate(_geometries(held.obstacle)):
+                gid = self.geom.addGeometryObject(pin.GeometryObject(
+                    f"attached:{held.obstacle.id}:{k}", frame.parentJoint, frame_id, placement * pose, shape))
+                pairs = [rid for rid in robot_geoms if robot_link[rid] not in allowed] + obstacle_geoms
+                pairs += [other for link, other in held_geoms if link != held.link]
+                for other in pairs:
+                    self.geom.addCollisionPair(pin.CollisionPair(other, gid))
+                held_geoms.append((held.link, gid))
         self.data = self.model.createData()
         self.geom_data = pin.GeometryData(self.geom)
         self.tip = self.model.getFrameId(TIP_FRAME)
