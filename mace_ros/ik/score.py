@@ -117,7 +117,7 @@ class RefinedIKScore:
     def _score(self, q: torch.Tensor) -> Scores:
         """Refine `q` (a yield before it) and check the converged ones (a yield before each chunk)."""
         self._yield()
-        spheres, field = (self.world.spheres, self.scene.field) if self.avoid_collisions else (None, None)
+        spheres, field = (self.scene.spheres, self.scene.field) if self.avoid_collisions else (None, None)
         options = self.refine_options
         if self.rotation is None:
             raw_error = (self.robot.tip_position(q) - self.target).norm(dim=1)
