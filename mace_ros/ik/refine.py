@@ -86,6 +86,63 @@ def _contact_and_gradient(
 Task = Callable[[torch.Tensor, torch.Tensor, dict[str, torch.Tensor], torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
+def position_task(target: torch.Tensor, options: RefineOptions) -> Task:
+    """The tip at `target` ((B, 3) or (3,)); converged at half the tolerance, so the check has slack."""
+
+    def task(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        residual = target - tip
+        return residual, jac, residual.norm(dim=1) <= options.position_tolerance * 0.5
+
+    return task
+
+
+def pose_task(tip_link: str, target: torch.Tensor, rotation: torch.Tensor, options: RefineOptions) -> Task:
+    """The tip at `target` with `rotation` ((B, 3, 3) or (3, 3)): the position error over `rotation_scale` x
+    the rotation error (log map), and the geometric Jacobian (angular rows: the joint axes)."""
+    scale = options.rotation_scale
+
+    def task(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        position_error = target - tip
+        angular_error = rotation_error(rotation, links[tip_link][:, :3, :3])
+        converged = (position_error.norm(dim=1) <= options.position_tolerance * 0.5) & (
+            angular_error.norm(dim=1) <= options.orientation_tolerance * 0.5)
+        residual = torch.cat([position_error, scale * angular_error], dim=1)
+        return residual, torch.cat([jac, scale * axes.transpose(1, 2)], dim=1), converged
+
+    return task
+
+
+@dataclass
+class Probe:
+    """What one forward pass says about a batch, and where one step would take each candidate."""
+
+    residual: torch.Tensor  # (B, m) the task's residual at q
+    converged: torch.Tensor  # (B,) at q
+    contact: torch.Tensor  # (B,) the sphere model's penetration cost at q (zeros without obstacles)
+    stepped: torch.Tensor  # (B, dof) q after one step: the task's, plus the contact descent on `aware` rows
+
+
+def probe(
+    robot: RobotModel, q: torch.Tensor, task: Task, options: RefineOptions, spheres: RobotSpheres | None,
+    field: ObstacleField | None, aware: torch.Tensor | None,
+) -> Probe:
+    """One refinement iteration's arithmetic for a batch; the caller decides which candidates move.
+
+    `aware` (B,) selects the rows that also descend the contact cost (None: none do, and the contact
+    cost is not computed: a task-only step)."""
+    tip, jac, links, origins, axes = robot.kinematics(q)
+    residual, jac, converged = task(tip, jac, links, axes)
+    pinv, step = _task_step(jac, residual, options)
+    if aware is None or spheres is None or field is None or field.empty:
+        return Probe(residual, converged, torch.zeros_like(residual[:, 0]), robot.clamp(q + step))
+    contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
+    identity = torch.eye(robot.dof, dtype=q.dtype, device=q.device)
+    projected = ((identity - pinv @ jac) @ gradient.unsqueeze(-1)).squeeze(-1)
+    null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
+    null = null * (options.max_null_step / null.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
+    return Probe(residual, converged, contact, robot.clamp(q + step + null * aware.unsqueeze(1).to(q.dtype)))
+
+
 def _descend(
     robot: RobotModel, q: torch.Tensor, task: Task, options: RefineOptions, spheres: RobotSpheres | None,
     field: ObstacleField | None, deadline: float, enough: int, enough_in_free_space: bool = False,
@@ -98,32 +155,24 @@ def _descend(
     `MIN_POLISH` steps, so that candidates pushed off the target come back to it.
     """
     aware = spheres is not None and field is not None and not field.empty
-    identity = torch.eye(robot.dof, dtype=q.dtype, device=q.device)
+    everyone = torch.ones(len(q), dtype=torch.bool, device=q.device)
     q = q.detach().clone()
     for iteration in range(options.iterations if aware else 0):
-        tip, jac, links, origins, axes = robot.kinematics(q)
-        residual, jac, converged = task(tip, jac, links, axes)
-        contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
-        active = ~converged | (contact > 0)
+        p = probe(robot, q, task, options, spheres, field, everyone)
+        active = ~p.converged | (p.contact > 0)
         if enough and int((~active).sum()) >= enough:
             return q
         if not active.any() or time.perf_counter() > deadline:
             break
-        pinv, step = _task_step(jac, residual, options)
-        projected = ((identity - pinv @ jac) @ gradient.unsqueeze(-1)).squeeze(-1)
-        null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
-        null = null * (options.max_null_step / null.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
-        q = torch.where(active.unsqueeze(1), robot.clamp(q + step + null), q)
+        q = torch.where(active.unsqueeze(1), p.stepped, q)
     polish = options.polish if aware else options.iterations + options.polish
     for iteration in range(polish):
-        tip, jac, links, _, axes = robot.kinematics(q)
-        residual, jac, converged = task(tip, jac, links, axes)
-        if enough and enough_in_free_space and not aware and int(converged.sum()) >= enough:
+        p = probe(robot, q, task, options, None, None, None)
+        if enough and enough_in_free_space and not aware and int(p.converged.sum()) >= enough:
             break
-        if not (~converged).any() or (iteration >= MIN_POLISH and time.perf_counter() > deadline):
+        if not (~p.converged).any() or (iteration >= MIN_POLISH and time.perf_counter() > deadline):
             break
-        _, step = _task_step(jac, residual, options)
-        q = torch.where((~converged).unsqueeze(1), robot.clamp(q + step), q)
+        q = torch.where((~p.converged).unsqueeze(1), p.stepped, q)
     return q
 
 
@@ -160,12 +209,7 @@ def refine(
     stops as soon as that many candidates are converged and clear: a request for one answer need
     not wait for the hardest candidates of the batch.
     """
-
-    def position(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        residual = target - tip
-        return residual, jac, residual.norm(dim=1) <= options.position_tolerance * 0.5
-
-    q = _descend(robot, q, position, options, spheres, field, deadline, enough)
+    q = _descend(robot, q, position_task(target, options), options, spheres, field, deadline, enough)
     tip, _, links, _, _ = robot.kinematics(q)
     return Refined(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q))
 
@@ -188,17 +232,8 @@ def refine_pose(
     `enough` applies in free space too: with one redundant degree of freedom some candidates end at
     a joint limit and never converge, so without it every call would run all its iterations.
     """
-    tip_link, scale = robot.spec.tip_link, options.rotation_scale
-
-    def pose(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        position_error = target - tip
-        angular_error = rotation_error(rotation, links[tip_link][:, :3, :3])
-        converged = (position_error.norm(dim=1) <= options.position_tolerance * 0.5) & (
-            angular_error.norm(dim=1) <= options.orientation_tolerance * 0.5)
-        residual = torch.cat([position_error, scale * angular_error], dim=1)
-        return residual, torch.cat([jac, scale * axes.transpose(1, 2)], dim=1), converged
-
-    q = _descend(robot, q, pose, options, spheres, field, deadline, enough, enough_in_free_space=True)
+    tip_link = robot.spec.tip_link
+    q = _descend(robot, q, pose_task(tip_link, target, rotation, options), options, spheres, field, deadline, enough, enough_in_free_space=True)
     tip, _, links, _, _ = robot.kinematics(q)
     angle = rotation_error(rotation, links[tip_link][:, :3, :3]).norm(dim=1)
     return RefinedPose(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q), angle)

@@ -4,7 +4,8 @@ Candidates come from a model (the prior, or a posterior MACE tuned for this targ
 cheap stages run on tensors over the whole batch (FK screen, refinement against the sphere model);
 only the best refined candidates pay for the exact check on the robot's meshes, which decides. The
 loop draws new batches until it has enough distinct verified solutions or the budget is spent, and
-returns what it has then.
+returns what it has then. Many requests are solved together, one refinement iteration at a time
+(`BatchSolver`).
 
 A request with an orientation is a full-pose request: its candidates come from the pose prior when
 the solver has one (else the position prior at the target position), are screened by position error
@@ -23,7 +24,7 @@ from enum import Enum
 import torch
 
 from mace_ros.errors import InvalidInputError
-from mace_ros.ik.refine import RefineOptions, refine, refine_pose
+from mace_ros.ik.refine import MIN_POLISH, RefineOptions, pose_task, position_task, probe
 from mace_ros.ik.score import TargetConditioned
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld, Scene
@@ -125,11 +126,17 @@ class _Job:
         self.time_to_first = math.nan
         self.stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
                       "raw_checked": 0, "raw_answers": 0}
+        self.reserve = torch.empty(0, self.prior.dof)  # screened draws waiting for refinement (see BatchSolver._draw)
+        self.raw_pending = 0  # raw draws still being refined: the request waits for their verdicts
         self.result: SolveResult | None = None
 
     @property
+    def needs_answers(self) -> bool:
+        return len(self.found) < self.n
+
+    @property
     def open(self) -> bool:
-        return self.result is None and len(self.found) < self.n and time.perf_counter() < self.deadline
+        return self.result is None and (self.needs_answers or self.raw_pending > 0) and time.perf_counter() < self.deadline
 
     @property
     def wanted(self) -> int:
@@ -191,14 +198,76 @@ def check_request(robot_dof: int, request: SolveRequest) -> torch.Tensor | None:
     return as_rotation_matrix(request.orientation, dtype=request.target.dtype, device=request.target.device)
 
 
-class BatchSolver:
-    """Continuous batching: requests join between rounds and leave the moment they are answered.
+class _Group:
+    """The candidates being refined for requests that share a scene, collision awareness and task kind
+    (position or pose): one tensor row per candidate, `slot` naming its request in `jobs`."""
 
-    Each `step()` is one round over every open request: one sampling pass for all prior-served
-    targets, one refinement pass over every request's candidates, exact checks split back per
-    request. A round takes tens of milliseconds, so a request that arrives while others are being
-    solved starts at the next round instead of after them, and one answered early is not held back
-    by the slowest in its batch. Each request reads the scene published when it joined.
+    def __init__(self, scene: Scene, avoid: bool, pose: bool):
+        self.scene, self.avoid, self.pose = scene, avoid, pose
+        self.jobs: list[_Job] = []
+        self.q: torch.Tensor | None = None  # (R, dof)
+        self.target: torch.Tensor | None = None  # (R, 3)
+        self.rotation: torch.Tensor | None = None  # (R, 3, 3), pose groups only
+        self.slot: torch.Tensor | None = None  # (R,) index into `jobs`
+        self.iterations: torch.Tensor | None = None  # (R,) steps with the contact descent taken
+        self.polished: torch.Tensor | None = None  # (R,) task-only steps taken
+        self.raw: torch.Tensor | None = None  # (R,) unscreened first draws (see SolveRequest.raw_check)
+
+    @property
+    def rows(self) -> int:
+        return 0 if self.q is None else len(self.q)
+
+    def live(self) -> list[int]:
+        """Rows being refined per request, in `jobs` order."""
+        if self.slot is None:
+            return [0] * len(self.jobs)
+        return torch.bincount(self.slot, minlength=len(self.jobs)).tolist()
+
+    def add(self, job: _Job, q: torch.Tensor, raw: int) -> None:
+        """Append candidates for `job` (the first `raw` of them unscreened draws)."""
+        if job not in self.jobs:
+            self.jobs.append(job)
+        n, device = len(q), q.device
+        slot = torch.full((n,), self.jobs.index(job), dtype=torch.long, device=device)
+        zeros = torch.zeros(n, dtype=torch.long, device=device)
+        raw_rows = torch.arange(n, device=device) < raw
+        fields = [q, job.target.expand(n, 3), slot, zeros, zeros.clone(), raw_rows]
+        if self.pose:
+            fields.append(job.rotation.expand(n, 3, 3))
+        names = ["q", "target", "slot", "iterations", "polished", "raw"] + (["rotation"] if self.pose else [])
+        for name, value in zip(names, fields):
+            current = getattr(self, name)
+            setattr(self, name, value.clone() if current is None else torch.cat([current, value]))
+
+    def keep(self, rows: torch.Tensor) -> None:
+        """Keep the rows `rows` (bool) selects and the requests still open; renumber the slots."""
+        if self.q is None:
+            self.jobs = [job for job in self.jobs if job.result is None]
+            return
+        alive = [job.result is None for job in self.jobs]
+        remap = torch.tensor([-1] * len(self.jobs), dtype=torch.long, device=rows.device)
+        kept = [i for i, ok in enumerate(alive) if ok]
+        if kept:
+            remap[torch.tensor(kept, dtype=torch.long, device=rows.device)] = torch.arange(len(kept), device=rows.device)
+        self.jobs = [self.jobs[i] for i in kept]
+        new_slot = remap[self.slot]
+        rows = rows & (new_slot >= 0)
+        for name in ("q", "target", "iterations", "polished", "raw") + (("rotation",) if self.pose else ()):
+            setattr(self, name, getattr(self, name)[rows])
+        self.slot = new_slot[rows]
+
+
+class BatchSolver:
+    """Continuous batching at the granularity of one refinement iteration.
+
+    Each `step()` is one iteration over every open request's candidates together: requests that
+    need candidates get them (one sampling pass for all the targets a prior serves), every candidate
+    takes one refinement step, and those that finished (converged and clear, or out of steps) get
+    their exact check, split back per request. A step takes a few milliseconds, so a request that
+    arrives while others are being solved starts refining within one, and one answered early leaves
+    at once; no request's deadline cuts another's refinement short: each candidate stops its
+    contact descent, and then its polish, by its own request's deadline. Each request reads the
+    scene published when it joined.
     """
 
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, options: SolveOptions = SolveOptions(),
@@ -206,9 +275,10 @@ class BatchSolver:
         options.validate()
         self.world, self.prior, self.options, self.generator = world, prior, options, generator
         self.pose_prior = pose_prior  # draws full-pose requests' candidates; None: the position prior does
-        self.max_rows = max_rows  # refined candidates per round, over all requests: bounds a round's time
+        self.max_rows = max_rows  # screened candidates in refinement, over all requests: bounds a step's time
         self._jobs: list[tuple[_Job, Scene, Callable[[SolveResult], None] | None]] = []
-        self._round_s = 0.02  # running estimate of one round's wall time
+        self._groups: dict[tuple[int, bool, bool], _Group] = {}
+        self._step_s = 0.003  # running estimate of one step's wall time
 
     @property
     def active(self) -> int:
@@ -236,36 +306,132 @@ class BatchSolver:
         self._jobs.append((job, scene, on_done))
         if job.result is not None:
             self._retire()
+        else:
+            key = (scene.version, request.avoid_collisions, rotation is not None)
+            self._groups.setdefault(key, _Group(scene, request.avoid_collisions, rotation is not None)).jobs.append(job)
         return job
 
     def step(self) -> None:
-        """One round over the open requests, then answer every request that is done or out of time.
+        """One refinement iteration over every open request, then answer each that is done or out of time.
 
-        A request whose deadline comes before another round could end is answered now, with what it
-        has: never late (the round's length is a running estimate).
+        A request whose deadline comes before another step could end is answered now, with what it
+        has: never late (a step's length is a running estimate).
         """
         started = time.perf_counter()
+        robot = self.world.robot
         for job, _, _ in self._jobs:
-            if job.result is None and job.stats["rounds"] and job.deadline - started < self._round_s:
-                job.conclude(self.options, self.world.robot.dof, self.world.robot.device)
+            if job.result is None and job.deadline - started < self._step_s:
+                job.conclude(self.options, robot.dof, robot.device)
         self._retire()
-        open_jobs = [(job, scene) for job, scene, _ in self._jobs if job.open]
-        groups: dict[tuple[int, bool, bool], list[_Job]] = {}
-        scenes: dict[int, Scene] = {}
-        for job, scene in open_jobs:
-            groups.setdefault((scene.version, job.request.avoid_collisions, job.rotation is not None), []).append(job)
-            scenes[scene.version] = scene
-        share = max(4, self.max_rows // max(1, len(open_jobs)))
-        for (version, avoid, _), jobs in groups.items():
-            _round(jobs, self.world, scenes[version], self.options, self.options.refine_options(), avoid,
-                   self.generator, share)
-        if open_jobs:
-            self._round_s = 0.7 * self._round_s + 0.3 * (time.perf_counter() - started)
+        self._draw(started)
+        for group in self._groups.values():
+            if group.rows:
+                self._iterate(group)
+        self._step_s = 0.8 * self._step_s + 0.2 * (time.perf_counter() - started)
         self._retire()
 
     def abandon(self) -> None:
         """Drop every request unanswered (after a failure; the caller answers them)."""
         self._jobs = []
+        self._groups = {}
+
+    def _draw(self, now: float) -> None:
+        """Candidates for the open requests that are running low: drawn, screened, added to their group."""
+        open_jobs = sum(len(g.jobs) for g in self._groups.values())
+        share = max(4, self.max_rows // max(1, open_jobs))
+        needy: list[tuple[_Group, _Job]] = []
+        for group in self._groups.values():
+            for job, live in zip(group.jobs, group.live()):
+                picks = min(job.top_k, share)
+                time_left = job.deadline - now > CHECK_RESERVE_S + (MIN_POLISH + 1) * self._step_s
+                if not (job.open and job.needs_answers and live <= picks // 4 and time_left):
+                    continue
+                if len(job.reserve):  # screened last time, not refined yet: no sampling pass needed
+                    group.add(job, job.reserve[:picks], 0)
+                    job.reserve = job.reserve[picks:]
+                else:
+                    needy.append((group, job))
+        if not needy:
+            return
+        sizes = {id(j): min(j.batch, 2 * share) for _, j in needy}  # under load, sampling is the dearest stage
+        drawn: dict[int, torch.Tensor] = {}
+        by_prior: dict[int, list[_Job]] = {}
+        for _, job in needy:
+            if job.sampler is None:
+                by_prior.setdefault(id(job.prior), []).append(job)
+        for plain in by_prior.values():  # a prior batches over targets: one pass for every request it serves
+            batch = max(sizes[id(j)] for j in plain)
+            samples = plain[0].prior.sample(torch.stack([j.condition for j in plain]), batch, generator=self.generator)
+            for job, q in zip(plain, samples):
+                drawn[id(job)] = q[: sizes[id(job)]]
+        for _, job in needy:
+            if job.sampler is not None:
+                n_backup = round(sizes[id(job)] * self.options.fallback_fraction)
+                q = job.sampler.sample(sizes[id(job)] - n_backup, generator=self.generator)
+                drawn[id(job)] = torch.cat([q, job.backup.sample(n_backup, generator=self.generator)]) if n_backup else q
+        robot, scale = self.world.robot, self.options.refine.rotation_scale
+        # Screen every request's draws by one forward pass: the tip pose (full-pose requests) or position.
+        everything = torch.cat([drawn[id(job)] for _, job in needy])
+        tips = robot.tip_pose(everything) if any(g.pose for g, _ in needy) else None
+        positions = tips[:, :3, 3] if tips is not None else robot.tip_position(everything)
+        offset = 0
+        for group, job in needy:
+            candidates = drawn[id(job)]
+            span = slice(offset, offset + len(candidates))
+            offset += len(candidates)
+            job.stats["rounds"] += 1
+            job.stats["sampled"] += len(candidates)
+            error = (positions[span] - job.target).norm(dim=1)
+            if group.pose:  # the pose distance refinement descends: metres plus rotation_scale x radians
+                error = error + scale * rotation_error(job.rotation, tips[span, :3, :3]).norm(dim=1)
+            # The closer half, best first: refined now and, once these run low, next (the reserve).
+            picks = min(job.top_k, share, len(error))
+            ranked = torch.topk(error, min(2 * picks, len(error)), largest=False).indices
+            picked, job.reserve = ranked[:picks], candidates[ranked[picks:]]
+            raw = 0
+            if job.stats["rounds"] == 1 and job.request.raw_check:
+                # How good is the model itself? Its first draws, unselected, go through refinement too.
+                raw = min(job.request.raw_check, len(candidates))
+                first = torch.arange(raw, device=picked.device)
+                picked = torch.cat([first, picked[~torch.isin(picked, first)]])
+                job.raw_pending = raw
+                job.stats["raw_checked"] = raw
+            group.add(job, candidates[picked], raw)
+
+    def _iterate(self, group: _Group) -> None:
+        """One refinement step for a group's candidates; exact checks for those that finished."""
+        robot, options, refine_options = self.world.robot, self.options, self.options.refine_options()
+        now = time.perf_counter()
+        aware_scene = group.avoid and not group.scene.field.empty
+        # Per request: past the time for the contact descent (the polish and the checks must fit), past all refinement.
+        deadlines = torch.tensor([j.deadline for j in group.jobs], dtype=torch.float64)
+        late = (now > deadlines - CHECK_RESERVE_S - MIN_POLISH * self._step_s).to(group.q.device)[group.slot]
+        over = (now > deadlines - CHECK_RESERVE_S).to(group.q.device)[group.slot]
+        if group.pose:
+            task = pose_task(robot.spec.tip_link, group.target, group.rotation, refine_options)
+        else:
+            task = position_task(group.target, refine_options)
+        aware = (group.iterations < refine_options.iterations) & ~late if aware_scene else None
+        p = probe(robot, group.q, task, refine_options, group.scene.spheres if aware_scene else None,
+                  group.scene.field if aware_scene else None, aware)
+        descending = aware if aware is not None else torch.zeros_like(p.converged)
+        # A candidate is done when converged (and clear, while it still descends the contact cost), or out of polish.
+        finished = p.converged & ((p.contact <= 0) | ~descending)
+        polish = refine_options.polish if aware_scene else refine_options.iterations + refine_options.polish
+        spent = ~finished & ~descending & ((group.polished >= polish) | ((group.polished >= MIN_POLISH) & over))
+        moving = ~(finished | spent)
+        group.q = torch.where(moving.unsqueeze(1), p.stepped, group.q)
+        group.iterations = group.iterations + (moving & descending)
+        group.polished = group.polished + (moving & ~descending)
+        done = finished | spent
+        if done.any():
+            error = p.residual[:, :3].norm(dim=1)
+            angle = p.residual[:, 3:].norm(dim=1) / refine_options.rotation_scale if group.pose else torch.zeros_like(error)
+            for index in torch.unique(group.slot[done]).tolist():
+                rows = done & (group.slot == index)
+                _check(group.jobs[index], group.q[rows], error[rows], angle[rows], finished[rows], p.contact[rows],
+                       group.raw[rows], self.world, group.scene, options, group.avoid)
+        group.keep(~done)
 
     def _retire(self) -> None:
         robot = self.world.robot
@@ -278,6 +444,11 @@ class BatchSolver:
             if on_done is not None:
                 on_done(result)
         self._jobs = keep
+        for key in list(self._groups):
+            group = self._groups[key]
+            group.keep(torch.ones(group.rows, dtype=torch.bool, device=robot.device))
+            if not group.jobs:
+                del self._groups[key]
 
 
 def solve_batch(
@@ -296,97 +467,22 @@ def solve_batch(
     return [job.result for job in jobs]
 
 
-def _round(
-    jobs: list[_Job], world: CollisionWorld, scene: Scene, options: SolveOptions,
-    refine_options: RefineOptions, avoid: bool, generator: torch.Generator | None, share: int,
-) -> None:
-    """One round for a group of requests in one scene, all position-only or all full-pose: sample,
-    screen, refine together, check per request.
-
-    Each request refines at most `share` candidates (and draws four times as many), so that a
-    round over many requests takes about as long as one over a few.
-    """
-    robot = world.robot
-    pose = jobs[0].rotation is not None
-    drawn: dict[int, torch.Tensor] = {}
-    sizes = {id(j): min(j.batch, 4 * share) for j in jobs}
-    by_prior: dict[int, list[_Job]] = {}
-    for job in jobs:
-        if job.sampler is None:
-            by_prior.setdefault(id(job.prior), []).append(job)
-    for plain in by_prior.values():  # a prior batches over targets: one pass for every request it serves
-        batch = max(sizes[id(j)] for j in plain)
-        samples = plain[0].prior.sample(torch.stack([j.condition for j in plain]), batch, generator=generator)
-        for job, q in zip(plain, samples):
-            drawn[id(job)] = q[: sizes[id(job)]]
-    for job in jobs:
-        if job.sampler is not None:
-            n_backup = round(sizes[id(job)] * options.fallback_fraction)
-            q = job.sampler.sample(sizes[id(job)] - n_backup, generator=generator)
-            drawn[id(job)] = torch.cat([q, job.backup.sample(n_backup, generator=generator)]) if n_backup else q
-    rows, targets, rotations, raw_rows = [], [], [], []
-    scale = refine_options.rotation_scale
-    for job in jobs:
-        candidates = drawn[id(job)]
-        job.stats["rounds"] += 1
-        job.stats["sampled"] += len(candidates)
-        if pose:  # screen by the pose distance refinement descends: metres plus rotation_scale x radians
-            tip = robot.tip_pose(candidates)
-            error = (tip[:, :3, 3] - job.target).norm(dim=1) + scale * rotation_error(job.rotation, tip[:, :3, :3]).norm(dim=1)
-        else:
-            error = (robot.tip_position(candidates) - job.target).norm(dim=1)
-        picked = torch.topk(error, min(job.top_k, share, len(error)), largest=False).indices
-        raw = torch.empty(0, dtype=torch.long, device=picked.device)
-        if job.stats["rounds"] == 1 and job.request.raw_check:
-            # How good is the model itself? Its first draws, unselected, go through refinement too.
-            raw = torch.arange(min(job.request.raw_check, len(candidates)), device=picked.device)
-            picked = torch.cat([raw, picked[~torch.isin(picked, raw)]])
-        raw_rows.append(len(raw))
-        rows.append(candidates[picked])
-        targets.append(job.target.expand(len(picked), 3))
-        if pose:
-            rotations.append(job.rotation.expand(len(picked), 3, 3))
-    spheres, field = (world.spheres, scene.field) if avoid else (None, None)
-    # Refinement yields shortly before the earliest deadline, leaving that request time for its exact
-    # checks; the others go on next round.
-    deadline = min(j.deadline for j in jobs) - CHECK_RESERVE_S
-    # A single request may stop refining once it has enough clear candidates; a batch refines on.
-    enough = jobs[0].wanted if len(jobs) == 1 else 0
-    if pose:
-        refined = refine_pose(robot, torch.cat(rows), torch.cat(targets), torch.cat(rotations), refine_options, spheres, field,
-                              deadline, enough=enough)
-        angle = refined.rotation_error
-        converged = (refined.error <= options.position_tolerance) & (angle <= options.orientation_tolerance)
-    else:
-        refined = refine(robot, torch.cat(rows), torch.cat(targets), refine_options, spheres, field, deadline, enough=enough)
-        angle = torch.zeros_like(refined.error)
-        converged = refined.error <= options.position_tolerance
-    offset = 0
-    for job, part, n_raw in zip(jobs, rows, raw_rows):
-        span = slice(offset, offset + len(part))
-        offset += len(part)
-        candidates = converged[span]
-        if n_raw:
-            # The raw draws' verdicts are the model's answer rate; the valid ones are answers too.
-            raw = torch.zeros_like(candidates)
-            raw[:n_raw] = candidates[:n_raw]
-            q, error, raw_angle = refined.q[span][raw], refined.error[span][raw], angle[span][raw]
-            valid = torch.from_numpy(world.verify(q, include_world=avoid, scene=scene)).to(q.device) if len(q) else raw[:0]
-            job.stats.update(raw_checked=n_raw, raw_answers=int(valid.sum()))
-            job.stats["converged"] += len(q)
-            job.stats["checked"] += len(q)
-            for i in torch.nonzero(valid).flatten().tolist():
-                if len(job.found) >= job.n:
-                    break
-                job.add(q[i], float(error[i]), options.distinct_threshold, float(raw_angle[i]))
-            candidates = candidates & ~raw
-        _check(job, refined.q[span], refined.error[span], angle[span], candidates, refined.contact[span], world, scene,
-               options, avoid)
-
-
 def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor, converged: torch.Tensor, contact: torch.Tensor,
-           world: CollisionWorld, scene, options: SolveOptions, avoid: bool) -> None:
-    """Exact checks for one request's converged candidates: lazily, best-ranked first, in chunks."""
+           raw: torch.Tensor, world: CollisionWorld, scene: Scene, options: SolveOptions, avoid: bool) -> None:
+    """Exact checks for one request's finished candidates: its raw draws all (they measure the model),
+    the others lazily, best-ranked first, in chunks, until it has its answers."""
+    if raw.any():
+        job.raw_pending -= int(raw.sum())
+        picked = raw & converged
+        if picked.any():
+            valid = torch.from_numpy(world.verify(q[picked], include_world=avoid, scene=scene)).to(q.device)
+            job.stats["raw_answers"] += int(valid.sum())
+            job.stats["converged"] += int(picked.sum())
+            job.stats["checked"] += int(picked.sum())
+            for i in torch.nonzero(picked).flatten()[valid].tolist():
+                if job.needs_answers:
+                    job.add(q[i], float(error[i]), options.distinct_threshold, float(angle[i]))
+        converged = converged & ~raw
     job.stats["converged"] += int(converged.sum())
     q, error, angle, contact = q[converged], error[converged], angle[converged], contact[converged]
     job.stats["clear"] += int((contact == 0).sum())
@@ -397,7 +493,7 @@ def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor,
     # Candidates the sphere model sees clear go first: they are the likeliest to pass.
     order = torch.argsort(rank + (contact > 0).to(rank.dtype) * 1e3)
     position = 0
-    while position < len(order) and job.open:
+    while position < len(order) and job.open and job.needs_answers:
         chunk = order[position : position + job.wanted]
         position += len(chunk)
         job.stats["checked"] += len(chunk)

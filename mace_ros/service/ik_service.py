@@ -2,8 +2,8 @@
 
 The ROS node is a thin adapter over this class; everything here is testable with plain Python.
 IK requests go to one solver thread in earliest-deadline-first order (`scheduler.py`), which solves
-them together round by round (`BatchSolver`: requests join between rounds and are answered the
-moment they are done, by their deadline, never late). Tuning jobs run one at a time in a second
+them together, one refinement iteration at a time (`BatchSolver`: requests join between
+iterations and are answered the moment they are done, by their deadline, never late). Tuning jobs run one at a time in a second
 thread on a copy of the prior, pause while requests wait, and their posteriors are cached per (scene version, target) in a
 bounded LRU cache. Scene edits take effect at once; every answer names the scene version its
 solutions were verified in (the solver reads one published scene per solve).
@@ -57,7 +57,7 @@ class ServiceConfig:
     # about this long for its first verified answer, and the time goes to the next request instead.
     min_solve_s: float = 0.015
     tune_queue_size: int = 2  # tune (action) jobs that may wait behind the running one
-    max_batch: int = 8  # requests solved together, round by round (continuous batching in BatchSolver)
+    max_batch: int = 8  # requests solved together (continuous batching in BatchSolver)
     # What a tune optimises: "refined" (samples that refine into valid exact answers) or "paper" (Table 1's).
     tuning_score: str = "refined"
 
