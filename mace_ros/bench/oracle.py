@@ -72,6 +72,11 @@ class AttachedLike(Protocol):
     touch_links: Iterable[str]
 
 
+class _Pose:
+    def __init__(self, position: Sequence[float], orientation: Sequence[float]):
+        self.position, self.orientation = position, orientation
+
+
 def _se3(pose: _PoseLike) -> pin.SE3:
     xyzquat = np.array([*pose.position, *pose.orientation], dtype=float)
     xyzquat[3:] /= np.linalg.norm(xyzquat[3:])
@@ -216,6 +221,24 @@ class Oracle:
         if q.shape != (len(ARM_JOINTS),) or not np.all(np.isfinite(q)) or not self.within_limits(q):
             return False
         if np.linalg.norm(self._tip(self._full(q)) - np.asarray(target, dtype=float)) > tol:
+            return False
+        return not self._collides_one(q)
+
+    def pose_errors(self, q: Sequence[float], position: Sequence[float], orientation: Sequence[float]) -> tuple[float, float]:
+        """(metres, radians) between panda_hand at q and the pose (position, unit quaternion x, y, z, w)
+        in the base frame; the angle is |log3(R_goalᵀ R)|, Pinocchio's own log map."""
+        tip = pin.SE3(self.tip_pose(q))
+        goal = _se3(_Pose(position, orientation))
+        return float(np.linalg.norm(tip.translation - goal.translation)), float(np.linalg.norm(pin.log3(goal.rotation.T @ tip.rotation)))
+
+    def valid_pose_one(self, q: Sequence[float], position: Sequence[float], orientation: Sequence[float],
+                       tol: float = 1e-3, angle_tol: float = 0.01) -> bool:
+        """Official limits, tip within `tol` m and `angle_tol` rad of the pose, collision-free: a full-pose answer."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (len(ARM_JOINTS),) or not np.all(np.isfinite(q)) or not self.within_limits(q):
+            return False
+        distance, angle = self.pose_errors(q, position, orientation)
+        if not (distance <= tol and angle <= angle_tol):
             return False
         return not self._collides_one(q)
 
