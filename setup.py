@@ -8,7 +8,7 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(include=["mace_ros", "mace_ros.*"]),
-    package_data={"mace_ros": ["models/*.pt", "models/*.md"]},
+    package_data={"mace_ros": ["models/*.pt", "models/*.md", "bench/data/*.npz"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),

@@ -40,12 +40,26 @@ def _scene_targets(args: argparse.Namespace) -> int:
     from mace_ros.bench.certify import CertifyConfig
     from mace_ros.bench.scenes import SCENE_NAMES, certify_goals, load_scene, write_targets
 
+    if args.pose:
+        return _pose_targets(args)
     config = CertifyConfig(max_restarts=args.restarts, budget_s=args.budget)
     for name in args.scenes or SCENE_NAMES:
         scene = load_scene(name)
         goals, witnesses, drawn = certify_goals(scene, args.n, seed=args.seed, max_draws=args.max_draws, config=config)
         write_targets(scene.path, goals, witnesses, drawn, args.seed, config)
         print(f"{name}: {len(goals)} of {drawn} drawn goals certified, written to {scene.path}")
+    return 0
+
+
+def _pose_targets(args: argparse.Namespace) -> int:
+    from mace_ros.bench.pose_bench import POSE_SCENES, certify_pose_goals, save_goals
+    from mace_ros.bench.scenes import load_scene
+
+    for name in args.scenes or POSE_SCENES:
+        goals = certify_pose_goals(load_scene(name), args.n, seed=args.seed)
+        path = save_goals(goals)
+        print(f"{name}: {len(goals)} full-pose goals from {goals.drawn} drawn configurations "
+              f"({goals.in_region} in a region checked), written to {path}")
     return 0
 
 
@@ -69,6 +83,11 @@ def _bench(args: argparse.Namespace) -> int:
         from mace_ros.bench import scenes_bench
 
         scenes_bench.run(args.report_dir, scenes_bench.ScenesBenchSettings(goals=args.goals), scenes=tuple(args.scenes) or scenes_bench.SCENE_NAMES)
+    if "pose" in suites:
+        from mace_ros.bench import pose_bench
+
+        pose_bench.run(args.report_dir, pose_bench.PoseBenchSettings(goals=args.goals, node=not args.no_node),
+                       scenes=tuple(args.scenes) or pose_bench.POSE_SCENES)
     if "load" in suites:
         from mace_ros.bench import load_bench
 
@@ -159,10 +178,14 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--max-draws", type=int, default=200, help="stop drawing goals after this many")
     sc.add_argument("--restarts", type=int, default=3000, help="certifier restarts per goal at most")
     sc.add_argument("--budget", type=float, default=4.0, help="certifier seconds per goal at most")
+    sc.add_argument("--pose", action="store_true",
+                    help="full-pose goals instead (default scenes: free table shelf shelf3 side_box): uniform random "
+                         "configurations the oracle finds collision-free with the tip in the scene's region; writes "
+                         "mace_ros/bench/data/pose_<scene>.npz (--max-draws, --restarts, --budget do not apply)")
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
-    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "load", "soak"])
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak"])
     be.add_argument("--duration", type=float, default=60.0, help="seconds of load for the load suite")
     be.add_argument("--clients", type=int, default=8, help="client threads for the load suite")
     be.add_argument("--minutes", type=float, default=10.0, help="length of the soak suite")
@@ -171,8 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--prior", default=str(DEFAULT_PRIOR))
     be.add_argument("--report-dir", default="bench/reports")
     be.add_argument("--targets", type=int, default=1000, help="held-out targets for the prior suite")
-    be.add_argument("--goals", type=int, default=None, help="certified goals per scene for the scenes suite (default: all)")
-    be.add_argument("--scenes", nargs="+", default=[], metavar="SCENE", help="scenes for the scenes suite (default: all)")
+    be.add_argument("--goals", type=int, default=None, help="certified goals per scene for the scenes and pose suites (default: all)")
+    be.add_argument("--scenes", nargs="+", default=[], metavar="SCENE",
+                    help="scenes for the scenes suite (default: all) and the pose suite (default: free table shelf shelf3 side_box)")
+    be.add_argument("--no-node", action="store_true", help="pose suite: the peers only, no ik_server")
     be.add_argument("--model-card", metavar="TRAIN_COMMAND", default="",
                     help="also write <prior>.md from the checkpoint's metadata, this run and the training command given")
     be.set_defaults(func=_bench)
