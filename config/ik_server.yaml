@@ -1,29 +1,33 @@
 # Parameters of the mace_ros IK server (`ik_server`). Every one has the same default in code;
 # empty strings mean "the shipped one". All but robot_config, base_link, tip_link, prior_checkpoint,
-# prior_precision and device can be changed while the node runs (`ros2 param set`).
+# pose_prior_checkpoint, prior_precision and device can be changed while the node runs (`ros2 param set`).
 mace_ik_server:
   ros__parameters:
     robot_config: ""            # robot description extras (config/panda.yaml)
     base_link: panda_link0
     tip_link: panda_hand
     group_name: panda_arm       # accepted PositionIKRequest.group_name ("" too)
-    prior_checkpoint: ""        # mace_ros/models/panda_prior.pt
+    prior_checkpoint: ""        # mace_ros/models/panda_prior.pt (position-only requests)
+    pose_prior_checkpoint: ""   # mace_ros/models/panda_pose_prior.pt (full-pose requests)
     prior_precision: auto       # float32 | bfloat16 (hidden layers) | auto: bfloat16 where the CPU/GPU has it natively
     device: cpu                 # or cuda
     torch_threads: 2
     position_tolerance: 0.001   # m
+    orientation_tolerance: 0.01 # rad, for full-pose requests
+    position_only_ik: false     # MoveIt's name: true makes compute_ik ignore the pose's orientation
     collision_padding: 0.0      # m, clearance every answer keeps from obstacles (0 as in MoveIt)
     default_timeout: 0.1        # s, used when a request's timeout is zero
     max_solutions: 256
     cache_size: 16              # tuned posteriors kept (LRU), keyed by (scene version, target)
     tune_queue_size: 2          # tune goals that may wait behind the running one; more are refused
-    max_batch: 8                # IK requests solved together, round by round (continuous batching; 1: one at a time)
+    max_batch: 8                # IK requests solved together, one refinement iteration at a time (1: one at a time)
     static_frames: [""]         # "name x y z": a frame whose origin is at (x, y, z) in the base frame
     mace:
       n_samples: 256
       quantile: 0.0625
       steps_per_iteration: 4
       learning_rate: 0.0005
+      pose_learning_rate: 0.0001  # for full-pose tunes
       default_time_budget: 3.0  # s, for ~/goal and a tune goal with a zero budget
       default_target_success_rate: 0.95
       score: refined            # what a tune optimises: refined (samples that refine into valid exact answers) | paper (Table 1's)

@@ -35,7 +35,9 @@ FREE_TARGET = (0.5, 0.1, 0.4)
 
 @pytest.fixture(scope="module")
 def server():
-    args = ["--ros-args", "-p", "mace.default_time_budget:=2.0", "-p", "default_timeout:=0.2", "-p", "static_frames:=['table 0.5 0.0 0.2']"]
+    # position_only_ik: these tests are about positions and the scene (full-pose IK: test_node_pose.py).
+    args = ["--ros-args", "-p", "mace.default_time_budget:=2.0", "-p", "default_timeout:=0.2", "-p", "static_frames:=['table 0.5 0.0 0.2']",
+            "-p", "position_only_ik:=true"]
     with running_server(args) as (proc, client):
         yield proc, client
     proc.stop()

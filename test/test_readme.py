@@ -28,6 +28,7 @@ from rclpy.parameter import get_parameter_value, parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosidl_parser.definition import AbstractNestedType, NamespacedType
 
+from mace_ros.bench.oracle import Oracle
 from mace_ros.ros.client import IKClient, running_server
 from mace_ros_interfaces.msg import IKSolutions, MoveItErrorCodes
 
@@ -282,9 +283,12 @@ def test_readme_ros2_install_lines(server):
                 request, r = cli.service_call(argv[3:])
                 if r.error_code.val == MoveItErrorCodes.SUCCESS:
                     break
-            assert request.ik_request.pose_stamped.pose.position.x == 0.5 and request.ik_request.timeout.nanosec == 100_000_000
+            pose = request.ik_request.pose_stamped.pose
+            assert pose.position.x == 0.5 and request.ik_request.timeout.nanosec == 100_000_000
+            assert (pose.orientation.x, pose.orientation.w) == (1.0, 0.0)  # the hand pointing down
             assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
-            assert len(r.solution.joint_state.position) == 7
+            q = list(r.solution.joint_state.position)
+            assert len(q) == 7 and Oracle().valid_pose_one(q, [0.5, 0.1, 0.4], [1.0, 0.0, 0.0, 0.0]), r.error_code.message
         elif kind == ("service", "call") and name.endswith("/sample_ik"):
             for _ in range(3):  # its timeout is the 0.1 s default_timeout: allow a slow spell here too
                 request, r = cli.service_call(argv[3:])
@@ -293,6 +297,11 @@ def test_readme_ros2_install_lines(server):
             assert request.num_solutions == 8 and request.use_tuned and request.avoid_collisions
             assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
             assert 1 <= len(r.solutions) <= 8
+            if request.full_pose:
+                assert len(r.orientation_errors) == len(r.solutions)
+                assert all(Oracle().valid_pose_one(list(js.position), [0.5, 0.1, 0.4], [1.0, 0.0, 0.0, 0.0]) for js in r.solutions)
+            else:
+                assert not r.orientation_errors
         elif kind == ("topic", "pub") and name == "/collision_object":
             v0 = client.scene_version()
             msg = cli.topic_pub(argv[3:])
@@ -318,6 +327,15 @@ def test_readme_ros2_install_lines(server):
             before = len(echoed[1]) if echoed else 0
             msg = cli.topic_pub(argv[3:])
             assert msg.header.frame_id == "panda_link0" and msg.point.x == 0.6
+        elif kind == ("topic", "pub") and name.endswith("/pose_goal"):
+            assert echoed, "the README echoes ~/solutions before the pose goal"
+            before = len(echoed[1])
+            msg = cli.topic_pub(argv[3:])
+            assert msg.pose.orientation.x == 1.0 and msg.pose.orientation.w == 0.0
+            wait_for(lambda: any(m.full_pose for m in echoed[1][before:]), timeout=30)
+            last = next(m for m in echoed[1][before:] if m.full_pose)
+            assert last.solutions and all(Oracle().valid_pose_one(list(js.position), [0.6, 0.0, 0.25], [1.0, 0.0, 0.0, 0.0])
+                                          for js in last.solutions)
         elif kind == ("topic", "echo"):
             cls, received = echoed if echoed else cli.topic_echo(argv[3:])
             assert cls is IKSolutions
@@ -327,6 +345,7 @@ def test_readme_ros2_install_lines(server):
         elif kind == ("action", "send_goal"):
             goal, accepted, status, result, feedback = cli.action_send_goal(argv[3:])
             assert goal.time_budget.sec == 3 and goal.target_success_rate == 0.95
+            assert not goal.full_pose or (goal.orientation.x, goal.orientation.w) == (1.0, 0.0)
             assert accepted, "Goal was rejected."
             assert status == SUCCEEDED and result.error_code.val in (MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT), result.error_code.message
             assert feedback and result.iterations == len(feedback)

@@ -26,7 +26,7 @@ import numpy as np
 from mace_ros.bench import write_report
 from mace_ros.bench.oracle import Oracle
 from mace_ros.bench.scenes import load_scene
-from mace_ros.ros.client import IKClient, ServerProcess, box_object, scene_objects
+from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, box_object, scene_objects
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 from mace_ros_interfaces.msg import MoveItErrorCodes
 
@@ -48,7 +48,7 @@ class LoadSettings:
     sample_n: int = 4  # solutions per sample_ik; 0: compute_ik only
     tune_budget_s: float = 3.0
     bad_every: int = 10  # every n-th request of a client is malformed
-    node_args: tuple[str, ...] = ()  # extra `-p name:=value` for the node
+    node_args: tuple[str, ...] = ()  # extra `-p name:=value` for the node (always position_only_ik: these goals are positions)
     paced: bool = True  # each client sends at most one request per timeout; False: closed loop
 
 
@@ -247,7 +247,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
     scene, free = load_scene(s.scene), load_scene("free")
     targets, free_targets = scene.targets.numpy(), free.targets.numpy()
     side = min(15.0, max(3.0, s.duration_s / 4))
-    server = ServerProcess(["--ros-args", *s.node_args])
+    server = ServerProcess([*POSITION_ONLY, *s.node_args])
     results: dict = {"settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(s).items()}}
     try:
         requests = IKClient(timeout=120)
@@ -338,7 +338,7 @@ def soak(report_dir: str | os.PathLike = "bench/reports", minutes: float = 10.0,
     s = settings
     scene = load_scene(s.scene)
     targets = scene.targets.numpy()
-    server = ServerProcess(["--ros-args", *s.node_args])
+    server = ServerProcess([*POSITION_ONLY, *s.node_args])
     samples: list[tuple[float, float]] = []
     try:
         requests, driver, tuner = IKClient(timeout=120), IKClient(timeout=30), IKClient(timeout=30)

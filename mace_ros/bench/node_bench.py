@@ -10,7 +10,7 @@ import numpy as np
 
 from mace_ros.bench import write_report
 from mace_ros.bench.scenes import load_scene
-from mace_ros.ros.client import IKClient, ServerProcess, scene_objects
+from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, scene_objects
 
 
 def _latencies(fn, n: int) -> tuple[list[float], int]:
@@ -23,7 +23,7 @@ def _latencies(fn, n: int) -> tuple[list[float], int]:
 
 
 def run(report_dir: str | os.PathLike = "bench/reports", calls: int = 40) -> dict:
-    server = ServerProcess()
+    server = ServerProcess(POSITION_ONLY)
     results = {}
     try:
         client = IKClient(timeout=120)

@@ -24,7 +24,7 @@ from mace_ros.bench import write_report
 from mace_ros.bench.oracle import ARM_JOINTS, Oracle
 from mace_ros.bench.peers import DISTINCT, DLSPeer, PeerRun, PyBulletPeer
 from mace_ros.bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene
-from mace_ros.ros.client import IKClient, ServerProcess, scene_objects
+from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, scene_objects
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
 
@@ -234,7 +234,7 @@ def tables(results: dict, settings: ScenesBenchSettings) -> str:
 
 
 def run(report_dir: str | os.PathLike = "bench/reports", settings: ScenesBenchSettings = ScenesBenchSettings(),
-        scenes: tuple[str, ...] = SCENE_NAMES, server_args: tuple[str, ...] = ()) -> dict:
+        scenes: tuple[str, ...] = SCENE_NAMES, server_args: tuple[str, ...] = POSITION_ONLY) -> dict:
     torch.set_num_threads(1)  # the node has its own threads; the peers run one at a time here
     robot = RobotModel.from_config()
     world = CollisionWorld(robot, padding=0.0)

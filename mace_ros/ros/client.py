@@ -18,7 +18,7 @@ from collections.abc import Iterator, Sequence
 
 import rclpy
 from builtin_interfaces.msg import Duration
-from geometry_msgs.msg import Point, PointStamped, Pose
+from geometry_msgs.msg import Point, PointStamped, Pose, Quaternion
 from rclpy.action import ActionClient
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
@@ -31,6 +31,14 @@ from mace_ros.paths import executable
 from mace_ros_interfaces.action import Tune
 from mace_ros_interfaces.msg import CollisionObject, IKSolutions
 from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIK, SampleIK
+
+
+# Node arguments for clients that ask compute_ik for positions (the paper's mode; KDL's parameter name).
+POSITION_ONLY = ("--ros-args", "-p", "position_only_ik:=true")
+
+
+def _quaternion(xyzw: Sequence[float]) -> Quaternion:
+    return Quaternion(x=float(xyzw[0]), y=float(xyzw[1]), z=float(xyzw[2]), w=float(xyzw[3]))
 
 
 def duration(seconds: float) -> Duration:
@@ -93,7 +101,10 @@ class IKClient:
         return future.result()
 
     # ---- convenience wrappers ----------------------------------------------------------------
-    def compute_ik(self, position: Sequence[float], timeout: float = 0.0, frame_id: str = "panda_link0", **fields) -> GetPositionIK.Response:
+    def compute_ik(self, position: Sequence[float], timeout: float = 0.0, frame_id: str = "panda_link0",
+                   orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0), **fields) -> GetPositionIK.Response:
+        """MoveIt's compute_ik for a pose: `orientation` is a quaternion (x, y, z, w); a server with
+        `position_only_ik` ignores it."""
         request = GetPositionIK.Request()
         ik = request.ik_request
         ik.group_name = fields.pop("group_name", "panda_arm")
@@ -101,7 +112,7 @@ class IKClient:
         ik.ik_link_name = fields.pop("ik_link_name", "")
         ik.pose_stamped.header.frame_id = frame_id
         ik.pose_stamped.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
-        ik.pose_stamped.pose.orientation.w = 1.0
+        ik.pose_stamped.pose.orientation = _quaternion(orientation)
         ik.timeout = fields.pop("timeout_msg", duration(timeout))
         seed = fields.pop("seed", None)
         if seed is not None:
@@ -110,9 +121,13 @@ class IKClient:
         return self.call(self.compute_ik_client, request)
 
     def sample_ik(self, position: Sequence[float], num_solutions: int = 8, timeout: float = 0.0, use_tuned: bool = True,
-                  avoid_collisions: bool = True, frame_id: str = "panda_link0") -> SampleIK.Response:
+                  avoid_collisions: bool = True, frame_id: str = "panda_link0",
+                  orientation: Sequence[float] | None = None) -> SampleIK.Response:
+        """Many answers for a position or, with `orientation` (x, y, z, w), for the full pose."""
         request = SampleIK.Request(num_solutions=num_solutions, avoid_collisions=avoid_collisions, use_tuned=use_tuned,
-                                   timeout=duration(timeout))
+                                   timeout=duration(timeout), full_pose=orientation is not None)
+        if orientation is not None:
+            request.orientation = _quaternion(orientation)
         request.target.header.frame_id = frame_id
         request.target.point = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
         return self.call(self.sample_ik_client, request)
@@ -128,18 +143,24 @@ class IKClient:
         return self.apply([]).scene_version
 
     def send_tune(self, position: Sequence[float], time_budget: float = 0.0, max_iterations: int = 0, target_success_rate: float = 0.0,
-                  feedback: list | None = None, frame_id: str = "panda_link0", timeout: float = 30.0):
-        """Send a tune goal and return its goal handle once the server has accepted or rejected it."""
-        goal = Tune.Goal(max_iterations=max_iterations, time_budget=duration(time_budget), target_success_rate=target_success_rate)
+                  feedback: list | None = None, frame_id: str = "panda_link0", timeout: float = 30.0,
+                  orientation: Sequence[float] | None = None):
+        """Send a tune goal (for the full pose with `orientation`) and return its goal handle once the
+        server has accepted or rejected it."""
+        goal = Tune.Goal(max_iterations=max_iterations, time_budget=duration(time_budget), target_success_rate=target_success_rate,
+                         full_pose=orientation is not None)
+        if orientation is not None:
+            goal.orientation = _quaternion(orientation)
         goal.target.header.frame_id = frame_id
         goal.target.point = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
         sent = self.tune_client.send_goal_async(goal, feedback_callback=(lambda m: feedback.append(m.feedback)) if feedback is not None else None)
         return self.wait(sent, timeout)
 
     def tune(self, position: Sequence[float], time_budget: float = 0.0, max_iterations: int = 0, target_success_rate: float = 0.0,
-             feedback: list | None = None, cancel_after: float | None = None, frame_id: str = "panda_link0", timeout: float = 120.0):
+             feedback: list | None = None, cancel_after: float | None = None, frame_id: str = "panda_link0", timeout: float = 120.0,
+             orientation: Sequence[float] | None = None):
         """Send a tune goal and wait: returns (accepted, status, result)."""
-        handle = self.send_tune(position, time_budget, max_iterations, target_success_rate, feedback, frame_id, timeout)
+        handle = self.send_tune(position, time_budget, max_iterations, target_success_rate, feedback, frame_id, timeout, orientation)
         if not handle.accepted:
             return False, None, None
         if cancel_after is not None:

@@ -8,11 +8,13 @@ import numpy as np
 import torch
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Pose as PoseMsg
+from geometry_msgs.msg import Quaternion
 from sensor_msgs.msg import JointState
 from shape_msgs.msg import Mesh, SolidPrimitive
 
 from mace_ros.errors import InvalidInputError
 from mace_ros.world.collision import AddObject, AppendObject, Edit, MoveObject, RemoveObject
+from mace_ros.world.rotation import as_quaternion, as_rotation_matrix
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, TriangleMesh
 from mace_ros_interfaces.msg import CollisionObject
 
@@ -27,6 +29,17 @@ def duration_to_seconds(d: Duration) -> float:
 def pose_from_msg(msg: PoseMsg) -> Pose:
     p, o = msg.position, msg.orientation
     return Pose((p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
+
+
+def rotation_from_msg(msg: Quaternion) -> torch.Tensor:
+    """A target orientation → (3, 3) rotation matrix; a non-unit quaternion is normalised (as MoveIt
+    does), one that cannot be (all zeros, NaN, inf) raises InvalidInputError."""
+    return as_rotation_matrix(np.array([msg.x, msg.y, msg.z, msg.w], dtype=np.float64))
+
+
+def rotation_to_msg(rotation: torch.Tensor) -> Quaternion:
+    x, y, z, w = as_quaternion(rotation).tolist()
+    return Quaternion(x=x, y=y, z=z, w=w)
 
 
 def pose_to_msg(pose: Pose) -> PoseMsg:

@@ -18,7 +18,7 @@ from typing import Any
 
 import rclpy
 import torch
-from geometry_msgs.msg import Point, PointStamped
+from geometry_msgs.msg import Point, PointStamped, PoseStamped, Quaternion
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
@@ -35,9 +35,16 @@ from visualization_msgs.msg import Marker, MarkerArray
 from mace_ros.errors import InvalidInputError, MaceError, UnknownFrameError, UnknownObjectError
 from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace import Progress, TunerConfig
-from mace_ros.paths import DEFAULT_PRIOR, portable
+from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR, portable
 from mace_ros.prior.checkpoint import load_prior
-from mace_ros.ros.conversions import duration_to_seconds, edit_from_msg, joint_state, seed_from_joint_state
+from mace_ros.ros.conversions import (
+    duration_to_seconds,
+    edit_from_msg,
+    joint_state,
+    rotation_from_msg,
+    rotation_to_msg,
+    seed_from_joint_state,
+)
 from mace_ros.service.ik_service import (
     Answer,
     IKService,
@@ -63,10 +70,13 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "tip_link": ("panda_hand", "the kinematic chain is built for it"),
     "group_name": ("panda_arm", ""),
     "prior_checkpoint": ("", "the prior is loaded once"),
+    "pose_prior_checkpoint": ("", "the pose prior is loaded once"),
     "prior_precision": ("auto", "the prior's layers are cast once"),
     "device": ("cpu", "every tensor and model lives on it"),
     "torch_threads": (2, ""),
     "position_tolerance": (0.001, ""),
+    "orientation_tolerance": (0.01, ""),
+    "position_only_ik": (False, ""),
     "collision_padding": (0.0, ""),
     "default_timeout": (0.1, ""),
     "max_solutions": (256, ""),
@@ -79,6 +89,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "mace.quantile": (0.0625, ""),
     "mace.steps_per_iteration": (4, ""),
     "mace.learning_rate": (0.0005, ""),
+    "mace.pose_learning_rate": (0.0001, ""),
     "mace.default_time_budget": (3.0, ""),
     "mace.default_target_success_rate": (0.95, ""),
     "mace.score": ("refined", ""),
@@ -106,6 +117,7 @@ class Settings:
     group_name: str
     torch_threads: int
     collision_padding: float
+    position_only_ik: bool  # MoveIt's name: compute_ik ignores the orientation of its pose
 
 
 def settings_from(p: dict[str, Any], base_link: str) -> Settings:
@@ -131,14 +143,16 @@ def settings_from(p: dict[str, Any], base_link: str) -> Settings:
         default_timeout_s=p["default_timeout"],
         max_solutions=p["max_solutions"],
         cache_size=p["cache_size"],
-        solve=SolveOptions(position_tolerance=p["position_tolerance"]),
+        solve=SolveOptions(position_tolerance=p["position_tolerance"], orientation_tolerance=p["orientation_tolerance"]),
         goal_solutions=p["goal_solutions"],
         tune_queue_size=p["tune_queue_size"],
         max_batch=p["max_batch"],
         tuning_score=p["mace.score"],
+        pose_learning_rate=p["mace.pose_learning_rate"],
     )
     service.validate()
-    return Settings(service, parse_frames(p["static_frames"], base_link), p["group_name"], p["torch_threads"], p["collision_padding"])
+    return Settings(service, parse_frames(p["static_frames"], base_link), p["group_name"], p["torch_threads"], p["collision_padding"],
+                    p["position_only_ik"])
 
 
 def parse_frames(entries: list[str], base_link: str) -> dict[str, tuple[float, float, float]]:
@@ -167,8 +181,10 @@ class IKServerNode(Node):
         robot_config = p["robot_config"] or str(DEFAULT_ROBOT_CONFIG)
         self.robot = RobotModel.from_config(robot_config, device=p["device"], base_link=p["base_link"], tip_link=p["tip_link"])
         prior = load_prior(p["prior_checkpoint"] or DEFAULT_PRIOR, self.robot.spec, device=p["device"]).set_precision(p["prior_precision"])
+        pose_prior_path = p["pose_prior_checkpoint"] or DEFAULT_POSE_PRIOR
+        pose_prior = load_prior(pose_prior_path, self.robot.spec, device=p["device"]).set_precision(p["prior_precision"])
         world = CollisionWorld(self.robot, padding=settings.collision_padding)
-        self.service = IKService(world, prior, settings.service)
+        self.service = IKService(world, prior, settings.service, pose_prior=pose_prior)
         self._apply(settings)
         self.rejected_messages = 0
         self._action_jobs: dict[bytes, TuneJob] = {}  # goal id -> job, for cancel requests
@@ -184,7 +200,9 @@ class IKServerNode(Node):
             QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE),
             callback_group=scene_group,
         )
-        self.create_subscription(PointStamped, "~/goal", self._on_goal, 10, callback_group=MutuallyExclusiveCallbackGroup())
+        goals = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(PointStamped, "~/goal", self._on_goal, 10, callback_group=goals)
+        self.create_subscription(PoseStamped, "~/pose_goal", self._on_pose_goal, 10, callback_group=goals)
         requests = ReentrantCallbackGroup()
         self.create_service(GetPositionIK, "compute_ik", self._compute_ik, callback_group=requests)
         self.create_service(SampleIK, "~/sample_ik", self._sample_ik, callback_group=requests)
@@ -200,7 +218,8 @@ class IKServerNode(Node):
         self._publish_markers()
         self.get_logger().info(
             f"ready: {self.robot.spec.name} {self.robot.spec.base_link}->{self.robot.spec.tip_link}, prior "
-            f"{portable(p['prior_checkpoint'] or DEFAULT_PRIOR)} ({prior.compute_dtype}), device {p['device']}"
+            f"{portable(p['prior_checkpoint'] or DEFAULT_PRIOR)}, pose prior {portable(pose_prior_path)} ({prior.compute_dtype}), "
+            f"device {p['device']}, {'position-only' if settings.position_only_ik else 'full-pose'} compute_ik"
         )
 
     # ---- parameters --------------------------------------------------------------------------
@@ -240,14 +259,17 @@ class IKServerNode(Node):
         torch.set_num_threads(settings.torch_threads)
         self.static_frames = settings.static_frames
         self.group_name = settings.group_name
+        self.position_only_ik = settings.position_only_ik
         if settings.collision_padding != self.service.world.padding:
             self.service.set_padding(settings.collision_padding)
         self.service.reconfigure(settings.service)
 
     def _warm_up(self) -> None:
         """Pay one-off costs (optimiser imports, first allocations) before the first request."""
-        target = self.robot.tip_position(torch.tensor([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]))[0]
+        home = self.robot.tip_pose(torch.tensor([[0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]]))[0]
+        target = home[:3, 3]
         self.service.solve(target, timeout_s=0.5)
+        self.service.solve(target, timeout_s=0.5, rotation=home[:3, :3])
         from mace_ros.ik.score import TargetConditioned, tuning_score
         from mace_ros.mace import MaceTuner
 
@@ -271,6 +293,14 @@ class IKServerNode(Node):
             raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, f"target position contains NaN or inf: {values}")
         return torch.tensor([v + o for v, o in zip(values, offset)], dtype=torch.float32)
 
+    @staticmethod
+    def _rotation(orientation: Quaternion) -> torch.Tensor:
+        """The target orientation in the base frame (static frames are translations)."""
+        try:
+            return rotation_from_msg(orientation)
+        except InvalidInputError as error:
+            raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, f"target {error}") from None
+
     def _seed(self, state) -> torch.Tensor | None:
         try:
             return seed_from_joint_state(state, self.robot.spec.joint_names)
@@ -292,7 +322,11 @@ class IKServerNode(Node):
             return error_code(MoveItErrorCodes.TIMED_OUT, f"timed out: {answer.timed_out} (scene {answer.scene_version})")
         result = answer.result
         if result.ok:
-            return error_code(MoveItErrorCodes.SUCCESS, f"{result.message} from the {answer.source}, verified in scene {answer.scene_version}")
+            errors = f"position error {float(result.errors[0]) * 1000:.2f} mm"
+            if result.orientation_errors is not None:
+                errors += f", orientation error {float(result.orientation_errors[0]):.4f} rad"
+            return error_code(MoveItErrorCodes.SUCCESS, f"{result.message} from the {answer.source}, verified in scene "
+                                                        f"{answer.scene_version}; best: {errors}")
         return error_code(MoveItErrorCodes.NO_IK_SOLUTION, f"no IK solution ({result.status.value}): {result.message}")
 
     def _wait_for(self, ticket: Ticket | TuneJob, add_callback) -> Future:
@@ -331,9 +365,10 @@ class IKServerNode(Node):
                 raise RequestError(MoveItErrorCodes.INVALID_LINK_NAME, "only one IK link (the tip) is supported")
             pose = ik.pose_stamped_vector[0] if ik.pose_stamped_vector else ik.pose_stamped
             target = self._target(pose.header.frame_id, pose.pose.position)
+            rotation = None if self.position_only_ik else self._rotation(pose.pose.orientation)
             seed = self._seed(ik.robot_state.joint_state)
             answer = await self._solve(target, 1, self._timeout(ik.timeout), received,
-                                       avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed)
+                                       avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed, rotation=rotation)
             response.error_code = self._answer_code(answer)
             if answer.ok:
                 response.solution.joint_state = joint_state(self.robot.spec.joint_names, answer.result.solutions[0], self.get_clock().now().to_msg())
@@ -351,9 +386,10 @@ class IKServerNode(Node):
             if n < 1 or n > limit:
                 raise RequestError(MoveItErrorCodes.FAILURE, f"num_solutions must be in [1, {limit}] (max_solutions), got {n}")
             target = self._target(request.target.header.frame_id, request.target.point)
+            rotation = self._rotation(request.orientation) if request.full_pose else None
             seed = self._seed(request.seed.joint_state)
             answer = await self._solve(target, n, self._timeout(request.timeout), received, avoid_collisions=request.avoid_collisions,
-                                       use_tuned=request.use_tuned, seed_q=seed, raw_check=16)
+                                       use_tuned=request.use_tuned, seed_q=seed, raw_check=16, rotation=rotation)
             response.scene_version = answer.scene_version
             code = self._answer_code(answer)
             if answer.result is not None:
@@ -361,6 +397,8 @@ class IKServerNode(Node):
                 stamp = self.get_clock().now().to_msg()
                 response.solutions = [joint_state(self.robot.spec.joint_names, q, stamp) for q in result.solutions]
                 response.position_errors = [float(e) for e in result.errors]
+                if result.orientation_errors is not None:
+                    response.orientation_errors = [float(e) for e in result.orientation_errors]
                 s = result.stats
                 code.message += (f" [sampled {s.get('sampled', 0)}, raw answers {s.get('raw_answers', 0)}/"
                                  f"{s.get('raw_checked', 0)}, converged {s.get('converged', 0)}, checked {s.get('checked', 0)}, "
@@ -399,18 +437,26 @@ class IKServerNode(Node):
 
     # ---- tuning ------------------------------------------------------------------------------
     def _on_goal(self, msg: PointStamped) -> None:
+        self._submit_goal("~/goal", lambda: (self._target(msg.header.frame_id, msg.point), None))
+
+    def _on_pose_goal(self, msg: PoseStamped) -> None:
+        self._submit_goal("~/pose_goal", lambda: (self._target(msg.header.frame_id, msg.pose.position),
+                                                  self._rotation(msg.pose.orientation)))
+
+    def _submit_goal(self, topic: str, parse) -> None:
         try:
-            target = self._target(msg.header.frame_id, msg.point)
-            self.service.submit_goal(target, on_done=self._publish_goal_solutions)
+            target, rotation = parse()
+            self.service.submit_goal(target, on_done=self._publish_goal_solutions, rotation=rotation)
         except (RequestError, MaceError) as error:
             self.rejected_messages += 1
-            self.get_logger().warning(f"rejected ~/goal #{self.rejected_messages}: {error}")
+            self.get_logger().warning(f"rejected {topic} #{self.rejected_messages}: {error}")
 
     def _publish_goal_solutions(self, job: TuneJob) -> None:
         """Runs in the tuning thread when a goal job ends; it may block there on the solve."""
         if job.result is None or job.cancelled or not job.result.cached:
             return  # superseded, or the scene changed meanwhile: the re-tune will publish
-        answer = self.service.solve(job.target, self.service.config.goal_solutions, self.service.config.default_timeout_s * 5)
+        answer = self.service.solve(job.target, self.service.config.goal_solutions, self.service.config.default_timeout_s * 5,
+                                    rotation=job.rotation)
         if answer.result is None or answer.scene_version != job.scene_version:
             return
         msg = IKSolutions()
@@ -419,19 +465,23 @@ class IKServerNode(Node):
         msg.target = Point(x=float(job.target[0]), y=float(job.target[1]), z=float(job.target[2]))
         msg.solutions = [joint_state(self.robot.spec.joint_names, q) for q in answer.result.solutions]
         msg.position_errors = [float(e) for e in answer.result.errors]
+        if job.rotation is not None:
+            msg.full_pose, msg.orientation = True, rotation_to_msg(job.rotation)
+            msg.orientation_errors = [float(e) for e in answer.result.orientation_errors]
         msg.success_rate = float(job.result.success_rate)
         msg.scene_version = answer.scene_version
         self.solutions_pub.publish(msg)
         self._publish_markers(answer.result.solutions)
 
-    def _tune_request(self, goal: Tune.Goal) -> tuple[torch.Tensor, TunerConfig]:
+    def _tune_request(self, goal: Tune.Goal) -> tuple[torch.Tensor, torch.Tensor | None, TunerConfig]:
         target = self._target(goal.target.header.frame_id, goal.target.point)
+        rotation = self._rotation(goal.orientation) if goal.full_pose else None
         budget = duration_to_seconds(goal.time_budget)
         try:
             config = self.service.tuner_config(budget, goal.max_iterations, goal.target_success_rate)
         except InvalidInputError as error:
             raise RequestError(MoveItErrorCodes.FAILURE, str(error)) from None
-        return target, config
+        return target, rotation, config
 
     def _feedback(self, goal_handle):
         """The job's progress callback: it holds the goal handle only, never the job."""
@@ -456,8 +506,8 @@ class IKServerNode(Node):
         result = Tune.Result()
         key = bytes(goal_handle.goal_id.uuid)
         try:
-            target, config = self._tune_request(goal_handle.request)
-            job = TuneJob(target, config, "action", on_progress=self._feedback(goal_handle))
+            target, rotation, config = self._tune_request(goal_handle.request)
+            job = TuneJob(target, config, "action", rotation=rotation, on_progress=self._feedback(goal_handle))
             with self._jobs_lock:
                 self._action_jobs[key] = job
             self.service.submit(job)

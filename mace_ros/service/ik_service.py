@@ -60,6 +60,8 @@ class ServiceConfig:
     max_batch: int = 8  # requests solved together (continuous batching in BatchSolver)
     # What a tune optimises: "refined" (samples that refine into valid exact answers) or "paper" (Table 1's).
     tuning_score: str = "refined"
+    # Pose-conditioned posteriors move far on a step that suits position ones: tunes for a full pose use this rate.
+    pose_learning_rate: float = 1e-4
 
     def validate(self) -> None:
         checks = [
@@ -73,6 +75,7 @@ class ServiceConfig:
             (1 <= self.max_batch <= 256, "max_batch must be in [1, 256]"),
             (self.default_time_budget_s > 0, "mace.default_time_budget must be > 0"),
             (0 <= self.default_target_success_rate <= 1, "mace.default_target_success_rate must be in [0, 1]"),
+            (self.pose_learning_rate > 0, "mace.pose_learning_rate must be > 0"),
         ]
         for ok, message in checks:
             if not ok:
@@ -89,6 +92,7 @@ class IKRequest:
     use_tuned: bool
     seed_q: torch.Tensor | None
     raw_check: int
+    rotation: torch.Tensor | None  # (3, 3) target orientation: a full-pose request; None: position only
 
 
 @dataclass(frozen=True)
@@ -133,6 +137,7 @@ class TuneJob:
     target: torch.Tensor
     config: TunerConfig
     source: str  # "action" or "goal"
+    rotation: torch.Tensor | None = None  # (3, 3): tune for the full pose
     on_progress: Callable[[Progress], None] | None = None
     on_done: Callable[["TuneJob"], None] | None = None
     scene_version: int = -1
@@ -174,11 +179,15 @@ class Posterior:
 
 
 class IKService:
-    def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, config: ServiceConfig = ServiceConfig()):
+    def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, config: ServiceConfig = ServiceConfig(),
+                 pose_prior: AutoregressiveGMM | None = None):
+        """`pose_prior` draws full-pose requests' candidates and is what their tunes start from; without
+        one, full-pose requests are served from the position prior (far fewer answers)."""
         config.validate()
         self.world = world
         self.robot = world.robot
         self.prior = prior
+        self.pose_prior = pose_prior
         self.config = config  # replaced whole by `reconfigure`; each request reads it once
         self._cache: OrderedDict[tuple, Posterior] = OrderedDict()
         self._cache_lock = threading.Lock()
@@ -192,7 +201,7 @@ class IKService:
         self.scene_listeners: list[Callable[[int], None]] = []
         self._overrun = 0.0  # how far past its deadline the solver last ran, decaying (see _answered)
         self._solve_time = config.min_solve_s  # running mean of successful solves' durations (see _answered)
-        self._solver = BatchSolver(world, prior, config.solve)
+        self._solver = BatchSolver(world, prior, config.solve, pose_prior=pose_prior)
         self._tuning_checker = world.exact_checker()  # the tuner's exact checks never wait for the solver's
         self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
         self.scheduler = DeadlineScheduler(self._step, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch)
@@ -245,24 +254,26 @@ class IKService:
             retune = goal is not None and goal.state is not JobState.QUEUED and not goal.cancel_requested
         if retune:
             # What the last goal's posterior depended on changed: tune it again for the new scene.
-            self.submit_goal(goal.target, on_done=self._goal_on_done)
+            self.submit_goal(goal.target, on_done=self._goal_on_done, rotation=goal.rotation)
 
     # ---- cache -------------------------------------------------------------------------------
-    def _key(self, target: torch.Tensor, version: int) -> tuple:
+    def _key(self, target: torch.Tensor, version: int, rotation: torch.Tensor | None = None) -> tuple:
+        """Targets within `target_resolution` (and rotations within as many radians, about) share a key."""
         r = self.config.target_resolution
-        return (version, *(round(float(v) / r) for v in target))
+        turn = () if rotation is None else tuple(round(float(v) / r) for v in rotation.reshape(-1))
+        return (version, *(round(float(v) / r) for v in target), *turn)
 
-    def posterior_for(self, target: torch.Tensor, version: int | None = None) -> Posterior | None:
-        key = self._key(target, self.world.version if version is None else version)
+    def posterior_for(self, target: torch.Tensor, version: int | None = None, rotation: torch.Tensor | None = None) -> Posterior | None:
+        key = self._key(target, self.world.version if version is None else version, rotation)
         with self._cache_lock:
             post = self._cache.get(key)
             if post is not None:
                 self._cache.move_to_end(key)
             return post
 
-    def _store(self, target: torch.Tensor, post: Posterior) -> None:
+    def _store(self, target: torch.Tensor, rotation: torch.Tensor | None, post: Posterior) -> None:
         with self._cache_lock:
-            self._cache[self._key(target, post.scene_version)] = post
+            self._cache[self._key(target, post.scene_version, rotation)] = post
             while len(self._cache) > self.config.cache_size:
                 self._cache.popitem(last=False)
 
@@ -277,11 +288,13 @@ class IKService:
         seed_q: torch.Tensor | None = None,
         raw_check: int = 0,
         received: float | None = None,
+        rotation: torch.Tensor | None = None,
     ) -> Ticket:
         """Queue a request; its ticket's outcome is an `Answer`, there by `received + timeout`.
 
         `received` (`time.monotonic()`) is when the request arrived; the timeout counts from then.
-        Malformed requests raise InvalidInputError here, before they take a place in the queue.
+        `rotation` (3, 3), a rotation matrix the edge made from the request's quaternion, asks for the
+        full pose. Malformed requests raise InvalidInputError here, before they take a place in the queue.
         """
         target = self.robot.as_point(target)
         config = self.config
@@ -293,7 +306,7 @@ class IKService:
         start = time.monotonic() if received is None else received
         # Keep a little of the timeout for the answer's trip back (serialisation, DDS).
         deadline = start + timeout - min(config.response_margin_s, 0.1 * timeout)
-        request = IKRequest(target, n_solutions, avoid_collisions, use_tuned, seed_q, raw_check)
+        request = IKRequest(target, n_solutions, avoid_collisions, use_tuned, seed_q, raw_check, rotation)
         return self.scheduler.submit(request, deadline)
 
     def solve(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, **options) -> Answer:
@@ -316,11 +329,11 @@ class IKService:
                                                     f"({(ticket.deadline - now) * 1000:.0f} ms)"))
                 continue
             r: IKRequest = ticket.payload
-            post = self.posterior_for(r.target) if r.use_tuned and r.avoid_collisions else None
+            post = self.posterior_for(r.target, rotation=r.rotation) if r.use_tuned and r.avoid_collisions else None
             source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
             model = post.model if post is not None else None
             budget = max(1e-3, ticket.deadline - now - guard)
-            request = SolveRequest(r.target, r.n_solutions, budget, r.seed_q, model, r.avoid_collisions, r.raw_check)
+            request = SolveRequest(r.target, r.n_solutions, budget, r.seed_q, model, r.avoid_collisions, r.raw_check, r.rotation)
             try:
                 self._solver.admit(request, on_done=lambda result, t=ticket, src=source, b=budget: self._answered(t, src, b, result))
             except Exception as error:  # a bug must cost this answer, not the worker
@@ -406,9 +419,10 @@ class IKService:
             self._enqueue(job)
         return job
 
-    def submit_goal(self, target: torch.Tensor, on_done: Callable[[TuneJob], None] | None = None) -> TuneJob:
+    def submit_goal(self, target: torch.Tensor, on_done: Callable[[TuneJob], None] | None = None,
+                    rotation: torch.Tensor | None = None) -> TuneJob:
         """A ~/goal job: default budget and rate; supersedes (cancels) the previous goal job."""
-        job = TuneJob(self.check_reachable(target), self.tuner_config(), "goal", on_done=on_done)
+        job = TuneJob(self.check_reachable(target), self.tuner_config(), "goal", on_done=on_done, rotation=rotation)
         with self._jobs_cv:
             previous, self._latest_goal, self._goal_on_done = self._latest_goal, job, on_done
             dropped = previous is not None and self._cancel_locked(previous)
@@ -477,12 +491,13 @@ class IKService:
             self._finish(job)
 
     def _tune(self, job: TuneJob) -> None:
-        tuner = MaceTuner(job.config)
+        pose = job.rotation is not None
+        tuner = MaceTuner(replace(job.config, lr=self.config.pose_learning_rate) if pose else job.config)
         with self._jobs_cv:
             job._tuner = tuner
             if job.cancel_requested:
                 tuner.cancel()
-        model = TargetConditioned(self.prior, job.target)
+        model = TargetConditioned(self.pose_prior if pose and self.pose_prior is not None else self.prior, job.target, job.rotation)
         stop = job._cancel
 
         def pause() -> None:
@@ -490,11 +505,11 @@ class IKService:
             self.scheduler.wait_idle(stop)
 
         extra = {"pause": pause, "checker": self._tuning_checker} if self.config.tuning_score == "refined" else {}
-        score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target, **extra)
+        score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target, job.rotation, **extra)
         result = tuner.tune(model, score, job.on_progress, pause=pause)
         cached = not result.cancelled and job.scene_version == self.world.version
         if cached:
-            self._store(job.target, Posterior(result.model, job.scene_version, result.success_rate, result.mean_score))
+            self._store(job.target, job.rotation, Posterior(result.model, job.scene_version, result.success_rate, result.mean_score))
         job.result = TuneSummary(result.iterations, result.elapsed_s, result.success_rate, result.mean_score,
                                  result.reached_target, result.cancelled, cached)
 
