@@ -128,6 +128,13 @@ def judge(oracle: Oracle, q: np.ndarray, position: np.ndarray, orientation: np.n
     return oracle.valid_pose_one(q, position, orientation, tol=TOLERANCE, angle_tol=ANGLE_TOLERANCE)
 
 
+def _why(valid: bool, round_trip_s: float, budget_s: float, code) -> str:
+    """Why a node call is not a success within the budget ('' when it is), for the report."""
+    if not valid:
+        return f"{code.val}: {code.message}"
+    return f"valid but over the budget ({round_trip_s * 1e3:.0f} ms)" if round_trip_s > budget_s else ""
+
+
 def distinct(configs: list[np.ndarray]) -> int:
     kept: list[np.ndarray] = []
     for q in configs:
@@ -227,7 +234,7 @@ def bench_scene(name: str, settings: PoseBenchSettings, world, client=None, data
                 claimed = r.error_code.val == SUCCESS
                 valid = claimed and judge(oracle, _arm_config(r.solution.joint_state), position, orientation)
                 tallies["node compute_ik"].add(valid and rt <= budget, rt, None, int(claimed), int(claimed and not valid),
-                                               "" if valid else f"{r.error_code.val}: {r.error_code.message}")
+                                               _why(valid, rt, budget, r.error_code))
                 start = time.perf_counter()
                 r = client.sample_ik(position.tolist(), num_solutions=settings.sample_n, timeout=budget, orientation=quat)
                 rt = time.perf_counter() - start
@@ -237,7 +244,7 @@ def bench_scene(name: str, settings: PoseBenchSettings, world, client=None, data
                 n_distinct = distinct(ok) if rt <= budget else 0
                 tallies[f"node sample_ik {settings.sample_n}"].add(
                     n_distinct > 0, rt, n_distinct, len(configs), len(configs) - len(ok),
-                    "" if ok else f"{r.error_code.val}: {r.error_code.message}")
+                    _why(bool(ok), rt, budget, r.error_code))
             target = torch.as_tensor(position, dtype=world.robot.dtype)
             judge_peer(dls.solve_pose(target, orientation, budget, generator), oracle, position, orientation, budget,
                        tallies["peer 6-D DLS"])
