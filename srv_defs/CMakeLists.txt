@@ -8,18 +8,14 @@ find_package(geometry_msgs REQUIRED)
 find_package(sensor_msgs REQUIRED)
 find_package(shape_msgs REQUIRED)
 find_package(std_msgs REQUIRED)
+find_package(moveit_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
-  "msg/MoveItErrorCodes.msg"
-  "msg/RobotState.msg"
-  "msg/PositionIKRequest.msg"
-  "msg/CollisionObject.msg"
   "msg/IKSolutions.msg"
-  "srv/GetPositionIK.srv"
   "srv/ApplyCollisionObjects.srv"
   "srv/SampleIK.srv"
   "action/Tune.action"
-  DEPENDENCIES builtin_interfaces geometry_msgs sensor_msgs shape_msgs std_msgs
+  DEPENDENCIES builtin_interfaces geometry_msgs moveit_msgs sensor_msgs shape_msgs std_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

@@ -3,7 +3,7 @@
 <package format="3">
   <name>mace_ros_interfaces</name>
   <version>0.1.0</version>
-  <description>Messages, services and the tuning action of the mace_ros IK server (MoveIt-compatible names).</description>
+  <description>The mace_ros IK server's extensions to MoveIt's interfaces (SampleIK, ApplyCollisionObjects, IKSolutions, Tune), built on moveit_msgs types.</description>
   <maintainer email="dev@mace-ros.invalid">mace_ros developers</maintainer>
   <license>Apache-2.0</license>
 
@@ -12,6 +12,7 @@
 
   <depend>builtin_interfaces</depend>
   <depend>geometry_msgs</depend>
+  <depend>moveit_msgs</depend>
   <depend>sensor_msgs</depend>
   <depend>shape_msgs</depend>
   <depend>std_msgs</depend>

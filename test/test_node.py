@@ -25,7 +25,7 @@ from mace_ros.bench.scenes import load_scene
 from mace_ros.paths import executable
 from mace_ros.ros.client import ServerProcess, box_object, running_server, scene_objects
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
-from mace_ros_interfaces.msg import CollisionObject, MoveItErrorCodes
+from moveit_msgs.msg import CollisionObject, MoveItErrorCodes
 
 pytestmark = pytest.mark.timeout(300)
 PADDING = 0.01

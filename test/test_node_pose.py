@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from mace_ros.bench.oracle import ARM_JOINTS, Oracle
 from mace_ros.bench.scenes import load_scene
 from mace_ros.ros.client import running_server, scene_objects
-from mace_ros_interfaces.msg import MoveItErrorCodes
+from moveit_msgs.msg import MoveItErrorCodes
 from test_node import set_parameters, wait_for
 
 pytestmark = pytest.mark.timeout(300)

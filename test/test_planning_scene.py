@@ -20,7 +20,7 @@ from shape_msgs.msg import Mesh, MeshTriangle, Plane, SolidPrimitive
 from mace_ros.errors import InvalidInputError, UnknownFrameError, UnknownObjectError
 from mace_ros.ros.conversions import pose_to_msg
 from mace_ros.ros.planning_scene import (
-    apply_planning_scene, edits_from_attached_collision_object, edits_from_planning_scene, planning_scene_from,
+    edits_from_attached_collision_object, edits_from_planning_scene, planning_scene_from,
 )
 from mace_ros.world.collision import CollisionWorld, DetachObject
 from mace_ros.world.shapes import Pose, Primitive
@@ -85,7 +85,7 @@ def world(shared_world):
 
 
 def _apply(world, msg, **options) -> int:
-    return apply_planning_scene(world, msg, **options)
+    return world.apply(edits_from_planning_scene(msg, world.scene, world.robot, padding=world.padding, **options))
 
 
 def test_a_diff_adds_appends_moves_and_removes_world_objects(world):

@@ -30,7 +30,8 @@ from rosidl_parser.definition import AbstractNestedType, NamespacedType
 
 from mace_ros.bench.oracle import Oracle
 from mace_ros.ros.client import IKClient, running_server
-from mace_ros_interfaces.msg import IKSolutions, MoveItErrorCodes
+from mace_ros_interfaces.msg import IKSolutions
+from moveit_msgs.msg import MoveItErrorCodes
 
 pytestmark = pytest.mark.timeout(120)
 README = Path(__file__).resolve().parent.parent / "README.md"
@@ -257,8 +258,8 @@ def test_every_readme_ros2_line_is_covered():
 
 def test_cli_byte_semantics():
     """Why the README writes `operation: !!binary AQ==`: the CLI turns YAML `1` into bytes(1) == b'\\x00' (ADD)."""
-    _, plain = cli_message("mace_ros_interfaces/msg/CollisionObject", "{operation: 1}")
-    _, binary = cli_message("mace_ros_interfaces/msg/CollisionObject", "{operation: !!binary AQ==}")
+    _, plain = cli_message("moveit_msgs/msg/CollisionObject", "{operation: 1}")
+    _, binary = cli_message("moveit_msgs/msg/CollisionObject", "{operation: !!binary AQ==}")
     assert plain.operation == b"\x00" and binary.operation == b"\x01"
 
 

@@ -4,5 +4,6 @@
 set -euo pipefail
 source "$(dirname "$0")/ament_build.sh"
 ament_venv "${1:-.venv}"
-ament_build "$root/srv_defs" "$root/build/srv_defs"
+# The caller's ament prefixes too: a real moveit_msgs there (the subset then is not built) must be found.
+ament_build "$root/srv_defs" "$root/build/srv_defs" "${AMENT_PREFIX_PATH:-}"
 echo "mace_ros_interfaces installed into $venv"

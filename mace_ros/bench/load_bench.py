@@ -28,7 +28,7 @@ from mace_ros.bench.oracle import Oracle
 from mace_ros.bench.scenes import load_scene
 from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, box_object, scene_objects
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
-from mace_ros_interfaces.msg import MoveItErrorCodes
+from moveit_msgs.msg import MoveItErrorCodes
 
 LATE_S = 0.02  # an answer later than its timeout + this counts as a timeout (the bound)
 NO_REPLY_S = 2.0  # the client gives up after this

@@ -29,8 +29,10 @@ from std_srvs.srv import Trigger
 
 from mace_ros.paths import executable
 from mace_ros_interfaces.action import Tune
-from mace_ros_interfaces.msg import CollisionObject, IKSolutions
-from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIK, SampleIK
+from mace_ros_interfaces.msg import IKSolutions
+from mace_ros_interfaces.srv import ApplyCollisionObjects, SampleIK
+from moveit_msgs.msg import CollisionObject
+from moveit_msgs.srv import GetPositionIK
 
 
 # Node arguments for clients that ask compute_ik for positions (the paper's mode; KDL's parameter name).

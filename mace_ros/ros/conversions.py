@@ -16,7 +16,7 @@ from mace_ros.errors import InvalidInputError
 from mace_ros.world.collision import AddObject, AppendObject, Edit, MoveObject, RemoveObject
 from mace_ros.world.rotation import as_quaternion, as_rotation_matrix
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, TriangleMesh
-from mace_ros_interfaces.msg import CollisionObject
+from moveit_msgs.msg import CollisionObject
 
 PRIMITIVE_KINDS = {SolidPrimitive.BOX: "box", SolidPrimitive.SPHERE: "sphere", SolidPrimitive.CYLINDER: "cylinder", SolidPrimitive.CONE: "cone"}
 

@@ -32,14 +32,13 @@ from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from mace_ros.errors import InvalidInputError, MaceError, UnknownFrameError, UnknownObjectError
+from mace_ros.errors import InvalidInputError, MaceError, UnknownFrameError
 from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace import Progress, TunerConfig
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR, portable
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.ros.conversions import (
     duration_to_seconds,
-    edit_from_msg,
     joint_state,
     rotation_from_msg,
     rotation_to_msg,
@@ -58,8 +57,17 @@ from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
 from mace_ros.world.shapes import Primitive
 from mace_ros_interfaces.action import Tune
-from mace_ros_interfaces.msg import CollisionObject, IKSolutions, MoveItErrorCodes
-from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIK, SampleIK
+from mace_ros.ros.planning_scene import (
+    ALL_COMPONENTS,
+    edits_from_attached_collision_object,
+    edits_from_planning_scene,
+    planning_scene_from,
+)
+from mace_ros_interfaces.msg import IKSolutions
+from mace_ros_interfaces.srv import ApplyCollisionObjects, SampleIK
+from moveit_msgs.msg import AttachedCollisionObject, CollisionObject, MoveItErrorCodes, PlanningScene, PlanningSceneComponents
+from moveit_msgs.srv import ApplyPlanningScene, GetPlanningScene, GetPositionIK
+from sensor_msgs.msg import JointState
 
 SOURCE = "mace_ik_server"
 
@@ -73,6 +81,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "pose_prior_checkpoint": ("", "the pose prior is loaded once"),
     "prior_precision": ("auto", "the prior's layers are cast once"),
     "device": ("cpu", "every tensor and model lives on it"),
+    "follow_move_group": (False, "the scene's topics and services are chosen at launch"),
     "torch_threads": (2, ""),
     "position_tolerance": (0.001, ""),
     "orientation_tolerance": (0.01, ""),
@@ -187,6 +196,8 @@ class IKServerNode(Node):
         self.service = IKService(world, prior, settings.service, pose_prior=pose_prior)
         self._apply(settings)
         self.rejected_messages = 0
+        self._current_q: tuple[float, ...] | None = None  # the arm's joints from joint_states, for attach/detach
+        self._scene_messages = 0  # PlanningScene messages applied from the topic
         self._action_jobs: dict[bytes, TuneJob] = {}  # goal id -> job, for cancel requests
         self._jobs_lock = threading.Lock()
         self._warm_up()
@@ -194,12 +205,24 @@ class IKServerNode(Node):
         reliable_latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.solutions_pub = self.create_publisher(IKSolutions, "~/solutions", reliable_latched)
         self.markers_pub = self.create_publisher(MarkerArray, "~/markers", reliable_latched)
+        # Scene edits are planned against the latest scene: one mutually exclusive group serialises them.
         scene_group = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(
-            CollisionObject, "collision_object", self._on_collision_object,
-            QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE),
-            callback_group=scene_group,
-        )
+        scene_qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        self.create_subscription(CollisionObject, "collision_object", self._on_collision_object, scene_qos, callback_group=scene_group)
+        self.create_subscription(AttachedCollisionObject, "attached_collision_object", self._on_attached_object, scene_qos,
+                                 callback_group=scene_group)
+        # Standalone, planners send diffs on planning_scene (as to move_group); following a move_group,
+        # its monitored_planning_scene (full scenes and diffs) is the truth, and its services are its own.
+        follow = p["follow_move_group"]
+        self.create_subscription(PlanningScene, "monitored_planning_scene" if follow else "planning_scene", self._on_planning_scene,
+                                 scene_qos, callback_group=scene_group)
+        self.create_subscription(JointState, "joint_states", self._on_joint_states, 10, callback_group=MutuallyExclusiveCallbackGroup())
+        if follow:
+            self._fetch_client = self.create_client(GetPlanningScene, "get_planning_scene", callback_group=scene_group)
+            self._fetch_timer = self.create_timer(0.5, self._fetch_scene, callback_group=scene_group)
+        else:
+            self.create_service(GetPlanningScene, "get_planning_scene", self._get_planning_scene, callback_group=scene_group)
+            self.create_service(ApplyPlanningScene, "apply_planning_scene", self._apply_planning_scene, callback_group=scene_group)
         goals = MutuallyExclusiveCallbackGroup()
         self.create_subscription(PointStamped, "~/goal", self._on_goal, 10, callback_group=goals)
         self.create_subscription(PoseStamped, "~/pose_goal", self._on_pose_goal, 10, callback_group=goals)
@@ -366,6 +389,13 @@ class IKServerNode(Node):
             pose = ik.pose_stamped_vector[0] if ik.pose_stamped_vector else ik.pose_stamped
             target = self._target(pose.header.frame_id, pose.pose.position)
             rotation = None if self.position_only_ik else self._rotation(pose.pose.orientation)
+            c = ik.constraints
+            if c.joint_constraints or c.position_constraints or c.orientation_constraints or c.visibility_constraints:
+                raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, "ik_request.constraints are not supported: this server "
+                                   "solves the pose within position_tolerance and orientation_tolerance (leave constraints empty)")
+            if ik.robot_state.attached_collision_objects:
+                raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, "robot_state.attached_collision_objects are not taken per "
+                                   "request: attach objects through planning_scene, attached_collision_object or apply_planning_scene")
             seed = self._seed(ik.robot_state.joint_state)
             answer = await self._solve(target, 1, self._timeout(ik.timeout), received,
                                        avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed, rotation=rotation)
@@ -410,17 +440,42 @@ class IKServerNode(Node):
             response.error_code = error_code(MoveItErrorCodes.FAILURE, str(error))
         return response
 
-    def _edits(self, objects) -> list:
-        return [edit_from_msg(o, self._to_base) for o in objects]
+    def _scene_edits(self, scene: PlanningScene) -> list:
+        """A PlanningScene (full or diff) as one batch of edits, with MoveIt's semantics (planning_scene.py)."""
+        return edits_from_planning_scene(scene, self.service.world.scene, self.robot, frame_to_base=self._to_base,
+                                         current_q=self._current_q, padding=self.service.world.padding)
+
+    @staticmethod
+    def _diff(objects) -> PlanningScene:
+        scene = PlanningScene(is_diff=True)
+        scene.robot_state.is_diff = True
+        scene.world.collision_objects = list(objects)
+        return scene
 
     def _apply_objects(self, request: ApplyCollisionObjects.Request, response: ApplyCollisionObjects.Response):
         try:
-            version = self.service.apply(self._edits(request.objects))
+            version = self.service.apply(self._scene_edits(self._diff(request.objects)))
             response.success, response.message = True, f"applied {len(request.objects)} objects"
-        except (InvalidInputError, UnknownObjectError) as error:
+        except MaceError as error:
             version = self.service.scene_version
             response.success, response.message = False, f"nothing applied: {error}"
         response.scene_version = version
+        return response
+
+    def _apply_planning_scene(self, request: ApplyPlanningScene.Request, response: ApplyPlanningScene.Response):
+        """MoveIt's apply_planning_scene: the diff (or full scene) is in effect for every request after the answer."""
+        try:
+            version = self.service.apply(self._scene_edits(request.scene))
+            response.success = True
+            self.get_logger().debug(f"apply_planning_scene: scene version {version}")
+        except MaceError as error:
+            response.success = False
+            self.get_logger().warning(f"apply_planning_scene refused, nothing applied: {error}")
+        return response
+
+    def _get_planning_scene(self, request: GetPlanningScene.Request, response: GetPlanningScene.Response):
+        response.scene = planning_scene_from(self.service.world.scene, self.robot, request.components, q=self._current_q,
+                                             padding=self.service.world.padding)
         return response
 
     def _clear(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
@@ -428,12 +483,53 @@ class IKServerNode(Node):
         response.success, response.message = True, f"scene cleared (version {version})"
         return response
 
-    def _on_collision_object(self, msg: CollisionObject) -> None:
+    def _apply_message(self, topic: str, build) -> bool:
+        """Apply what a topic message asks for, or log why not (nothing changes then)."""
         try:
-            self.service.apply(self._edits([msg]))
-        except (InvalidInputError, UnknownObjectError) as error:
+            self.service.apply(build())
+            return True
+        except MaceError as error:
             self.rejected_messages += 1
-            self.get_logger().warning(f"rejected collision_object #{self.rejected_messages} ({msg.id!r}): {error}")
+            self.get_logger().warning(f"rejected {topic} message #{self.rejected_messages}: {error}")
+            return False
+
+    def _on_collision_object(self, msg: CollisionObject) -> None:
+        self._apply_message(f"collision_object ({msg.id!r})", lambda: self._scene_edits(self._diff([msg])))
+
+    def _on_attached_object(self, msg: AttachedCollisionObject) -> None:
+        self._apply_message(f"attached_collision_object ({msg.object.id!r})", lambda: edits_from_attached_collision_object(
+            msg, self.service.world.scene, self.robot, q=self._current_q, frame_to_base=self._to_base))
+
+    def _on_planning_scene(self, msg: PlanningScene) -> None:
+        if self._apply_message("planning scene", lambda: self._scene_edits(msg)):
+            self._scene_messages += 1
+
+    def _on_joint_states(self, msg: JointState) -> None:
+        values = dict(zip(msg.name, msg.position))
+        q = [values.get(name) for name in self.robot.spec.joint_names]
+        if all(v is not None and math.isfinite(v) for v in q):
+            self._current_q = tuple(float(v) for v in q)
+
+    def _fetch_scene(self) -> None:
+        """Following a move_group: take its current scene once it offers get_planning_scene (unless its
+        monitored_planning_scene has already said more)."""
+        if self._scene_messages:
+            self._fetch_timer.cancel()
+            return
+        if not self._fetch_client.service_is_ready():
+            return
+        self._fetch_timer.cancel()
+        request = GetPlanningScene.Request(components=PlanningSceneComponents(components=ALL_COMPONENTS))
+        self._fetch_client.call_async(request).add_done_callback(self._fetched)
+
+    def _fetched(self, future) -> None:
+        if self._scene_messages or future.result() is None:
+            return
+        scene = future.result().scene
+        scene.is_diff = False
+        if self._apply_message("get_planning_scene answer", lambda: self._scene_edits(scene)):
+            self.get_logger().info(f"took move_group's scene: {len(scene.world.collision_objects)} world objects, "
+                                   f"{len(scene.robot_state.attached_collision_objects)} attached")
 
     # ---- tuning ------------------------------------------------------------------------------
     def _on_goal(self, msg: PointStamped) -> None:

@@ -56,7 +56,7 @@ from shape_msgs.msg import Mesh, MeshTriangle, SolidPrimitive
 from mace_ros.errors import InvalidInputError, UnknownFrameError, UnknownObjectError
 from mace_ros.ros.conversions import PRIMITIVE_KINDS, edit_from_msg, pose_to_msg
 from mace_ros.world.collision import (
-    AddObject, AppendObject, AttachObject, AttachWorldObject, CollisionWorld, DetachObject, Edit, MoveObject,
+    AddObject, AppendObject, AttachObject, AttachWorldObject, DetachObject, Edit, MoveObject,
     RemoveObject, Scene, plan_edits,
 )
 from mace_ros.world.robot import RobotModel
@@ -345,13 +345,6 @@ def edits_from_attached_collision_object(
     plan = _Plan(current, robot, None if q is None else tuple(float(v) for v in q), frame_to_base)
     _where("attached collision object", lambda: plan.attached_object(msg, True))
     return plan.edits
-
-
-def apply_planning_scene(world: CollisionWorld, msg: PlanningScene, **options) -> int:
-    """Apply `msg` to `world` in one batch (all or nothing) and return the new scene version; `options`
-    as for `edits_from_planning_scene`. The caller serialises scene edits, as the batch is planned
-    against the latest scene."""
-    return world.apply(edits_from_planning_scene(msg, world.scene, world.robot, padding=world.padding, **options))
 
 
 # ---- the reverse: get_planning_scene ---------------------------------------------------------------
