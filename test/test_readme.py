@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import array
 import importlib
+import os
 import re
 import shlex
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -30,6 +33,7 @@ from rosidl_parser.definition import AbstractNestedType, NamespacedType
 
 from mace_ros.bench.oracle import Oracle
 from mace_ros.ros.client import IKClient, running_server
+from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive
 from mace_ros_interfaces.msg import IKSolutions
 from moveit_msgs.msg import MoveItErrorCodes
 
@@ -39,6 +43,7 @@ NODE = "/mace_ik_server"
 SUCCEEDED = 4
 # A point inside the README's wall (a 0.02 x 0.8 x 0.4 box centred at (0.4, 0, 0.2)).
 IN_WALL = (0.4, 0.0, 0.2)
+IN_CRATE = (0.5, -0.4, 0.15)  # the README's planning-scene crate
 HANDLED = {("service", "call"), ("topic", "pub"), ("topic", "echo"), ("action", "send_goal"), ("param", "set"), ("run", None)}
 
 
@@ -343,6 +348,28 @@ def test_readme_ros2_install_lines(server):
             wait_for(lambda: len(received) > before, timeout=30)  # the goal job's verified solutions
             last = received[-1]
             assert len(last.solutions) > 0 and abs(last.target.x - 0.6) < 1e-6  # the node keeps targets in float32
+        elif kind == ("topic", "pub") and name == "/planning_scene":
+            msg = cli.topic_pub(argv[3:])
+            (crate,) = msg.world.collision_objects
+            assert msg.is_diff and crate.id == "crate" and crate.operation == b"\x00"
+            wait_for(lambda: "inside obstacle 'crate'" in client.compute_ik(IN_CRATE, timeout=0.3).error_code.message)
+        elif kind == ("service", "call") and name == "/apply_planning_scene":
+            request, r = cli.service_call(argv[3:])
+            (held,) = request.scene.robot_state.attached_collision_objects
+            assert held.link_name == "panda_hand" and held.object.id == "tool" and r.success
+        elif kind == ("service", "call") and name == "/get_planning_scene":
+            _, r = cli.service_call(argv[3:])
+            assert [o.id for o in r.scene.world.collision_objects] == ["crate"]
+            held = r.scene.robot_state.attached_collision_objects
+            assert [(a.object.id, a.link_name, sorted(a.touch_links)) for a in held] == [("tool", "panda_hand", ["panda_leftfinger", "panda_rightfinger"])]
+            # Answers now keep the crate and the held tool clear: judged with both by the oracle.
+            tool = Obstacle("tool", Pose((0.0, 0.0, 0.15)), (Primitive("box", (0.03, 0.03, 0.2)),))
+            crate = Obstacle("crate", Pose((0.5, -0.4, 0.15)), (Primitive("box", (0.2, 0.2, 0.3)),))
+            oracle = Oracle([crate], attached=[AttachedObject("panda_hand", tool, frozenset(held[0].touch_links))])
+            goal = (0.5, -0.2, 0.5)
+            r = client.compute_ik(goal, timeout=0.5, orientation=(1.0, 0.0, 0.0, 0.0))
+            assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
+            assert oracle.valid_pose_one(list(r.solution.joint_state.position), goal, [1.0, 0.0, 0.0, 0.0])
         elif kind == ("action", "send_goal"):
             goal, accepted, status, result, feedback = cli.action_send_goal(argv[3:])
             assert goal.time_budget.sec == 3 and goal.target_success_rate == 0.95
@@ -353,6 +380,14 @@ def test_readme_ros2_install_lines(server):
         else:
             pytest.fail(f"no check for README line {shlex.join(argv)}")
     assert proc.alive()
+
+
+def test_readme_python_client(server):
+    """The README's Python snippet (a MoveIt client's compute_ik, moveit_msgs only) runs as written."""
+    (snippet,) = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+    out = subprocess.run([sys.executable, "-c", snippet], capture_output=True, text=True, timeout=60, env=dict(os.environ))
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "'panda_joint1':" in out.stdout and "no IK solution" not in out.stdout, out.stdout
 
 
 def test_readme_param_set_lines(server):
