@@ -18,6 +18,7 @@ claim.
 
 from __future__ import annotations
 
+import inspect
 import os
 import platform
 import statistics
@@ -36,6 +37,7 @@ from mace_ros.bench.peers import ANGLE_TOLERANCE, DISTINCT, TOLERANCE, PeerRun, 
 from mace_ros.bench.scenes import Scene, load_scene, region_contains
 
 SUCCESS = 1  # moveit_msgs/MoveItErrorCodes.SUCCESS
+_DLS = inspect.signature(PoseDLSPeer).parameters  # the peer's defaults, for the report
 POSE_SCENES = ("free", "table", "shelf", "shelf3", "side_box")
 DATA_DIR = Path(__file__).resolve().parent / "data"
 
@@ -355,7 +357,7 @@ def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBe
         f"(|log3(R_goalᵀ R)|) <= {ANGLE_TOLERANCE:g} rad by Pinocchio FK, collision-free by the oracle. A false claim is an "
         f"answer a method returned as valid that this judge rejects. Distinct: verified answers more than {DISTINCT} rad "
         f"apart (joint-space L2). {node_text}Peers ({settings.timeout_s:g} s per goal, run in this process): random-restart "
-        f"6-D DLS (torch, batches of 64 seeds, residual = position error and 0.5 x rotation error; the TRAC-IK approach) and "
+        f"6-D DLS (torch, batches of {_DLS['batch'].default} seeds, residual = position error and {_DLS['rotation_scale'].default:g} x rotation error; the TRAC-IK approach) and "
         f"PyBullet `calculateInverseKinematics` with `targetOrientation` from random seeds, both accepting with the node's "
         f"exact check (`CollisionWorld.verify`, padding 0); their time is when they found the first answer, distinct = "
         f"answers found within the budget.\n\n{text}\n"
