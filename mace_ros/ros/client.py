@@ -31,8 +31,8 @@ from mace_ros.paths import executable
 from mace_ros_interfaces.action import Tune
 from mace_ros_interfaces.msg import IKSolutions
 from mace_ros_interfaces.srv import ApplyCollisionObjects, SampleIK
-from moveit_msgs.msg import CollisionObject
-from moveit_msgs.srv import GetPositionIK
+from moveit_msgs.msg import CollisionObject, PlanningScene, PlanningSceneComponents
+from moveit_msgs.srv import ApplyPlanningScene, GetPlanningScene, GetPositionIK
 
 
 # Node arguments for clients that ask compute_ik for positions (the paper's mode; KDL's parameter name).
@@ -78,6 +78,9 @@ class IKClient:
         self.apply_client = self.node.create_client(ApplyCollisionObjects, f"{prefix}/apply_collision_objects")
         self.clear_client = self.node.create_client(Trigger, f"{prefix}/clear_scene")
         self.tune_client = ActionClient(self.node, Tune, f"{prefix}/tune")
+        self.get_scene_client = self.node.create_client(GetPlanningScene, "/get_planning_scene")
+        self.apply_scene_client = self.node.create_client(ApplyPlanningScene, "/apply_planning_scene")
+        self.scene_pub = self.node.create_publisher(PlanningScene, "/planning_scene", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.collision_pub = self.node.create_publisher(CollisionObject, "/collision_object", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         self.goal_pub = self.node.create_publisher(PointStamped, f"{prefix}/goal", 10)
@@ -136,6 +139,13 @@ class IKClient:
 
     def apply(self, objects: Sequence[CollisionObject]) -> ApplyCollisionObjects.Response:
         return self.call(self.apply_client, ApplyCollisionObjects.Request(objects=list(objects)))
+
+    def apply_planning_scene(self, scene: PlanningScene) -> bool:
+        return self.call(self.apply_scene_client, ApplyPlanningScene.Request(scene=scene)).success
+
+    def planning_scene(self, components: int) -> PlanningScene:
+        request = GetPlanningScene.Request(components=PlanningSceneComponents(components=components))
+        return self.call(self.get_scene_client, request).scene
 
     def clear(self) -> Trigger.Response:
         return self.call(self.clear_client, Trigger.Request())

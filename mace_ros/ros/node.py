@@ -221,7 +221,8 @@ class IKServerNode(Node):
             self._fetch_client = self.create_client(GetPlanningScene, "get_planning_scene", callback_group=scene_group)
             self._fetch_timer = self.create_timer(0.5, self._fetch_scene, callback_group=scene_group)
         else:
-            self.create_service(GetPlanningScene, "get_planning_scene", self._get_planning_scene, callback_group=scene_group)
+            # Reads take one published (immutable) scene: they never wait for, nor hold up, an edit.
+            self.create_service(GetPlanningScene, "get_planning_scene", self._get_planning_scene, callback_group=ReentrantCallbackGroup())
             self.create_service(ApplyPlanningScene, "apply_planning_scene", self._apply_planning_scene, callback_group=scene_group)
         goals = MutuallyExclusiveCallbackGroup()
         self.create_subscription(PointStamped, "~/goal", self._on_goal, 10, callback_group=goals)
