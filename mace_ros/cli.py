@@ -107,19 +107,21 @@ def _call(args: argparse.Namespace) -> int:
     client = IKClient(server=args.server, timeout=args.wait)
     try:
         if args.what == "compute_ik":
-            r = client.compute_ik(args.values[:3], timeout=args.timeout)
+            r = client.compute_ik(args.values[:3], timeout=args.timeout, orientation=args.orientation or (0.0, 0.0, 0.0, 1.0))
             print(r.error_code.val, r.error_code.message)
             print(dict(zip(r.solution.joint_state.name, r.solution.joint_state.position)))
             ok = r.error_code.val == 1
         elif args.what == "sample_ik":
-            r = client.sample_ik(args.values[:3], num_solutions=args.n, timeout=args.timeout, use_tuned=True)
+            r = client.sample_ik(args.values[:3], num_solutions=args.n, timeout=args.timeout, use_tuned=True, orientation=args.orientation)
             print(r.error_code.val, r.error_code.message)
-            for js, e in zip(r.solutions, r.position_errors):
-                print(f"  error {e * 1000:.3f} mm: {[round(v, 4) for v in js.position]}")
+            angles = list(r.orientation_errors) or [None] * len(r.solutions)
+            for js, e, a in zip(r.solutions, r.position_errors, angles):
+                turn = f", {a:.4f} rad" if a is not None else ""
+                print(f"  error {e * 1000:.3f} mm{turn}: {[round(v, 4) for v in js.position]}")
             ok = r.error_code.val == 1
         elif args.what == "tune":
             feedback: list = []
-            accepted, status, result = client.tune(args.values[:3], time_budget=args.timeout, feedback=feedback)
+            accepted, status, result = client.tune(args.values[:3], time_budget=args.timeout, feedback=feedback, orientation=args.orientation)
             print("accepted" if accepted else "rejected", status, result.error_code.message if result else "")
             if result:
                 print(f"  success rate {result.success_rate:.3f}, mean score {result.mean_score:.3f}, {result.iterations} iterations")
@@ -202,10 +204,13 @@ def build_parser() -> argparse.ArgumentParser:
                     help="also write <prior>.md from the checkpoint's metadata, this run and the training command given")
     be.set_defaults(func=_bench)
 
-    ca = sub.add_parser("call", help="call a running ik_server (compute_ik/sample_ik/tune X Y Z, add_box SX SY SZ X Y Z, clear)")
+    ca = sub.add_parser("call", help="call a running ik_server (compute_ik/sample_ik/tune X Y Z [--orientation QX QY QZ QW], "
+                                     "add_box SX SY SZ X Y Z, clear)")
     ca.add_argument("what", choices=["compute_ik", "sample_ik", "tune", "add_box", "clear"])
     ca.add_argument("values", nargs="*", type=float)
     ca.add_argument("--n", type=int, default=8, help="solutions for sample_ik")
+    ca.add_argument("--orientation", nargs=4, type=float, metavar=("QX", "QY", "QZ", "QW"), default=None,
+                    help="target orientation: the full pose (compute_ik without it sends the message's default, identity)")
     ca.add_argument("--timeout", type=float, default=0.0, help="request timeout / tuning budget, s (0: the node's default)")
     ca.add_argument("--id", default="box", help="object id for add_box")
     ca.add_argument("--server", default="mace_ik_server")

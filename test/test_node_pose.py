@@ -7,7 +7,11 @@ forward kinematics, and its collisions by the oracle's own meshes.
 
 from __future__ import annotations
 
+import ast
 import math
+import os
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -17,6 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from mace_ros.bench.oracle import ARM_JOINTS, Oracle
 from mace_ros.bench.scenes import load_scene
+from mace_ros.paths import executable
 from mace_ros.ros.client import running_server, scene_objects
 from moveit_msgs.msg import MoveItErrorCodes
 from test_node import set_parameters, wait_for
@@ -176,3 +181,14 @@ def test_pose_goal_topic_publishes_full_pose_solutions(client, free_goals):
     assert (got.inv() * Rotation.from_quat(orientation)).magnitude() < 1e-4
     assert len(msg.solutions) >= 1 and len(msg.orientation_errors) == len(msg.solutions)
     assert all(valid_pose(oracle, js, position, orientation) for js in msg.solutions)
+
+
+def test_bare_machine_client_command_takes_an_orientation(client, free_goals):
+    position, orientation = free_goals[5]
+    exe = executable("mace-ros")
+    command = [str(exe)] if exe is not None else [sys.executable, "-m", "mace_ros.cli"]
+    out = subprocess.run(command + ["call", "compute_ik", *map(str, position), "--orientation", *map(str, orientation), "--timeout", "0.5"],
+                         capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    assert out.returncode == 0, out.stdout + out.stderr
+    answer = ast.literal_eval(out.stdout.strip().splitlines()[-1])
+    assert Oracle().valid_pose_one(np.array([answer[name] for name in ARM_JOINTS]), position, orientation), out.stdout

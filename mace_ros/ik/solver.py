@@ -95,7 +95,7 @@ class SolveRequest:
     seed_q: torch.Tensor | None = None  # (dof,): rank answers by distance to it
     model: TargetConditioned | None = None  # a posterior tuned for this target; None: the prior alone
     avoid_collisions: bool = True
-    raw_check: int = 0  # first-round draws followed through refinement: how many become valid answers
+    raw_check: int = 0  # first draws followed through refinement unscreened: how many become valid answers (of those done in time)
     orientation: torch.Tensor | None = None  # unit quaternion (x, y, z, w) or 3x3 matrix: a full-pose request
 
 
@@ -127,7 +127,6 @@ class _Job:
         self.stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
                       "raw_checked": 0, "raw_answers": 0}
         self.reserve = torch.empty(0, self.prior.dof)  # screened draws waiting for refinement (see BatchSolver._draw)
-        self.raw_pending = 0  # raw draws still being refined: the request waits for their verdicts
         self.result: SolveResult | None = None
 
     @property
@@ -136,7 +135,7 @@ class _Job:
 
     @property
     def open(self) -> bool:
-        return self.result is None and (self.needs_answers or self.raw_pending > 0) and time.perf_counter() < self.deadline
+        return self.result is None and self.needs_answers and time.perf_counter() < self.deadline
 
     @property
     def wanted(self) -> int:
@@ -390,12 +389,11 @@ class BatchSolver:
             picked, job.reserve = ranked[:picks], candidates[ranked[picks:]]
             raw = 0
             if job.stats["rounds"] == 1 and job.request.raw_check:
-                # How good is the model itself? Its first draws, unselected, go through refinement too.
-                raw = min(job.request.raw_check, len(candidates))
+                # How good is the model itself? Its first draws, unselected, go through refinement too
+                # (as many as the request's share; their verdicts count as they finish).
+                raw = min(job.request.raw_check, share, len(candidates))
                 first = torch.arange(raw, device=picked.device)
                 picked = torch.cat([first, picked[~torch.isin(picked, first)]])
-                job.raw_pending = raw
-                job.stats["raw_checked"] = raw
             group.add(job, candidates[picked], raw)
 
     def _iterate(self, group: _Group) -> None:
@@ -472,7 +470,7 @@ def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor,
     """Exact checks for one request's finished candidates: its raw draws all (they measure the model),
     the others lazily, best-ranked first, in chunks, until it has its answers."""
     if raw.any():
-        job.raw_pending -= int(raw.sum())
+        job.stats["raw_checked"] += int(raw.sum())
         picked = raw & converged
         if picked.any():
             valid = torch.from_numpy(world.verify(q[picked], include_world=avoid, scene=scene)).to(q.device)
