@@ -1,6 +1,7 @@
 # Parameters of the mace_ros IK server (`ik_server`). Every one has the same default in code;
 # empty strings mean "the shipped one". All but robot_config, base_link, tip_link, prior_checkpoint,
-# pose_prior_checkpoint, prior_precision and device can be changed while the node runs (`ros2 param set`).
+# pose_prior_checkpoint, prior_precision, device, executor_threads and follow_move_group can be changed
+# while the node runs (`ros2 param set`).
 mace_ik_server:
   ros__parameters:
     robot_config: ""            # robot description extras (config/panda.yaml)
@@ -12,6 +13,8 @@ mace_ik_server:
     prior_precision: auto       # float32 | bfloat16 (hidden layers) | auto: bfloat16 where the CPU/GPU has it natively
     device: cpu                 # or cuda
     torch_threads: 2
+    executor_threads: 16        # IK requests wait for their answers in these (more concurrent requests queue in DDS)
+    follow_move_group: false    # true: follow move_group's monitored_planning_scene and take its scene at start-up
     position_tolerance: 0.001   # m
     orientation_tolerance: 0.01 # rad, for full-pose requests
     position_only_ik: false     # MoveIt's name: true makes compute_ik ignore the pose's orientation

@@ -1,8 +1,10 @@
 """`ik_server`: the rclpy node. A thin adapter from ROS interfaces to `IKService`.
 
-No callback holds an executor thread while it waits: IK requests go to the service's solver thread
-(earliest deadline first) and tune goals to its tuning thread, and the callbacks await the answer as
-coroutines. So scene edits, pings and new requests are taken at once however many wait. Parameters
+IK requests go to the service's solver thread (earliest deadline first); their callbacks wait for the
+answer, blocked (never polling), in one of `executor_threads` executor threads, and every answer comes
+by its deadline. Tune goals go to the tuning thread and their callbacks await the job as coroutines,
+so a long or queued tune holds no thread. Scene edits have a callback group of their own: they are
+taken at once however many requests wait. Parameters
 are validated at launch (one line on stderr, no traceback) and on `ros2 param set`, where they are
 applied when the node can change them live and refused with the reason otherwise.
 """
@@ -82,6 +84,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "prior_precision": ("auto", "the prior's layers are cast once"),
     "device": ("cpu", "every tensor and model lives on it"),
     "follow_move_group": (False, "the scene's topics and services are chosen at launch"),
+    "executor_threads": (16, "the executor is made at launch"),
     "torch_threads": (2, ""),
     "position_tolerance": (0.001, ""),
     "orientation_tolerance": (0.01, ""),
@@ -134,6 +137,7 @@ def settings_from(p: dict[str, Any], base_link: str) -> Settings:
     checks = [
         (p["collision_padding"] >= 0 and math.isfinite(p["collision_padding"]), "collision_padding must be a finite distance >= 0"),
         (p["torch_threads"] >= 1, "torch_threads must be >= 1"),
+        (p["executor_threads"] >= 4, "executor_threads must be >= 4 (IK requests wait in them)"),
         (p["device"] == "cpu" or p["device"].startswith("cuda"), "device must be 'cpu' or 'cuda[:N]'"),
         (p["prior_precision"] in ("auto", "float32", "bfloat16"), "prior_precision must be auto, float32 or bfloat16"),
         (bool(p["group_name"]), "group_name must not be empty"),
@@ -369,12 +373,16 @@ class IKServerNode(Node):
         add_callback(done)
         return future
 
-    async def _solve(self, target: torch.Tensor, n: int, timeout_s: float, received: float, **options) -> Answer:
+    def _solve(self, target: torch.Tensor, n: int, timeout_s: float, received: float, **options) -> Answer:
+        """Queue the request and wait for its answer in this executor thread. Blocking, not awaiting:
+        rclpy runs every pending coroutine again on each executor wake, which under load cost the
+        solver as much interpreter time as it used itself; a blocked thread costs nothing. The
+        scheduler answers every ticket by its deadline."""
         ticket = self.service.submit_solve(target, n, timeout_s, received=received, **options)
-        return await self._wait_for(ticket, ticket.add_done_callback)
+        return ticket.wait(timeout_s + 10.0)
 
     # ---- services ----------------------------------------------------------------------------
-    async def _compute_ik(self, request: GetPositionIK.Request, response: GetPositionIK.Response) -> GetPositionIK.Response:
+    def _compute_ik(self, request: GetPositionIK.Request, response: GetPositionIK.Response) -> GetPositionIK.Response:
         received = time.monotonic()
         ik = request.ik_request
         try:
@@ -398,7 +406,7 @@ class IKServerNode(Node):
                 raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, "robot_state.attached_collision_objects are not taken per "
                                    "request: attach objects through planning_scene, attached_collision_object or apply_planning_scene")
             seed = self._seed(ik.robot_state.joint_state)
-            answer = await self._solve(target, 1, self._timeout(ik.timeout), received,
+            answer = self._solve(target, 1, self._timeout(ik.timeout), received,
                                        avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed, rotation=rotation)
             response.error_code = self._answer_code(answer)
             if answer.ok:
@@ -409,7 +417,7 @@ class IKServerNode(Node):
             response.error_code = error_code(MoveItErrorCodes.FAILURE, str(error))
         return response
 
-    async def _sample_ik(self, request: SampleIK.Request, response: SampleIK.Response) -> SampleIK.Response:
+    def _sample_ik(self, request: SampleIK.Request, response: SampleIK.Response) -> SampleIK.Response:
         received = time.monotonic()
         try:
             n = request.num_solutions
@@ -419,7 +427,7 @@ class IKServerNode(Node):
             target = self._target(request.target.header.frame_id, request.target.point)
             rotation = self._rotation(request.orientation) if request.full_pose else None
             seed = self._seed(request.seed.joint_state)
-            answer = await self._solve(target, n, self._timeout(request.timeout), received, avoid_collisions=request.avoid_collisions,
+            answer = self._solve(target, n, self._timeout(request.timeout), received, avoid_collisions=request.avoid_collisions,
                                        use_tuned=request.use_tuned, seed_q=seed, raw_check=16, rotation=rotation)
             response.scene_version = answer.scene_version
             code = self._answer_code(answer)
@@ -700,7 +708,7 @@ def main(args: list[str] | None = None) -> int:
     # The solver thread computes while executor threads take requests and send answers: with the
     # default 5 ms switch interval each hand-over of the interpreter lock can cost an answer 5 ms.
     sys.setswitchinterval(0.001)
-    executor = MultiThreadedExecutor(num_threads=4)
+    executor = MultiThreadedExecutor(num_threads=node.get_parameter("executor_threads").value)
     executor.add_node(node)
     try:
         executor.spin()

@@ -356,9 +356,10 @@ class IKService:
         """Finish a request's ticket and learn from its timing."""
         ticket.finish(Answer(result, source, result.scene_version))
         # The solver looks at its deadlines between steps, and a step can run past one. Learn by how
-        # much, and stop that much earlier next time.
+        # much (the recent worst, decaying: a sum would ratchet up to the cap under load), and stop
+        # that much earlier next time.
         overrun = time.monotonic() - ticket.deadline
-        self._overrun = min(0.03, max(0.0, overrun + self._overrun, 0.9 * self._overrun))
+        self._overrun = max(0.9 * self._overrun, min(0.03, overrun))
         # Under overload, a request started with less time than a solve takes fails after using the
         # solver up, and the next one starts later still (earliest deadline first collapses). Start
         # only those with the typical solve time (a running mean of successful solves) and the guard
@@ -504,7 +505,8 @@ class IKService:
             """Tuning yields to requests: between iterations, Adam steps and the refined score's chunks."""
             self.scheduler.wait_idle(stop)
 
-        extra = {"pause": pause, "checker": self._tuning_checker} if self.config.tuning_score == "refined" else {}
+        # Small chunks: between two pauses the tuner holds the interpreter for one chunk's refinement.
+        extra = {"pause": pause, "checker": self._tuning_checker, "chunk": 8} if self.config.tuning_score == "refined" else {}
         score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target, job.rotation, **extra)
         result = tuner.tune(model, score, job.on_progress, pause=pause)
         cached = not result.cancelled and job.scene_version == self.world.version
