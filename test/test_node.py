@@ -86,11 +86,11 @@ def test_free_space_answers_are_valid(client):
 
 def test_timeout_is_honoured(client):
     start = time.perf_counter()
-    r = client.sample_ik(FREE_TARGET, num_solutions=256, timeout=0.1)
+    r = client.sample_ik(FREE_TARGET, num_solutions=256, timeout=0.04)  # 256 distinct answers take longer than that
     elapsed = time.perf_counter() - start
-    assert r.error_code.val == MoveItErrorCodes.SUCCESS and 0 < len(r.solutions) < 256
+    assert r.error_code.val == MoveItErrorCodes.SUCCESS and 0 < len(r.solutions) < 256, r.error_code.message
     assert "of 256" in r.error_code.message
-    assert elapsed < 0.1 + 0.05
+    assert elapsed < 0.04 + 0.05
 
 
 def test_scene_from_topic_messages_and_answers_follow_edits(client, robot):

@@ -25,7 +25,10 @@ from mace_ros.service.ik_service import (
     TuneQueueFullError,
     UnreachableTargetError,
 )
-from mace_ros.world.collision import AddObject
+from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR
+from mace_ros.service.solver_process import EngineSpec, SolverProcess
+from mace_ros.world.collision import AddObject, CollisionWorld
+from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
 
 pytestmark = pytest.mark.timeout(300)
@@ -34,14 +37,36 @@ FAR = torch.tensor([2.0, 0.0, 0.5])
 LATE_MARGIN = 0.02  # an answer may come this long after its timeout (the issue's bound)
 
 
+# No early stop (rate 0): in free space the prior is already collision-free and would stop at once.
+CONFIG = ServiceConfig(tuner=TunerConfig(n_samples=64, time_budget_s=1.0), default_time_budget_s=1.0,
+                       default_target_success_rate=0.0, tune_queue_size=1)
+
+
 @pytest.fixture()
 def service(world, prior):
-    # No early stop (rate 0): in free space the prior is already collision-free and would stop at once.
-    config = ServiceConfig(tuner=TunerConfig(n_samples=64, time_budget_s=1.0), default_time_budget_s=1.0,
-                           default_target_success_rate=0.0, tune_queue_size=1)
-    s = IKService(world, prior, config)
+    s = IKService(world, prior, CONFIG)
     yield s
     s.shutdown()
+
+
+@pytest.fixture(scope="module")
+def process_service(robot, prior):
+    """The service with its solver in a process of its own (what the node runs)."""
+    world = CollisionWorld(robot)
+    spec = EngineSpec(str(DEFAULT_ROBOT_CONFIG), robot.spec.base_link, robot.spec.tip_link, "cpu", str(DEFAULT_PRIOR),
+                      str(DEFAULT_POSE_PRIOR), "auto", 0.0, CONFIG.solve)
+    s = IKService(world, prior, CONFIG, solver_process=SolverProcess(spec))
+    yield s
+    s.shutdown()
+    world.close()
+
+
+@pytest.fixture(params=["thread", "process"])
+def either_service(request):
+    """Both ways to solve: in this process's solver thread, and in the solver process."""
+    s = request.getfixturevalue("service" if request.param == "thread" else "process_service")
+    s.clear()
+    return s
 
 
 def test_tuned_posterior_is_cached_per_scene_version_and_dropped_on_change(service):
@@ -84,7 +109,7 @@ def test_requests_are_validated(service):
         service.tuner_config(target_success_rate=1.5)
 
 
-def test_concurrent_requests_are_answered_by_their_deadline(service):
+def test_concurrent_requests_are_answered_by_their_deadline(either_service):
     """Eight clients at once, 0.1 s each: no answer later than timeout + 20 ms; any the solver could
     not start in time are TIMED_OUT with that cause, the rest were solved."""
     timeout, latencies, answers = 0.1, [], []
@@ -93,7 +118,7 @@ def test_concurrent_requests_are_answered_by_their_deadline(service):
     def client(k: int) -> None:
         for i in range(6):
             target = TARGET + torch.tensor([0.0, 0.02 * ((k + i) % 5), 0.0])
-            ticket = service.submit_solve(target, 1 + (k % 2) * 3, timeout)
+            ticket = either_service.submit_solve(target, 1 + (k % 2) * 3, timeout)
             answer = ticket.wait(5)
             with lock:
                 latencies.append(time.monotonic() - ticket.submitted)
@@ -111,7 +136,7 @@ def test_concurrent_requests_are_answered_by_their_deadline(service):
     assert sum(a.ok for a in answers) >= 12, "the solver should still answer a good share"
 
 
-def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(service, robot):
+def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(either_service):
     """A wall flips between two places while requests run; each answer is judged by the independent
     oracle in the scene it names."""
     walls = {
@@ -128,19 +153,19 @@ def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(serv
         while not stop.is_set():
             name = ("left", "right")[i % 2]
             start = time.monotonic()
-            scene_of[service.apply([AddObject(walls[name])])] = name
+            scene_of[either_service.apply([AddObject(walls[name])])] = name
             apply_times.append(time.monotonic() - start)
             i += 1
             time.sleep(0.02)
 
-    scene_of[service.apply([AddObject(walls["right"])])] = "right"
+    scene_of[either_service.apply([AddObject(walls["right"])])] = "right"
     driver = threading.Thread(target=churn)
     driver.start()
     answered = 0
     try:
         for i in range(24):
             target = (0.5, -0.15 + 0.3 * (i % 4) / 3, 0.4)
-            answer = service.solve(torch.tensor(target), 2, 0.15)
+            answer = either_service.solve(torch.tensor(target), 2, 0.15)
             if answer.result is None or not answer.ok:
                 continue
             answered += 1
@@ -153,6 +178,27 @@ def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(serv
     assert answered >= 6
     assert len(scene_of) >= 10, "the scene should have changed many times meanwhile"
     assert np.percentile(apply_times, 99) < 0.05, "scene edits must not wait behind solves"
+
+
+def test_a_dead_solver_process_costs_answers_not_the_service(robot, prior):
+    """If the solver process dies, requests are answered with the error at once (no hang, no crash)."""
+    world = CollisionWorld(robot)
+    spec = EngineSpec(str(DEFAULT_ROBOT_CONFIG), robot.spec.base_link, robot.spec.tip_link, "cpu", str(DEFAULT_PRIOR), None, "auto", 0.0,
+                      CONFIG.solve)
+    s = IKService(world, prior, CONFIG, solver_process=SolverProcess(spec))
+    try:
+        assert s.solve(TARGET, 1, 0.3).ok
+        s._process._process.kill()
+        s._process._process.join(5)
+        start = time.monotonic()
+        answer = s.solve(TARGET, 1, 0.3)
+        assert not answer.ok and "solver process" in answer.error and time.monotonic() - start < 0.5
+        version = s.scene_version
+        assert s.apply([AddObject(box("crate", (0.1, 0.1, 0.1), (-0.5, 0.5, 0.2)))]) == version + 1  # edits go on
+        assert "solver process" in s.solve(TARGET, 1, 0.3).error
+    finally:
+        s.shutdown()
+        world.close()
 
 
 def test_tune_queue_is_bounded_and_cancelling_a_queued_job_frees_its_place(service):

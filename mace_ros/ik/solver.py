@@ -390,8 +390,8 @@ class BatchSolver:
             raw = 0
             if job.stats["rounds"] == 1 and job.request.raw_check:
                 # How good is the model itself? Its first draws, unselected, go through refinement too
-                # (as many as the request's share; their verdicts count as they finish).
-                raw = min(job.request.raw_check, share, len(candidates))
+                # (at most half the request's share; their verdicts count as they finish).
+                raw = min(job.request.raw_check, share // 2, len(candidates))
                 first = torch.arange(raw, device=picked.device)
                 picked = torch.cat([first, picked[~torch.isin(picked, first)]])
             group.add(job, candidates[picked], raw)

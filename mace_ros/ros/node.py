@@ -55,6 +55,7 @@ from mace_ros.service.ik_service import (
     UnreachableTargetError,
 )
 from mace_ros.service.scheduler import Ticket
+from mace_ros.service.solver_process import EngineSpec, SolverProcess
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
 from mace_ros.world.shapes import Primitive
@@ -85,6 +86,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "device": ("cpu", "every tensor and model lives on it"),
     "follow_move_group": (False, "the scene's topics and services are chosen at launch"),
     "executor_threads": (16, "the executor is made at launch"),
+    "solver_process": (True, "the solver is started at launch"),
     "torch_threads": (2, ""),
     "position_tolerance": (0.001, ""),
     "orientation_tolerance": (0.01, ""),
@@ -197,7 +199,15 @@ class IKServerNode(Node):
         pose_prior_path = p["pose_prior_checkpoint"] or DEFAULT_POSE_PRIOR
         pose_prior = load_prior(pose_prior_path, self.robot.spec, device=p["device"]).set_precision(p["prior_precision"])
         world = CollisionWorld(self.robot, padding=settings.collision_padding)
-        self.service = IKService(world, prior, settings.service, pose_prior=pose_prior)
+        solver = None
+        if p["solver_process"]:
+            # Requests are solved in a process of its own, with an interpreter lock of its own. One torch
+            # thread there: its ops are small, and idle OpenMP threads spin on the core this process needs.
+            solver = SolverProcess(EngineSpec(
+                robot_config, p["base_link"], p["tip_link"], p["device"], str(p["prior_checkpoint"] or DEFAULT_PRIOR),
+                str(pose_prior_path), p["prior_precision"], settings.collision_padding, settings.service.solve, torch_threads=1,
+            ))
+        self.service = IKService(world, prior, settings.service, pose_prior=pose_prior, solver_process=solver)
         self._apply(settings)
         self.rejected_messages = 0
         self._current_q: tuple[float, ...] | None = None  # the arm's joints from joint_states, for attach/detach

@@ -28,6 +28,7 @@ from mace_ros.ik.solver import BatchSolver, SolveOptions, SolveRequest, SolveRes
 from mace_ros.mace import MaceTuner, Progress, TunerConfig
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
+from mace_ros.service.solver_process import SolverProcess
 from mace_ros.world.collision import CollisionWorld, Edit
 
 log = logging.getLogger(__name__)
@@ -180,9 +181,11 @@ class Posterior:
 
 class IKService:
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, config: ServiceConfig = ServiceConfig(),
-                 pose_prior: AutoregressiveGMM | None = None):
+                 pose_prior: AutoregressiveGMM | None = None, solver_process: SolverProcess | None = None):
         """`pose_prior` draws full-pose requests' candidates and is what their tunes start from; without
-        one, full-pose requests are served from the position prior (far fewer answers)."""
+        one, full-pose requests are served from the position prior (far fewer answers).
+        `solver_process`: solve in that process (built from the same robot, priors and padding) instead
+        of this one's solver thread; this service then forwards every scene change to it, in order."""
         config.validate()
         self.world = world
         self.robot = world.robot
@@ -201,7 +204,9 @@ class IKService:
         self.scene_listeners: list[Callable[[int], None]] = []
         self._overrun = 0.0  # how far past its deadline the solver last ran, decaying (see _answered)
         self._solve_time = config.min_solve_s  # running mean of successful solves' durations (see _answered)
-        self._solver = BatchSolver(world, prior, config.solve, pose_prior=pose_prior)
+        self._process = solver_process
+        self._solver = solver_process or BatchSolver(world, prior, config.solve, pose_prior=pose_prior)
+        self._edit_lock = threading.Lock()  # a scene change and its forwarding to the solver process, as one
         self._tuning_checker = world.exact_checker()  # the tuner's exact checks never wait for the solver's
         self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
         self.scheduler = DeadlineScheduler(self._step, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch)
@@ -210,7 +215,10 @@ class IKService:
 
     def set_padding(self, padding: float) -> None:
         """A new clearance from obstacles; cached posteriors were tuned for the old one and are dropped."""
-        self.world.set_padding(padding)
+        with self._edit_lock:
+            self.world.set_padding(padding)
+            if self._process is not None:
+                self._process.set_padding(self.world.padding)
         self._tuning_checker.padding = self.world.padding
         with self._cache_lock:
             self._cache.clear()
@@ -234,12 +242,18 @@ class IKService:
         """Atomic scene change; an empty change is no change (the version stays)."""
         if not edits:
             return self.world.version
-        version = self.world.apply(edits)
+        with self._edit_lock:
+            version = self.world.apply(edits)  # validated here: the solver process gets edits that apply
+            if self._process is not None:
+                self._process.apply(edits)
         self._scene_changed(version)
         return version
 
     def clear(self) -> int:
-        version = self.world.clear()
+        with self._edit_lock:
+            version = self.world.clear()
+            if self._process is not None:
+                self._process.clear()
         self._scene_changed(version)
         return version
 
@@ -529,3 +543,5 @@ class IKService:
             self._finish(job)
         self.scheduler.close()
         self._worker.join(timeout=5)
+        if self._process is not None:
+            self._process.close()

@@ -1,0 +1,261 @@
+"""The batching solver in a process of its own, behind the same small interface as `BatchSolver`.
+
+Why: in one process the solver shares the interpreter lock with the ROS executor, the tuner and
+the scene edits; under load (`bench load`, profiled) the node then runs on about one core of two
+and its requests starve. The child process holds its own copy of the robot, the priors and the
+collision world. Every scene change is forwarded in the order it was applied, through the same pipe
+as the requests, so a request admitted after an edit is solved in that edit's scene (the versions
+stay equal on both sides). Tuned posteriors cross once; requests then name them by a token.
+Messages are pickled with the standard pickle (tensors by value, no shared-memory handles).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import multiprocessing
+import pickle
+import threading
+import time
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+from mace_ros.errors import MaceError
+from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult
+
+log = logging.getLogger(__name__)
+
+POSTERIORS_KEPT = 64  # tuned models the child keeps (the parent's cache holds fewer)
+STEP_WAIT_S = 0.003  # how long the parent's `step` waits for an answer before it looks at new requests
+
+
+@dataclass(frozen=True)
+class EngineSpec:
+    """What the child builds its copy of the engine from (the same the node builds its own from)."""
+
+    robot_config: str
+    base_link: str
+    tip_link: str
+    device: str
+    prior: str
+    pose_prior: str | None
+    precision: str
+    padding: float
+    options: SolveOptions
+    torch_threads: int = 1
+
+
+class SolverProcessError(MaceError):
+    """The solver process is gone; requests cannot be solved."""
+
+
+class SolverProcess:
+    """A `BatchSolver` in a child process: `admit` sends a request, `step` waits briefly for answers,
+    which arrive through `on_done` in a reader thread; scene edits go through `apply`, `clear` and
+    `set_padding`, in the order they were made."""
+
+    def __init__(self, spec: EngineSpec, start_timeout_s: float = 120.0):
+        context = multiprocessing.get_context("spawn")  # no fork after threads and DDS have started
+        self._conn, child = context.Pipe()
+        self._process = context.Process(target=_serve, args=(child, spec), name="mace-solver-process", daemon=True)
+        self._process.start()
+        child.close()
+        if not self._conn.poll(start_timeout_s):
+            self._process.kill()
+            raise SolverProcessError(f"the solver process did not start within {start_timeout_s:.0f} s")
+        try:
+            kind, *rest = pickle.loads(self._conn.recv_bytes())
+        except EOFError:  # e.g. a main module that starts the node again when imported (see multiprocessing's "spawn")
+            raise SolverProcessError(f"the solver process exited at start (code {self._process.exitcode})") from None
+        if kind != "ready":
+            raise SolverProcessError(f"the solver process failed to start: {rest[0]}")
+        self._options = spec.options
+        self._send_lock = threading.Lock()
+        self._ids = itertools.count()
+        self._pending: dict[int, Callable[[SolveResult], None]] = {}
+        self._pending_lock = threading.Lock()
+        self._answered = threading.Event()
+        self._tokens: weakref.WeakKeyDictionary[Any, int] = weakref.WeakKeyDictionary()
+        self._dead: str = ""  # why the process is gone, for good
+        self._failure: str = ""  # a failure the process reported, raised once by the next `step`
+        self._reader = threading.Thread(target=self._read, name="mace-solver-process-reader", daemon=True)
+        self._reader.start()
+
+    # ---- the BatchSolver interface ------------------------------------------------------------
+    @property
+    def active(self) -> int:
+        with self._pending_lock:
+            return len(self._pending)
+
+    @property
+    def options(self) -> SolveOptions:
+        return self._options
+
+    @options.setter
+    def options(self, options: SolveOptions) -> None:
+        self._options = options
+        self._send("options", options)
+
+    def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None]) -> None:
+        if self._dead:
+            raise SolverProcessError(self._dead)
+        token = None
+        if request.model is not None:
+            token = self._tokens.get(request.model)
+            if token is None:
+                token = next(self._ids)
+                self._send("posterior", token, request.model)
+                self._tokens[request.model] = token
+        rid = next(self._ids)
+        with self._pending_lock:
+            self._pending[rid] = on_done
+        # The deadline travels as a time (CLOCK_MONOTONIC is the machine's): the child's budget counts
+        # from now, however long the request waits for the child's current step.
+        self._send("admit", rid, replace(request, model=None), token, time.monotonic() + request.budget_s)
+
+    def step(self) -> None:
+        """Wait a little for answers (they are handed over by the reader thread)."""
+        if self._dead:
+            raise SolverProcessError(self._dead)
+        self._answered.wait(STEP_WAIT_S)
+        self._answered.clear()
+        failure, self._failure = self._failure, ""
+        if failure:
+            raise SolverProcessError(failure)
+
+    def abandon(self) -> None:
+        """Forget every request in flight (after a failure; the caller answers them)."""
+        with self._pending_lock:
+            self._pending.clear()
+
+    # ---- the scene, mirrored ------------------------------------------------------------------
+    def apply(self, edits: Sequence) -> None:
+        self._forward("apply", list(edits))
+
+    def clear(self) -> None:
+        self._forward("clear")
+
+    def set_padding(self, padding: float) -> None:
+        self._forward("padding", padding)
+
+    def close(self) -> None:
+        try:
+            self._send("close")
+        except (OSError, SolverProcessError):
+            pass
+        self._process.join(timeout=10)
+        if self._process.is_alive():
+            self._process.kill()
+        self._conn.close()
+
+    # ---- plumbing -----------------------------------------------------------------------------
+    def _forward(self, *message) -> None:
+        """A scene change for the child: with the child gone there is nothing to keep in step (requests
+        report that it is gone), so the service's own scene edits go on."""
+        if not self._dead:
+            try:
+                self._send(*message)
+            except SolverProcessError:
+                pass
+
+    def _send(self, *message) -> None:
+        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        with self._send_lock:
+            try:
+                self._conn.send_bytes(data)
+            except (OSError, ValueError) as error:
+                self._dead = self._dead or f"the solver process is gone ({error})"
+                raise SolverProcessError(self._dead) from None
+
+    def _read(self) -> None:
+        while True:
+            try:
+                kind, rid, payload = pickle.loads(self._conn.recv_bytes())
+            except (EOFError, OSError):
+                self._dead = self._dead or "the solver process exited"
+                self._answered.set()
+                return
+            with self._pending_lock:
+                on_done = self._pending.pop(rid, None)
+            if kind == "done" and on_done is not None:
+                try:
+                    on_done(payload)
+                except Exception:  # the reader must live on
+                    log.exception("a solve's done callback failed")
+            elif kind == "error":
+                log.error("the solver process failed: %s", payload)
+                self._failure = f"the solver process failed: {payload}"
+            self._answered.set()
+
+
+def _serve(conn, spec: EngineSpec) -> None:
+    """The child: build the engine, then take messages and step the solver in between."""
+    try:
+        import torch
+
+        from mace_ros.ik.solver import BatchSolver
+        from mace_ros.prior.checkpoint import load_prior
+        from mace_ros.world.collision import CollisionWorld
+        from mace_ros.world.robot import RobotModel
+
+        torch.set_num_threads(spec.torch_threads)
+        robot = RobotModel.from_config(spec.robot_config, device=spec.device, base_link=spec.base_link, tip_link=spec.tip_link)
+        prior = load_prior(spec.prior, robot.spec, device=spec.device).set_precision(spec.precision)
+        pose_prior = load_prior(spec.pose_prior, robot.spec, device=spec.device).set_precision(spec.precision) if spec.pose_prior else None
+        world = CollisionWorld(robot, padding=spec.padding)
+        solver = BatchSolver(world, prior, spec.options, pose_prior=pose_prior)
+        home = robot.tip_pose(torch.tensor([[0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]]))[0]
+        for rotation in (None, home[:3, :3]):  # pay the one-off costs before the first request
+            solver.admit(SolveRequest(home[:3, 3], 1, 0.3, orientation=rotation))
+            while solver.active:
+                solver.step()
+    except Exception as error:
+        conn.send_bytes(pickle.dumps(("failed", f"{type(error).__name__}: {error}")))
+        return
+    conn.send_bytes(pickle.dumps(("ready",)))
+    posteriors: OrderedDict[int, Any] = OrderedDict()
+
+    def answer(rid: int) -> Callable[[SolveResult], None]:
+        return lambda result: conn.send_bytes(pickle.dumps(("done", rid, result), protocol=pickle.HIGHEST_PROTOCOL))
+
+    while True:
+        wait = 0.0 if solver.active else None
+        while conn.poll(wait):
+            wait = 0.0
+            try:
+                kind, *args = pickle.loads(conn.recv_bytes())
+            except (EOFError, OSError):
+                return
+            try:
+                if kind == "admit":
+                    rid, request, token, deadline = args
+                    budget = max(1e-3, deadline - time.monotonic())
+                    solver.admit(replace(request, model=posteriors.get(token), budget_s=budget), on_done=answer(rid))
+                elif kind == "posterior":
+                    token, model = args
+                    posteriors[token] = model
+                    while len(posteriors) > POSTERIORS_KEPT:
+                        posteriors.popitem(last=False)
+                elif kind == "apply":
+                    world.apply(args[0])
+                elif kind == "clear":
+                    world.clear()
+                elif kind == "padding":
+                    world.set_padding(args[0])
+                elif kind == "options":
+                    solver.options = args[0]
+                elif kind == "close":
+                    world.close()
+                    return
+            except Exception as error:  # report it; the parent answers the request with the error
+                rid = args[0] if kind == "admit" else -1
+                conn.send_bytes(pickle.dumps(("error", rid, f"{kind}: {type(error).__name__}: {error}")))
+        if solver.active:
+            try:
+                solver.step()
+            except Exception as error:  # the parent answers what was in flight with the error
+                solver.abandon()
+                conn.send_bytes(pickle.dumps(("error", -1, f"step: {type(error).__name__}: {error}")))
