@@ -290,7 +290,7 @@ def verdict(name: str, methods: dict, settings: PoseBenchSettings) -> str:
 
 def tables(results: dict, settings: PoseBenchSettings) -> str:
     lines = ["| scene | goals (drawn, in region) | method | success within 0.1 s | median ms to first verified | "
-             f"distinct within 0.1 s (median, min) | answers | false claims |",
+             "distinct within 0.1 s (median, min) | answers | false claims |",
              "|---|---|---|---|---|---|---|---|"]
     for name, row in results.items():
         for method, r in row["methods"].items():
