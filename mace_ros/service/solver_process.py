@@ -15,6 +15,7 @@ import itertools
 import logging
 import multiprocessing
 import pickle
+import signal
 import threading
 import time
 import weakref
@@ -193,6 +194,9 @@ class SolverProcess:
 
 def _serve(conn, spec: EngineSpec) -> None:
     """The child: build the engine, then take messages and step the solver in between."""
+    # Ctrl-C (or a SIGINT to the process group) is the node's to handle: the child stops when the
+    # node closes it or, the node gone, when the pipe does.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         import torch
 
