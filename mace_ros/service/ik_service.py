@@ -53,7 +53,7 @@ class ServiceConfig:
     target_resolution: float = 1e-3  # targets closer than this share a cached posterior
     solve: SolveOptions = SolveOptions()
     goal_solutions: int = 8  # verified solutions published after a ~/goal job
-    response_margin_s: float = 0.01  # of each request's timeout, reserved for sending the answer
+    response_margin_s: float = 0.02  # of each request's timeout (at most a fifth), reserved for the answer's trip back
     # A request with less time than this left is answered TIMED_OUT instead of started: a solve needs
     # about this long for its first verified answer, and the time goes to the next request instead.
     min_solve_s: float = 0.015
@@ -319,7 +319,7 @@ class IKService:
         timeout = timeout_s or config.default_timeout_s
         start = time.monotonic() if received is None else received
         # Keep a little of the timeout for the answer's trip back (serialisation, DDS).
-        deadline = start + timeout - min(config.response_margin_s, 0.1 * timeout)
+        deadline = start + timeout - min(config.response_margin_s, 0.2 * timeout)
         request = IKRequest(target, n_solutions, avoid_collisions, use_tuned, seed_q, raw_check, rotation)
         return self.scheduler.submit(request, deadline)
 
