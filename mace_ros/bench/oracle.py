@@ -31,6 +31,12 @@ BASE_FRAME = "panda_link0"
 LIMIT_SLACK = 1e-6
 
 
+def arm_config(js) -> np.ndarray:
+    """A JointState's arm joints in the oracle's order (a missing joint makes the answer invalid)."""
+    by_name = dict(zip(js.name, js.position))
+    return np.array([by_name.get(n, np.nan) for n in ARM_JOINTS], dtype=float)
+
+
 def description_files() -> tuple[Path, Path, Path]:
     """(URDF, SRDF, package dir) of the Panda that example-robot-data installs."""
     share = Path(str(importlib.metadata.distribution("example-robot-data").locate_file("cmeel.prefix/share")))

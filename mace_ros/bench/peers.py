@@ -31,6 +31,15 @@ ANGLE_TOLERANCE = 0.01  # radians: issue 9's orientation tolerance (IKFlow's), t
 DISTINCT = 0.1  # radians (joint-space L2): closer answers count as one
 
 
+def count_distinct(configs: list[np.ndarray]) -> int:
+    """How many of `configs` are more than DISTINCT apart (greedy, in order): the benches' distinct answers."""
+    kept: list[np.ndarray] = []
+    for q in configs:
+        if all(np.linalg.norm(q - k) > DISTINCT for k in kept):
+            kept.append(q)
+    return len(kept)
+
+
 @dataclass
 class PeerRun:
     """Distinct valid answers in the order found, with the time (s from the start) each was found."""

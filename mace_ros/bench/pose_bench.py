@@ -32,8 +32,8 @@ import pinocchio as pin
 import torch
 
 from mace_ros.bench import write_report
-from mace_ros.bench.oracle import ARM_JOINTS, Oracle
-from mace_ros.bench.peers import ANGLE_TOLERANCE, DISTINCT, TOLERANCE, PeerRun, PoseDLSPeer, PosePyBulletPeer
+from mace_ros.bench.oracle import ARM_JOINTS, Oracle, arm_config
+from mace_ros.bench.peers import ANGLE_TOLERANCE, DISTINCT, TOLERANCE, PeerRun, PoseDLSPeer, PosePyBulletPeer, count_distinct
 from mace_ros.bench.scenes import Scene, load_scene, region_contains
 
 SUCCESS = 1  # moveit_msgs/MoveItErrorCodes.SUCCESS
@@ -119,12 +119,6 @@ def load_goals(scene: str, data_dir: str | os.PathLike = DATA_DIR) -> PoseGoals:
 
 
 # ---- judging ----------------------------------------------------------------------------------------
-def _arm_config(js) -> np.ndarray:
-    """A JointState's arm joints in the oracle's order (a missing joint makes the answer invalid)."""
-    by_name = dict(zip(js.name, js.position))
-    return np.array([by_name.get(n, np.nan) for n in ARM_JOINTS], dtype=float)
-
-
 def judge(oracle: Oracle, q: np.ndarray, position: np.ndarray, orientation: np.ndarray) -> bool:
     """The bench's verdict on one answer: limits, 1 mm and 0.01 rad by Pinocchio FK, oracle collision-free."""
     return oracle.valid_pose_one(q, position, orientation, tol=TOLERANCE, angle_tol=ANGLE_TOLERANCE)
@@ -135,14 +129,6 @@ def _why(valid: bool, round_trip_s: float, budget_s: float, code) -> str:
     if not valid:
         return f"{code.val}: {code.message}"
     return f"valid but over the budget ({round_trip_s * 1e3:.0f} ms)" if round_trip_s > budget_s else ""
-
-
-def distinct(configs: list[np.ndarray]) -> int:
-    kept: list[np.ndarray] = []
-    for q in configs:
-        if all(np.linalg.norm(q - k) > DISTINCT for k in kept):
-            kept.append(q)
-    return len(kept)
 
 
 @dataclass
@@ -189,7 +175,7 @@ def judge_peer(run: PeerRun, oracle: Oracle, position: np.ndarray, orientation: 
     valid = [judge(oracle, q, position, orientation) for q in run.solutions]
     within = [v and t <= budget_s for v, t in zip(valid, run.found_s)]
     first = next((t for t, v in zip(run.found_s, within) if v), None)
-    tally.add(first is not None, first, distinct([q for q, v in zip(run.solutions, within) if v]), len(valid), valid.count(False))
+    tally.add(first is not None, first, count_distinct([q for q, v in zip(run.solutions, within) if v]), len(valid), valid.count(False))
 
 
 @dataclass(frozen=True)
@@ -234,16 +220,16 @@ def bench_scene(name: str, settings: PoseBenchSettings, world, client=None, data
                 r = client.compute_ik(position.tolist(), timeout=budget, orientation=quat)
                 rt = time.perf_counter() - start
                 claimed = r.error_code.val == SUCCESS
-                valid = claimed and judge(oracle, _arm_config(r.solution.joint_state), position, orientation)
+                valid = claimed and judge(oracle, arm_config(r.solution.joint_state), position, orientation)
                 tallies["node compute_ik"].add(valid and rt <= budget, rt, None, int(claimed), int(claimed and not valid),
                                                _why(valid, rt, budget, r.error_code))
                 start = time.perf_counter()
                 r = client.sample_ik(position.tolist(), num_solutions=settings.sample_n, timeout=budget, orientation=quat)
                 rt = time.perf_counter() - start
-                configs = [_arm_config(js) for js in r.solutions] if r.error_code.val == SUCCESS else []
+                configs = [arm_config(js) for js in r.solutions] if r.error_code.val == SUCCESS else []
                 ok = [q for q in configs if judge(oracle, q, position, orientation)]
                 # Answers arrive together; those of a call over its budget are not answers within it.
-                n_distinct = distinct(ok) if rt <= budget else 0
+                n_distinct = count_distinct(ok) if rt <= budget else 0
                 tallies[f"node sample_ik {settings.sample_n}"].add(
                     n_distinct > 0, rt, n_distinct, len(configs), len(configs) - len(ok),
                     _why(bool(ok), rt, budget, r.error_code))

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from mace_ros.bench import write_report
-from mace_ros.bench.oracle import ARM_JOINTS, Oracle
-from mace_ros.bench.peers import DISTINCT, DLSPeer, PeerRun, PyBulletPeer
+from mace_ros.bench.oracle import Oracle, arm_config
+from mace_ros.bench.peers import DISTINCT, DLSPeer, PeerRun, PyBulletPeer, count_distinct
 from mace_ros.bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene
 from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, scene_objects
 from mace_ros.world.collision import CollisionWorld
@@ -44,20 +44,6 @@ class ScenesBenchSettings:
     min_success: float = 0.99
     max_median_ttf_ms: float = 30.0
     min_distinct_ratio_vs_peer: float = 3.0
-
-
-def _arm_config(js) -> np.ndarray:
-    """A JointState's arm joints in the oracle's order (a missing joint makes the answer invalid)."""
-    by_name = dict(zip(js.name, js.position))
-    return np.array([by_name.get(n, np.nan) for n in ARM_JOINTS], dtype=float)
-
-
-def _distinct(configs: list[np.ndarray]) -> int:
-    kept: list[np.ndarray] = []
-    for q in configs:
-        if all(np.linalg.norm(q - k) > DISTINCT for k in kept):
-            kept.append(q)
-    return len(kept)
 
 
 @dataclass
@@ -107,7 +93,7 @@ def _judge_peer(run: PeerRun, oracle: Oracle, goal: np.ndarray, budget_s: float,
     valid = [oracle.valid_one(q, goal) for q in run.solutions]
     first = next((t for t, v in zip(run.found_s, valid) if v), float("nan"))
     tally.add(first <= budget_s, run.elapsed_s, len(valid), valid.count(False), ttf_s=first,
-              distinct_valid=_distinct([q for q, v in zip(run.solutions, valid) if v]))
+              distinct_valid=count_distinct([q for q, v in zip(run.solutions, valid) if v]))
 
 
 def _timed(call):
@@ -119,10 +105,10 @@ def _timed(call):
 def _sample_valid(client: IKClient, oracle: Oracle, goal: np.ndarray, n: int, timeout_s: float, use_tuned: bool) -> dict:
     """One sample_ik call judged answer by answer."""
     r, rt = _timed(lambda: client.sample_ik(goal.tolist(), num_solutions=n, timeout=timeout_s, use_tuned=use_tuned))
-    configs = [_arm_config(js) for js in r.solutions] if r.error_code.val == SUCCESS else []
+    configs = [arm_config(js) for js in r.solutions] if r.error_code.val == SUCCESS else []
     valid = [q for q in configs if oracle.valid_one(q, goal)]
     return {"round_trip_s": rt, "answers": len(configs), "valid": valid, "false": len(configs) - len(valid),
-            "distinct_valid": _distinct(valid), "message": r.error_code.message}
+            "distinct_valid": count_distinct(valid), "message": r.error_code.message}
 
 
 def bench_scene(name: str, client: IKClient, world: CollisionWorld, settings: ScenesBenchSettings) -> dict:
@@ -141,7 +127,7 @@ def bench_scene(name: str, client: IKClient, world: CollisionWorld, settings: Sc
     for goal in goals:
         r, rt = _timed(lambda: client.compute_ik(goal.tolist(), timeout=budget))
         claimed = r.error_code.val == SUCCESS
-        valid = claimed and oracle.valid_one(_arm_config(r.solution.joint_state), goal)
+        valid = claimed and oracle.valid_one(arm_config(r.solution.joint_state), goal)
         tallies["node compute_ik"].add(valid and rt <= budget, rt, int(claimed), int(claimed and not valid),
                                        ttf_s=rt if valid else None)
         s = _sample_valid(client, oracle, goal, settings.sample_n, budget, use_tuned=True)
