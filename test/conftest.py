@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.collision import CollisionWorld, DetachObject
 from mace_ros.world.robot import RobotModel
 
 # One thread per test process: the node under test runs in a subprocess with its own threads, and
@@ -25,6 +25,30 @@ def world(robot: RobotModel):
     w = CollisionWorld(robot)  # MoveIt's default padding, 0
     yield w
     w.close()
+
+
+@pytest.fixture(scope="module")
+def module_world(robot: RobotModel):
+    w = CollisionWorld(robot)
+    yield w
+    w.close()
+
+
+@pytest.fixture()
+def emptied_world(module_world: CollisionWorld) -> CollisionWorld:
+    """The module's world, emptied (nothing held, no obstacles): cheaper than a new one per test."""
+    module_world.apply([DetachObject(i, HOME) for i in module_world.attached()])
+    module_world.clear()
+    return module_world
+
+
+@pytest.fixture()
+def client(server):
+    """A node test's client (`server`: the module's (ServerProcess, IKClient)), on an empty scene; the node must outlive the test."""
+    proc, client = server
+    assert client.clear().success
+    yield client
+    assert proc.alive(), "the node died"
 
 
 @pytest.fixture()

@@ -13,7 +13,7 @@ from mace_ros.bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError, UnknownObjectError
 from mace_ros.ik.refine import RefineOptions, contact_cost, refine
 from mace_ros.world.collision import (
-    AddObject, AttachObject, AttachWorldObject, CollisionWorld, DetachObject, MoveObject, RemoveObject,
+    AddObject, AttachObject, AttachWorldObject, DetachObject, MoveObject, RemoveObject,
 )
 from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive, TriangleMesh, box
 
@@ -48,19 +48,9 @@ HOLDING = [
 ]
 
 
-@pytest.fixture(scope="module")
-def held_world(robot):
-    w = CollisionWorld(robot)
-    yield w
-    w.close()
-
-
 @pytest.fixture()
-def world(held_world):
-    """The module's world, emptied: nothing held, no obstacles."""
-    held_world.apply([DetachObject(i, HOME) for i in held_world.attached()])
-    held_world.clear()
-    return held_world
+def world(emptied_world):
+    return emptied_world
 
 
 def _side(angle: float = 1.2) -> torch.Tensor:

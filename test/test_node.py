@@ -43,14 +43,6 @@ def server():
     proc.stop()
 
 
-@pytest.fixture()
-def client(server):
-    proc, client = server
-    assert client.clear().success
-    yield client
-    assert proc.alive(), "the node died"
-
-
 def check_valid(names, positions, target, obstacles=()):
     """The independent oracle's verdict on one answer: official limits, tip error, collisions."""
     assert list(names) == list(ARM_JOINTS)

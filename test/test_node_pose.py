@@ -58,14 +58,6 @@ def server():
     proc.stop()
 
 
-@pytest.fixture()
-def client(server):
-    proc, client = server
-    assert client.clear().success
-    yield client
-    assert proc.alive(), "the node died"
-
-
 @pytest.fixture(scope="module")
 def free_goals():
     return certified_poses(Oracle(), 6, seed=11)

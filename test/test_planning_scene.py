@@ -22,7 +22,7 @@ from mace_ros.ros.conversions import pose_to_msg
 from mace_ros.ros.planning_scene import (
     edits_from_attached_collision_object, edits_from_planning_scene, planning_scene_from,
 )
-from mace_ros.world.collision import CollisionWorld, DetachObject
+from mace_ros.world.collision import DetachObject
 from mace_ros.world.shapes import Pose, Primitive
 
 HOME = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
@@ -69,19 +69,9 @@ HELD = _object("held", frame="panda_hand", pose=(0.0, 0.0, 0.19), size=(0.04, 0.
 GRASPED = _object("grasped", frame="panda_hand", pose=(0.0, 0.0, 0.1034), size=(0.03, 0.1, 0.04))
 
 
-@pytest.fixture(scope="module")
-def shared_world(robot):
-    w = CollisionWorld(robot)
-    yield w
-    w.close()
-
-
 @pytest.fixture()
-def world(shared_world):
-    """The module's world, emptied."""
-    shared_world.apply([DetachObject(i, HOME) for i in shared_world.attached()])
-    shared_world.clear()
-    return shared_world
+def world(emptied_world):
+    return emptied_world
 
 
 def _apply(world, msg, **options) -> int:
