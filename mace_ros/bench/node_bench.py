@@ -15,15 +15,13 @@ from mace_ros.bench.scenes import load_scene
 from moveit_msgs.msg import CollisionObject, PlanningScene, PlanningSceneComponents
 
 from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, box_object, scene_objects
+from mace_ros.ros.planning_scene import world_diff
 
 PROBE = (-0.4, 0.4, 0.3)  # the edited box's centre: clear of every scene's goals
 
 
 def _diff(operation: bytes) -> PlanningScene:
-    scene = PlanningScene(is_diff=True)
-    scene.robot_state.is_diff = True
-    scene.world.collision_objects = [box_object("probe", (0.1, 0.1, 0.1), PROBE, operation=operation)]
-    return scene
+    return world_diff([box_object("probe", (0.1, 0.1, 0.1), PROBE, operation=operation)])
 
 
 def _in_effect(client: IKClient, present: bool) -> bool:

@@ -54,7 +54,6 @@ from mace_ros.service.ik_service import (
     TuneQueueFullError,
     UnreachableTargetError,
 )
-from mace_ros.service.scheduler import Ticket
 from mace_ros.service.solver_process import EngineSpec, SolverProcess
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
@@ -65,6 +64,7 @@ from mace_ros.ros.planning_scene import (
     edits_from_attached_collision_object,
     edits_from_planning_scene,
     planning_scene_from,
+    world_diff,
 )
 from mace_ros_interfaces.msg import IKSolutions
 from mace_ros_interfaces.srv import ApplyCollisionObjects, SampleIK
@@ -367,8 +367,8 @@ class IKServerNode(Node):
                                                         f"{answer.scene_version}; best: {errors}")
         return error_code(MoveItErrorCodes.NO_IK_SOLUTION, f"no IK solution ({result.status.value}): {result.message}")
 
-    def _wait_for(self, ticket: Ticket | TuneJob, add_callback) -> Future:
-        """An rclpy future that a coroutine can await, done when a worker thread finishes `ticket`.
+    def _wait_for(self, job: TuneJob) -> Future:
+        """An rclpy future that the tune coroutine can await, done when the tuning thread finishes `job`.
 
         The executor polls awaiting coroutines only when it wakes, so the worker wakes it.
         """
@@ -380,7 +380,7 @@ class IKServerNode(Node):
             if executor is not None:
                 executor.wake()
 
-        add_callback(done)
+        job.add_done_callback(done)
         return future
 
     def _solve(self, target: torch.Tensor, n: int, timeout_s: float, received: float, **options) -> Answer:
@@ -464,16 +464,9 @@ class IKServerNode(Node):
         return edits_from_planning_scene(scene, self.service.world.scene, self.robot, frame_to_base=self._to_base,
                                          current_q=self._current_q, padding=self.service.world.padding)
 
-    @staticmethod
-    def _diff(objects) -> PlanningScene:
-        scene = PlanningScene(is_diff=True)
-        scene.robot_state.is_diff = True
-        scene.world.collision_objects = list(objects)
-        return scene
-
     def _apply_objects(self, request: ApplyCollisionObjects.Request, response: ApplyCollisionObjects.Response):
         try:
-            version = self.service.apply(self._scene_edits(self._diff(request.objects)))
+            version = self.service.apply(self._scene_edits(world_diff(request.objects)))
             response.success, response.message = True, f"applied {len(request.objects)} objects"
         except MaceError as error:
             version = self.service.scene_version
@@ -513,7 +506,7 @@ class IKServerNode(Node):
             return False
 
     def _on_collision_object(self, msg: CollisionObject) -> None:
-        self._apply_message(f"collision_object ({msg.id!r})", lambda: self._scene_edits(self._diff([msg])))
+        self._apply_message(f"collision_object ({msg.id!r})", lambda: self._scene_edits(world_diff([msg])))
 
     def _on_attached_object(self, msg: AttachedCollisionObject) -> None:
         self._apply_message(f"attached_collision_object ({msg.object.id!r})", lambda: edits_from_attached_collision_object(
@@ -637,7 +630,7 @@ class IKServerNode(Node):
         try:
             if goal_handle.is_cancel_requested:  # a cancel that came before the job was registered
                 self.service.cancel(job)
-            await self._wait_for(job, job.add_done_callback)
+            await self._wait_for(job)
         finally:
             with self._jobs_lock:
                 self._action_jobs.pop(key, None)

@@ -308,6 +308,14 @@ def _check_acm(acm: AllowedCollisionMatrix, robot: RobotModel, world: dict[str, 
                 )
 
 
+def world_diff(objects: Sequence[CollisionObject]) -> PlanningScene:
+    """A planning-scene diff that only changes these world objects (how a lone CollisionObject reads)."""
+    scene = PlanningScene(is_diff=True)
+    scene.robot_state.is_diff = True
+    scene.world.collision_objects = list(objects)
+    return scene
+
+
 def edits_from_planning_scene(
     msg: PlanningScene, current: Scene, robot: RobotModel, *, frame_to_base: FrameToBase | None = None,
     current_q: Sequence[float] | None = None, padding: float = 0.0,
