@@ -153,6 +153,16 @@ class ExactChecker:
         self._all_parts = [p for parts in self._links.values() for p in parts]
         self._self_pairs = [(a, b) for a, b in robot.spec.self_collision_pairs if a in self._links and b in self._links]
         self.obstacles = ObstacleSet(0)
+        # The parts as arrays, to rule out pairs by their bounding spheres for a whole batch at once.
+        names = list(self._links)
+        self._part_link = np.array([names.index(name) for name, parts in self._links.items() for _ in parts])
+        self._part_origin = np.stack([p.origin for p in self._all_parts])  # (P, 4, 4)
+        self._part_centre = np.stack([p.local_center for p in self._all_parts])  # (P, 3)
+        self._part_radius = np.array([p.radius for p in self._all_parts])
+        index = {id(p): k for k, p in enumerate(self._all_parts)}
+        pairs = [(index[id(pa)], index[id(pb)]) for a, b in self._self_pairs for pa in self._links[a] for pb in self._links[b]]
+        self._pair_a, self._pair_b = (np.array(side, dtype=int).reshape(-1) for side in zip(*pairs)) if pairs else (
+            np.zeros(0, dtype=int), np.zeros(0, dtype=int))
 
     def set_obstacles(self, obstacles: ObstacleSet) -> None:
         self.obstacles = obstacles
@@ -170,13 +180,17 @@ class ExactChecker:
         poses = self._chain.forward_kinematics(torch.from_numpy(th))
         return {name: poses[name].get_matrix().numpy() for name in {*self._links, *extra}}
 
-    @staticmethod
-    def _closer(a: _Part, b: _Part, threshold: float) -> bool:
+    @classmethod
+    def _closer(cls, a: _Part, b: _Part, threshold: float) -> bool:
         if np.linalg.norm(a.center - b.center) - a.radius - b.radius >= threshold:
             return False
+        return cls._fcl_closer(a.obj, b.obj, threshold)
+
+    @staticmethod
+    def _fcl_closer(a: fcl.CollisionObject, b: fcl.CollisionObject, threshold: float) -> bool:
         if threshold <= 0:
-            return fcl.collide(a.obj, b.obj, fcl.CollisionRequest(), fcl.CollisionResult()) > 0
-        return fcl.distance(a.obj, b.obj, fcl.DistanceRequest(enable_signed_distance=True), fcl.DistanceResult()) < threshold
+            return fcl.collide(a, b, fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+        return fcl.distance(a, b, fcl.DistanceRequest(enable_signed_distance=True), fcl.DistanceResult()) < threshold
 
     def _any_closer(self, a: list[_Part], b: list[_Part] | tuple[_Part, ...], threshold: float) -> bool:
         return any(self._closer(pa, pb, threshold) for pa in a for pb in b)
@@ -202,21 +216,43 @@ class ExactChecker:
         Held objects count as the robot: one in contact with a link it may not touch, or with an
         object held on another link, collides; one closer than `padding` to an obstacle too (only
         with `include_world`). `obstacles` pins the scene (a snapshot); by default the latest one set.
+        Bounding spheres rule pairs out for the whole batch at once; FCL sees only the rest.
         """
         configs = self.robot.as_batch(q).detach().cpu().double().numpy()
         obstacles = obstacles or self.obstacles
         scene = obstacles.parts if include_world else ()
         held = self._holding(obstacles)
         poses = self.link_poses(configs, {h.link for h in held})
+        # (B, P, 4, 4) every part's pose, and which pairs' bounding spheres come within the threshold.
+        link_pose = np.stack([poses[name] for name in self._links], axis=1)[:, self._part_link]
+        part_pose = link_pose @ self._part_origin
+        centres = np.einsum("bpij,pj->bpi", part_pose[:, :, :3, :3], self._part_centre) + part_pose[:, :, :3, 3]
+        gap = np.linalg.norm(centres[:, self._pair_a] - centres[:, self._pair_b], axis=2)
+        near_self = gap - self._part_radius[self._pair_a] - self._part_radius[self._pair_b] < 0
+        if scene:
+            scene_centre = np.stack([p.center for p in scene])
+            scene_radius = np.array([p.radius for p in scene])
+            gap = np.linalg.norm(centres[:, :, None] - scene_centre, axis=3)
+            near_world = gap - self._part_radius[:, None] - scene_radius < self.padding  # (B, P, O)
         out = np.zeros(len(configs), dtype=bool)
         with self._lock:
             for i in range(len(configs)):
-                self._place(poses, held, i)
-                out[i] = (
-                    any(self._any_closer(self._links[a], self._links[b], 0.0) for a, b in self._self_pairs)
-                    or (bool(scene) and self._any_closer(self._all_parts, scene, self.padding))
-                    or self._held_collides(held, scene)
-                )
+                if held:
+                    self._place(poses, held, i)
+                    out[i] = (
+                        any(self._any_closer(self._links[a], self._links[b], 0.0) for a, b in self._self_pairs)
+                        or (bool(scene) and self._any_closer(self._all_parts, scene, self.padding))
+                        or self._held_collides(held, scene)
+                    )
+                    continue
+                pairs = np.flatnonzero(near_self[i])
+                world_pairs = np.argwhere(near_world[i]) if scene else np.zeros((0, 2), dtype=int)
+                for k in {*self._pair_a[pairs].tolist(), *self._pair_b[pairs].tolist(), *world_pairs[:, 0].tolist()}:
+                    pose = part_pose[i, k]
+                    self._all_parts[k].obj.setTransform(fcl.Transform(pose[:3, :3], pose[:3, 3]))
+                out[i] = any(self._fcl_closer(self._all_parts[a].obj, self._all_parts[b].obj, 0.0)
+                             for a, b in zip(self._pair_a[pairs].tolist(), self._pair_b[pairs].tolist())) or any(
+                    self._fcl_closer(self._all_parts[p].obj, scene[o].obj, self.padding) for p, o in world_pairs.tolist())
         return out
 
     def _held_collides(self, held: list[_Holding], scene: tuple[_Part, ...]) -> bool:
