@@ -340,6 +340,8 @@ def test_runtime_parameter_changes_are_validated_and_applied(client):
     assert not ok and "launch only" in reason
     (ok, reason), = set_parameters(client, robot_config="/elsewhere.yaml")
     assert not ok and "launch only" in reason
+    (ok, reason), = set_parameters(client, solver_cpus="none")
+    assert not ok and "launch only" in reason
     (ok, reason), = set_parameters(client, default_timeout=1)  # an integer for a double
     assert not ok and reason
     # A new frame is usable at once, and a bad one leaves the old list in place.
@@ -447,6 +449,7 @@ def test_unreachable_tune_is_refused_before_tuning(client):
     (["-p", "max_solutions:=abc"], "parameter max_solutions must be of type integer"),
     (["-p", "position_tolerance:=-1.0"], "position_tolerance must be > 0"),
     (["-p", "static_frames:=['table 1 2']"], "name x y z"),
+    (["-p", "solver_cpus:=every"], "solver_cpus must be 'auto', 'none' or CPU numbers"),
 ])
 def test_bad_parameters_at_launch_give_one_line(args, message):
     proc = ServerProcess(["--ros-args", *args])
@@ -456,3 +459,18 @@ def test_bad_parameters_at_launch_give_one_line(args, message):
         out = proc.stop()
     assert proc.process.returncode == 2
     assert message in out and "Traceback" not in out, out
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="solver_cpus: auto pins only with two CPUs or more")
+def test_the_solver_process_has_a_cpu_of_its_own(client, server):
+    """solver_cpus: auto: the highest CPU runs the solver process alone; every node thread keeps off it."""
+    proc, _ = server
+    node = proc.process.pid
+    children = [int(c) for t in os.listdir(f"/proc/{node}/task") for c in open(f"/proc/{node}/task/{t}/children").read().split()]
+    solver = [c for c in children if "spawn_main" in open(f"/proc/{c}/cmdline").read()]
+    assert len(solver) == 1, children
+    cpus = sorted(os.sched_getaffinity(0))
+    assert os.sched_getaffinity(solver[0]) == {cpus[-1]}
+    for tid in os.listdir(f"/proc/{node}/task"):
+        assert os.sched_getaffinity(int(tid)) == set(cpus[:-1]), f"node thread {tid}"
+    assert client.compute_ik(FREE_TARGET, timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from mace_ros.bench.oracle import Oracle
-from mace_ros.errors import InvalidInputError
+from mace_ros.errors import InvalidInputError, MaceError
 from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace import TunerConfig
 from mace_ros.service.ik_service import (
@@ -26,7 +26,7 @@ from mace_ros.service.ik_service import (
     UnreachableTargetError,
 )
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR
-from mace_ros.service.solver_process import EngineSpec, SolverProcess
+from mace_ros.service.solver_process import EngineSpec, SolverProcess, split_cpus
 from mace_ros.world.collision import AddObject, CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
@@ -276,3 +276,20 @@ def test_reconfigure_applies_to_later_requests(service):
     service.reconfigure(ServiceConfig(solve=SolveOptions(position_tolerance=1e-4)))
     answer = service.solve(TARGET, 4, 0.5)
     assert answer.ok and float(answer.result.errors.max()) <= 1e-4
+
+
+@pytest.mark.parametrize("setting, available, expected", [
+    ("auto", {0, 1}, ((1,), (0,))),
+    ("auto", {0, 1, 2, 3}, ((3,), (0, 1, 2))),
+    ("auto", {2}, ((), ())),  # one CPU: nothing to give the solver alone
+    ("none", {0, 1}, ((), ())),
+    (" 2,3 ", {0, 1, 2, 3}, ((2, 3), (0, 1))),
+])
+def test_solver_cpus_split_the_cpus_between_solver_and_node(setting, available, expected):
+    assert split_cpus(setting, available) == expected
+
+
+@pytest.mark.parametrize("setting", ["every", "0,1", "5", "1.5", ""])
+def test_solver_cpus_that_leave_the_node_nothing_or_do_not_exist_are_refused(setting):
+    with pytest.raises(MaceError, match="solver_cpus"):
+        split_cpus(setting, {0, 1})

@@ -12,6 +12,7 @@ applied when the node can change them live and refused with the reason otherwise
 from __future__ import annotations
 
 import math
+import os
 import sys
 import threading
 import time
@@ -54,7 +55,7 @@ from mace_ros.service.ik_service import (
     TuneQueueFullError,
     UnreachableTargetError,
 )
-from mace_ros.service.solver_process import EngineSpec, SolverProcess
+from mace_ros.service.solver_process import EngineSpec, SolverProcess, pin_threads, split_cpus
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
 from mace_ros.world.shapes import Primitive
@@ -87,6 +88,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "follow_move_group": (False, "the scene's topics and services are chosen at launch"),
     "executor_threads": (16, "the executor is made at launch"),
     "solver_process": (True, "the solver is started at launch"),
+    "solver_cpus": ("auto", "the solver process is pinned at launch"),
     "torch_threads": (2, ""),
     "position_tolerance": (0.001, ""),
     "orientation_tolerance": (0.01, ""),
@@ -193,6 +195,7 @@ class IKServerNode(Node):
         super().__init__(node_name, **kwargs)
         p = self._declare_parameters()
         settings = settings_from(p, p["base_link"])
+        solver_cpus, node_cpus = split_cpus(p["solver_cpus"], os.sched_getaffinity(0))
         robot_config = p["robot_config"] or str(DEFAULT_ROBOT_CONFIG)
         self.robot = RobotModel.from_config(robot_config, device=p["device"], base_link=p["base_link"], tip_link=p["tip_link"])
         prior = load_prior(p["prior_checkpoint"] or DEFAULT_PRIOR, self.robot.spec, device=p["device"]).set_precision(p["prior_precision"])
@@ -201,12 +204,16 @@ class IKServerNode(Node):
         world = CollisionWorld(self.robot, padding=settings.collision_padding)
         solver = None
         if p["solver_process"]:
-            # Requests are solved in a process of its own, with an interpreter lock of its own. One torch
-            # thread there: its ops are small, and idle OpenMP threads spin on the core this process needs.
+            # Requests are solved in a process of its own, with an interpreter lock of its own (and by
+            # default a core of its own). One torch thread there: its ops are small, and idle OpenMP
+            # threads spin on the core this process needs.
             solver = SolverProcess(EngineSpec(
                 robot_config, p["base_link"], p["tip_link"], p["device"], str(p["prior_checkpoint"] or DEFAULT_PRIOR),
                 str(pose_prior_path), p["prior_precision"], settings.collision_padding, settings.service.solve, torch_threads=1,
+                cpus=solver_cpus,
             ))
+            if node_cpus:
+                pin_threads(node_cpus)
         self.service = IKService(world, prior, settings.service, pose_prior=pose_prior, solver_process=solver)
         self._apply(settings)
         self.rejected_messages = 0
@@ -294,7 +301,8 @@ class IKServerNode(Node):
 
     def _apply(self, settings: Settings) -> None:
         """Make validated settings live: requests and jobs that start from now on see them."""
-        torch.set_num_threads(settings.torch_threads)
+        # No more torch threads than CPUs this process may use (the solver process may have one of them).
+        torch.set_num_threads(min(settings.torch_threads, len(os.sched_getaffinity(0))))
         self.static_frames = settings.static_frames
         self.group_name = settings.group_name
         self.position_only_ik = settings.position_only_ik

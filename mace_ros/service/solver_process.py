@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import logging
 import multiprocessing
+import os
 import pickle
 import signal
 import threading
@@ -31,6 +32,7 @@ log = logging.getLogger(__name__)
 
 POSTERIORS_KEPT = 64  # tuned models the child keeps (the parent's cache holds fewer)
 STEP_WAIT_S = 0.003  # how long the parent's `step` waits for an answer before it looks at new requests
+AWAKE_S = 0.02  # how long the child polls for the next request before it sleeps
 
 
 @dataclass(frozen=True)
@@ -47,6 +49,41 @@ class EngineSpec:
     padding: float
     options: SolveOptions
     torch_threads: int = 1
+    cpus: tuple[int, ...] = ()  # the CPUs the child runs on (see `split_cpus`); empty: wherever the parent may
+
+
+def split_cpus(setting: str, available: set[int] | frozenset[int]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """(solver process CPUs, node CPUs) from the `solver_cpus` setting; ((), ()) pins nothing.
+
+    'auto': with two CPUs or more, the highest is the solver's alone and the node keeps the rest.
+    Why: measured on 2 cores (`bench load`), a solver that shares its core with the executor and the
+    clients runs its small matmuls ~3x slower (cold caches after every switch) and a core that
+    sleeps between requests wakes slowly. 'none': no pinning. 'a,b,...': those CPUs, which must be
+    available and leave the node at least one.
+    """
+    setting = setting.strip().lower()
+    cpus = sorted(available)
+    if setting == "none" or (setting == "auto" and len(cpus) < 2):
+        return (), ()
+    if setting == "auto":
+        return (cpus[-1],), tuple(cpus[:-1])
+    try:
+        chosen = sorted({int(part) for part in setting.split(",")})
+    except ValueError:
+        raise MaceError(f"solver_cpus must be 'auto', 'none' or CPU numbers such as '3' or '2,3', got {setting!r}") from None
+    rest = tuple(c for c in cpus if c not in chosen)
+    if not set(chosen) <= set(cpus) or not rest:
+        raise MaceError(f"solver_cpus {setting!r} must name CPUs of {cpus} and leave the node at least one")
+    return tuple(chosen), rest
+
+
+def pin_threads(cpus: tuple[int, ...]) -> None:
+    """Run every thread of this process (and those it starts later) on `cpus`."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), cpus)
+        except (ProcessLookupError, PermissionError):  # a thread that just ended; a sandbox that forbids it
+            pass
 
 
 class SolverProcessError(MaceError):
@@ -197,6 +234,8 @@ def _serve(conn, spec: EngineSpec) -> None:
     # Ctrl-C (or a SIGINT to the process group) is the node's to handle: the child stops when the
     # node closes it or, the node gone, when the pipe does.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if spec.cpus:
+        pin_threads(spec.cpus)
     try:
         import torch
 
@@ -225,8 +264,16 @@ def _serve(conn, spec: EngineSpec) -> None:
     def answer(rid: int) -> Callable[[SolveResult], None]:
         return lambda result: conn.send_bytes(pickle.dumps(("done", rid, result), protocol=pickle.HIGHEST_PROTOCOL))
 
+    last_busy = time.monotonic()
     while True:
-        wait = 0.0 if solver.active else None
+        if solver.active:
+            last_busy = time.monotonic()
+        # Between requests that come close together, stay awake (yielding to anything else runnable):
+        # a core that sleeps wakes slowly here, and one request at a time took 16 instead of 24 ms.
+        awake = not solver.active and time.monotonic() - last_busy < AWAKE_S
+        if awake:
+            os.sched_yield()
+        wait = 0.0 if solver.active or awake else None
         while conn.poll(wait):
             wait = 0.0
             try:
