@@ -150,7 +150,7 @@ def test_tune_action_feedback_cancel_and_tuned_sampling(client):
 
     tuned_rate, tuned = valid_rate(True)
     prior_rate, _ = valid_rate(False)
-    print(f"raw answer rate: tuned {tuned_rate:.2f}, prior {prior_rate:.2f}")
+    print(f"raw answer rate: tuned {tuned_rate:.2f}, prior {prior_rate:.2f}, {len(feedback)} iterations, rates {[round(f.success_rate, 2) for f in feedback]}")
     assert tuned_rate > prior_rate + 0.1, (tuned_rate, prior_rate)
     for js in tuned.solutions:
         check_valid(js.name, js.position, target, scene.obstacles)

@@ -154,3 +154,24 @@ def test_pose_checkpoint_round_trip(tmp_path, pose_model, robot):
     torch.testing.assert_close(loaded.log_prob(q, c), pose_model.log_prob(q, c))
     copy = pose_model.copy()
     torch.testing.assert_close(copy.log_prob(q, c), pose_model.log_prob(q, c))
+
+
+def test_a_frozen_model_samples_its_current_weights_after_training(prior):
+    """The cast weights a frozen model keeps must not outlive a change: train a copy, freeze it, and
+    its samples follow the new weights (what a tuned posterior served after its tune relies on)."""
+    import copy
+
+    condition = prior.condition(torch.tensor([0.5, 0.0, 0.4]))[0]
+    model = copy.deepcopy(prior).set_precision("bfloat16")
+    before = model.sample(condition, 64, generator=torch.Generator().manual_seed(0))
+    model.requires_grad_(True)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2, fused=True)
+    loss = -model.log_prob(before, condition).mean()
+    loss.backward()
+    optimizer.step()
+    model.requires_grad_(False)
+    after = model.sample(condition, 64, generator=torch.Generator().manual_seed(0))
+    fresh = copy.deepcopy(model).sample(condition, 64, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(before, after)
+    assert torch.equal(after, fresh)
+    assert not any(p.requires_grad for p in prior.parameters()), "a loaded prior is served frozen"

@@ -236,7 +236,7 @@ def test_tuning_pauses_while_requests_wait(service):
         time.sleep(0.01)
     assert stamps, "the job never started"
     start = time.monotonic()
-    tickets = [service.submit_solve(TARGET + torch.tensor([0.0, 0.03 * k, 0.0]), 256, 1.0 + k) for k in range(6)]
+    tickets = [service.submit_solve(TARGET + torch.tensor([0.0, 0.02 * k, 0.0]), 256, 1.0 + k) for k in range(10)]
     answers = [t.wait(10) for t in tickets]
     end = time.monotonic()
     service.cancel(job)

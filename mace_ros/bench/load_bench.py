@@ -160,9 +160,43 @@ def _client_loop(client: IKClient, judge: Judge | None, targets: np.ndarray, s: 
             stop.wait(max(0.0, s.timeout_s - call.latency_s))
 
 
+class MarkerWatch:
+    """Where the server's `~/markers` (published on each scene change) last showed the churn box."""
+
+    def __init__(self, client: IKClient):
+        self._cv = threading.Condition()
+        self._place: int | None = None
+        client.watch_markers(self._on_markers)
+
+    def _on_markers(self, msg) -> None:
+        for marker in msg.markers:
+            if marker.ns == "churn":
+                p = marker.pose.position
+                place = min(range(len(CHURN_PLACES)), key=lambda k: math.dist((p.x, p.y, p.z), CHURN_PLACES[k]))
+                with self._cv:
+                    self._place = place
+                    self._cv.notify_all()
+
+    def forget(self) -> None:
+        """From now on only markers that arrive count (call before an edit, then `wait_for` its place)."""
+        with self._cv:
+            self._place = None
+
+    def wait_for(self, place: int, timeout: float) -> bool:
+        with self._cv:
+            return self._cv.wait_for(lambda: self._place == place, timeout)
+
+
 def _churn(client: IKClient, log: SceneLog, hz: float, stop: threading.Event) -> None:
-    """Flip the churn box between its two places at `hz`: even edits by the service, odd ones by the topic."""
+    """Flip the churn box between its two places at `hz`: even edits by the service, odd ones by the topic.
+
+    A topic edit is in effect once the server's markers show the box at its new place (the server
+    publishes them after the edit is applied; watching costs the server nothing, where polling its
+    version would be a service call every few ms). Its version is the one after the last apply's,
+    which the next apply confirms (the driver is the only editor)."""
+    watch = MarkerWatch(client)
     period, start, n = 1.0 / hz, time.perf_counter(), 0
+    topic_version: int | None = None  # the version a topic edit made, until the next apply confirms it
     while not stop.is_set():
         place = n % 2
         msg = box_object("churn", CHURN_SIZE, CHURN_PLACES[place])
@@ -171,16 +205,19 @@ def _churn(client: IKClient, log: SceneLog, hz: float, stop: threading.Event) ->
             response = client.apply([msg])
             log.apply_s.append(time.perf_counter() - t)
             log.place_of[response.scene_version] = place
+            if topic_version is not None and response.scene_version != topic_version + 1:
+                log.place_of.pop(topic_version, None)  # another edit came between: that version is unknown
+                log.lost_topic += 1
+            version = response.scene_version
         else:
-            before = client.scene_version()
+            watch.forget()
             t = time.perf_counter()
             client.collision_pub.publish(msg)
-            while client.scene_version() == before and time.perf_counter() - t < 1.0:
-                time.sleep(0.002)  # each poll is a service round trip: the edit is in effect once the version moves
-            after = client.scene_version()
-            if after == before + 1:
+            topic_version = None
+            if watch.wait_for(place, 1.0):
                 log.topic_s.append(time.perf_counter() - t)
-                log.place_of[after] = place
+                topic_version = version + 1
+                log.place_of[topic_version] = place
             else:
                 log.lost_topic += 1
         n += 1

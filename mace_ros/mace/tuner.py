@@ -121,7 +121,7 @@ class MaceTuner:
         """
         cfg = self.config
         pause = pause or _no_pause
-        tuned = copy.deepcopy(model).train()
+        tuned = copy.deepcopy(model).train().requires_grad_(True)  # the model may be a frozen prior
         reference = model if cfg.objective == "is" else None  # p(x; theta_0) for the IS weights
         optimizer = torch.optim.Adam(tuned.parameters(), lr=cfg.lr, fused=True)
         # The budget counts from here: a process's first optimiser pays a one-off import cost

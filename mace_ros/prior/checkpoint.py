@@ -67,4 +67,4 @@ def load_prior(
     )
     model.load_state_dict(state)
     model.metadata = {k: v for k, v in payload.items() if k != "state_dict"}
-    return model.to(device).eval()
+    return model.to(device).eval().requires_grad_(False)  # served, not trained (training and tuning work on copies)

@@ -201,17 +201,31 @@ class AutoregressiveGMM(nn.Module):
     def _weights(self, dtype: torch.dtype | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """(weight, bias) per layer, input to output, optionally cast to `dtype`.
 
-        The cast copy is kept until a parameter changes (an optimiser step or a load bumps its
-        version): casting and masking cost sampling as much as a third of its time."""
+        A frozen model (no parameter requires grad: a loaded prior, a finished posterior) keeps its
+        cast copy: casting and masking cost sampling a third of its time. A model being trained
+        casts on every call; an optimiser changes its weights without notice (fused Adam does not
+        even bump the tensors' versions)."""
+        layers = [(self.w_in * self.input_mask, self.b_in), *zip(self.w_hidden, self.b_hidden), (self.w_out, self.b_out)]
+        if any(p.requires_grad for p in self.parameters()):
+            self.__dict__.pop("_cast", None)  # being trained: a copy made before is stale once it is frozen again
+            return layers if dtype is None else [(w.to(dtype), b.to(dtype)) for w, b in layers]
         if dtype is None:
-            return [(self.w_in * self.input_mask, self.b_in), *zip(self.w_hidden, self.b_hidden), (self.w_out, self.b_out)]
-        key = (dtype, *((p.data_ptr(), p._version) for p in self.parameters()))
-        cached = getattr(self, "_cast", None)
+            return layers
+        key = (dtype, *(p.data_ptr() for p in self.parameters()))
+        cached = self.__dict__.get("_cast")
         if cached is None or cached[0] != key:
-            with torch.no_grad():
-                layers = [(w.detach().to(dtype), b.detach().to(dtype)) for w, b in self._weights()]
-            self._cast = cached = (key, layers)
+            self.__dict__["_cast"] = cached = (key, [(w.to(dtype), b.to(dtype)) for w, b in layers])
         return cached[1]
+
+    def load_state_dict(self, *args, **kwargs):
+        self.__dict__.pop("_cast", None)  # same storage, new values
+        return super().load_state_dict(*args, **kwargs)
+
+    def __getstate__(self) -> dict:
+        """Copies and pickles (to the solver process) leave the cast weights behind: they are remade."""
+        state = dict(super().__getstate__())
+        state.pop("_cast", None)
+        return state
 
     def _layers(self, x: torch.Tensor, joint: slice, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
         # Without autograd the activations can overwrite their inputs.

@@ -26,6 +26,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import SolidPrimitive
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 from mace_ros.paths import executable
 from mace_ros_interfaces.action import Tune
@@ -72,6 +73,7 @@ class IKClient:
         self.executor.add_node(self.node)
         self._spin = threading.Thread(target=self.executor.spin, daemon=True)
         self._spin.start()
+        self.server = server
         prefix = f"/{server}"
         self.compute_ik_client = self.node.create_client(GetPositionIK, "/compute_ik")
         self.sample_ik_client = self.node.create_client(SampleIK, f"{prefix}/sample_ik")
@@ -146,6 +148,11 @@ class IKClient:
     def planning_scene(self, components: int) -> PlanningScene:
         request = GetPlanningScene.Request(components=PlanningSceneComponents(components=components))
         return self.call(self.get_scene_client, request).scene
+
+    def watch_markers(self, callback) -> None:
+        """`callback(MarkerArray)` for each of the server's `~/markers` (published on every scene change)."""
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(MarkerArray, f"/{self.server}/markers", callback, latched)
 
     def clear(self) -> Trigger.Response:
         return self.call(self.clear_client, Trigger.Request())

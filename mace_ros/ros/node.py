@@ -2,8 +2,8 @@
 
 IK requests go to the service's solver thread (earliest deadline first); their callbacks wait for the
 answer, blocked (never polling), in one of `executor_threads` executor threads, and every answer comes
-by its deadline. Tune goals go to the tuning thread and their callbacks await the job as coroutines,
-so a long or queued tune holds no thread. Scene edits have a callback group of their own: they are
+by its deadline. Tune goals wait in the tuning thread's queue holding no thread and execute (one
+thread, blocked) while their job runs. Scene edits have a callback group of their own: they are
 taken at once however many requests wait. Parameters
 are validated at launch (one line on stderr, no traceback) and on `ros2 param set`, where they are
 applied when the node can change them live and refused with the reason otherwise.
@@ -30,7 +30,6 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.task import Future
 from std_msgs.msg import ColorRGBA
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
@@ -219,7 +218,7 @@ class IKServerNode(Node):
         self.rejected_messages = 0
         self._current_q: tuple[float, ...] | None = None  # the arm's joints from joint_states, for attach/detach
         self._scene_messages = 0  # PlanningScene messages applied from the topic
-        self._action_jobs: dict[bytes, TuneJob] = {}  # goal id -> job, for cancel requests
+        self._action_jobs: dict[bytes, TuneJob | Exception] = {}  # goal id -> its job (for cancel requests) or why it was refused
         self._jobs_lock = threading.Lock()
         self._warm_up()
 
@@ -255,7 +254,7 @@ class IKServerNode(Node):
         self.create_service(Trigger, "~/clear_scene", self._clear, callback_group=scene_group)
         self._action = ActionServer(
             self, Tune, "~/tune", execute_callback=self._execute_tune, cancel_callback=self._cancel_tune,
-            callback_group=ReentrantCallbackGroup(),
+            handle_accepted_callback=self._queue_tune, callback_group=ReentrantCallbackGroup(),
         )
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(lambda _: self._apply(settings_from(self._values(), self.robot.spec.base_link)))
@@ -374,22 +373,6 @@ class IKServerNode(Node):
             return error_code(MoveItErrorCodes.SUCCESS, f"{result.message} from the {answer.source}, verified in scene "
                                                         f"{answer.scene_version}; best: {errors}")
         return error_code(MoveItErrorCodes.NO_IK_SOLUTION, f"no IK solution ({result.status.value}): {result.message}")
-
-    def _wait_for(self, job: TuneJob) -> Future:
-        """An rclpy future that the tune coroutine can await, done when the tuning thread finishes `job`.
-
-        The executor polls awaiting coroutines only when it wakes, so the worker wakes it.
-        """
-        future = Future()
-        executor = self.executor
-
-        def done(outcome) -> None:
-            future.set_result(outcome)
-            if executor is not None:
-                executor.wake()
-
-        job.add_done_callback(done)
-        return future
 
     def _solve(self, target: torch.Tensor, n: int, timeout_s: float, received: float, **options) -> Answer:
         """Queue the request and wait for its answer in this executor thread. Blocking, not awaiting:
@@ -613,32 +596,56 @@ class IKServerNode(Node):
     def _cancel_tune(self, goal_handle) -> CancelResponse:
         with self._jobs_lock:
             job = self._action_jobs.get(bytes(goal_handle.goal_id.uuid))
-        if job is not None:
+        if isinstance(job, TuneJob):
             self.service.cancel(job)
         return CancelResponse.ACCEPT
 
-    async def _execute_tune(self, goal_handle) -> Tune.Result:
-        """Every goal is accepted and ends with a result that says what happened (a refusal included)."""
-        result = Tune.Result()
+    def _queue_tune(self, goal_handle) -> None:
+        """An accepted goal waits in the service's tune queue holding no executor thread: it starts
+        executing (EXECUTING, one thread while its job runs) when the tuning thread starts its job, or
+        once the job is over if it never ran (cancelled while queued). A refused goal executes at once.
+
+        Not an awaiting coroutine: rclpy's MultiThreadedExecutor runs those again on every wake and
+        keeps each run in a list it scans on every wake (1,600 entries after 3 s under load, a third
+        of the node's CPU)."""
         key = bytes(goal_handle.goal_id.uuid)
+        started = threading.Lock()
+
+        def execute_once(_: TuneJob | None = None) -> None:
+            if started.acquire(blocking=False):
+                goal_handle.execute()
+
         try:
             target, rotation, config = self._tune_request(goal_handle.request)
-            job = TuneJob(target, config, "action", rotation=rotation, on_progress=self._feedback(goal_handle))
+            job = TuneJob(target, config, "action", rotation=rotation, on_progress=self._feedback(goal_handle), on_start=execute_once)
             with self._jobs_lock:
                 self._action_jobs[key] = job
             self.service.submit(job)
         except (RequestError, UnreachableTargetError, TuneQueueFullError) as error:
             with self._jobs_lock:
-                self._action_jobs.pop(key, None)
-            code = getattr(error, "code", MoveItErrorCodes.NO_IK_SOLUTION if isinstance(error, UnreachableTargetError) else MoveItErrorCodes.FAILURE)
-            self.get_logger().warning(f"refused tune goal: {error}")
+                self._action_jobs[key] = error
+            execute_once()
+            return
+        job.add_done_callback(execute_once)
+
+    def _execute_tune(self, goal_handle) -> Tune.Result:
+        """Every goal ends with a result that says what happened (a refusal included)."""
+        result = Tune.Result()
+        key = bytes(goal_handle.goal_id.uuid)
+        with self._jobs_lock:
+            job = self._action_jobs[key]
+            if isinstance(job, Exception):
+                del self._action_jobs[key]
+        if isinstance(job, Exception):
+            code = getattr(job, "code", MoveItErrorCodes.NO_IK_SOLUTION if isinstance(job, UnreachableTargetError) else MoveItErrorCodes.FAILURE)
+            self.get_logger().warning(f"refused tune goal: {job}")
             goal_handle.abort()
-            result.error_code = error_code(code, str(error))
+            result.error_code = error_code(code, str(job))
             return result
         try:
             if goal_handle.is_cancel_requested:  # a cancel that came before the job was registered
                 self.service.cancel(job)
-            await self._wait_for(job)
+            job.wait()
         finally:
             with self._jobs_lock:
                 self._action_jobs.pop(key, None)

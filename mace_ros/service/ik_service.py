@@ -141,6 +141,7 @@ class TuneJob:
     rotation: torch.Tensor | None = None  # (3, 3): tune for the full pose
     on_progress: Callable[[Progress], None] | None = None
     on_done: Callable[["TuneJob"], None] | None = None
+    on_start: Callable[["TuneJob"], None] | None = None  # from the tuning thread, as the job starts running
     scene_version: int = -1
     state: JobState = JobState.QUEUED
     result: TuneSummary | None = None
@@ -209,7 +210,8 @@ class IKService:
         self._edit_lock = threading.Lock()  # a scene change and its forwarding to the solver process, as one
         self._tuning_checker = world.exact_checker()  # the tuner's exact checks never wait for the solver's
         self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
-        self.scheduler = DeadlineScheduler(self._step, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch)
+        self.scheduler = DeadlineScheduler(self._step, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch,
+                                           on_submit=solver_process.wake if solver_process is not None else None)
         self._worker = threading.Thread(target=self._run_jobs, name="mace-tuner", daemon=True)
         self._worker.start()
 
@@ -474,7 +476,7 @@ class IKService:
         """Mark the job done and tell its listener; called without `_jobs_cv` held (listeners may block)."""
         job.state = JobState.DONE
         job._tuner = None
-        job.on_progress = None
+        job.on_progress = job.on_start = None
         on_done, job.on_done = job.on_done, None
         with job._waiters_lock:
             job._done.set()
@@ -496,7 +498,10 @@ class IKService:
                 job.state = JobState.RUNNING
                 job.scene_version = self.world.version
                 self._current = job
+            on_start, job.on_start = job.on_start, None
             try:
+                if on_start is not None:
+                    on_start(job)
                 self._tune(job)
             except Exception as error:  # a failed job must never take the worker down
                 log.exception("tune job failed")
@@ -525,6 +530,7 @@ class IKService:
         result = tuner.tune(model, score, job.on_progress, pause=pause)
         cached = not result.cancelled and job.scene_version == self.world.version
         if cached:
+            result.model.requires_grad_(False)  # served from now on: frozen, it samples faster
             self._store(job.target, job.rotation, Posterior(result.model, job.scene_version, result.success_rate, result.mean_score))
         job.result = TuneSummary(result.iterations, result.elapsed_s, result.success_rate, result.mean_score,
                                  result.reached_target, result.cancelled, cached)

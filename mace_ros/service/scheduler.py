@@ -92,10 +92,13 @@ class DeadlineScheduler:
         min_start_s: float = 0.005,
         max_batch: int = 1,
         name: str = "mace-solver",
+        on_submit: Callable[[], None] | None = None,
     ):
+        """`on_submit()` is called after each submission: a `step` that waits (for a solver process's
+        answers) returns at once and the request starts without waiting out that wait."""
         if max_batch < 1 or min_start_s < 0:
             raise ValueError("max_batch must be >= 1 and min_start_s >= 0")
-        self._step, self._expire = step, expire
+        self._step, self._expire, self._on_submit = step, expire, on_submit
         self.min_start_s, self.max_batch = min_start_s, max_batch
         self.floor_s = min_start_s  # the fixed part; `min_start_s` may be raised by a caller that learns
         self._heap: list[tuple[float, int, Ticket]] = []
@@ -118,6 +121,8 @@ class DeadlineScheduler:
                 return ticket
             heapq.heappush(self._heap, (deadline, next(self._order), ticket))
             self._cv.notify_all()
+        if self._on_submit is not None:
+            self._on_submit()
         return ticket
 
     @property
@@ -170,7 +175,8 @@ class DeadlineScheduler:
             finally:
                 with self._cv:
                     self._running = in_progress
-                    self._cv.notify_all()
+                    if not in_progress and not self._heap:
+                        self._cv.notify_all()  # idle: background work waiting in `wait_idle` may go on
 
     def _reap(self) -> None:
         """Answer queued tickets whose deadline is too close to start them; sleep until the next one."""

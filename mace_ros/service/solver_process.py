@@ -25,13 +25,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
+import torch
+
 from mace_ros.errors import MaceError
 from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult
 
 log = logging.getLogger(__name__)
 
 POSTERIORS_KEPT = 64  # tuned models the child keeps (the parent's cache holds fewer)
-STEP_WAIT_S = 0.003  # how long the parent's `step` waits for an answer before it looks at new requests
+STEP_WAIT_S = 0.05  # the longest the parent's `step` waits: an answer or a new request (`wake`) ends it sooner
 AWAKE_S = 0.02  # how long the child polls for the next request before it sleeps
 
 
@@ -86,6 +88,20 @@ def pin_threads(cpus: tuple[int, ...]) -> None:
             pass
 
 
+# The tensor fields of what crosses the pipe, sent as numpy arrays: a pickled tensor costs ~0.2 ms
+# each way (torch's own storage serialisation), an array a few microseconds.
+REQUEST_TENSORS = ("target", "seed_q", "orientation")
+RESULT_TENSORS = ("solutions", "errors", "orientation_errors")
+
+
+def _numpy_fields(value: Any, names: tuple[str, ...]) -> Any:
+    return replace(value, **{n: getattr(value, n).cpu().numpy() for n in names if getattr(value, n) is not None})
+
+
+def _tensor_fields(value: Any, names: tuple[str, ...]) -> Any:
+    return replace(value, **{n: torch.from_numpy(getattr(value, n)) for n in names if getattr(value, n) is not None})
+
+
 class SolverProcessError(MaceError):
     """The solver process is gone; requests cannot be solved."""
 
@@ -115,7 +131,7 @@ class SolverProcess:
         self._ids = itertools.count()
         self._pending: dict[int, Callable[[SolveResult], None]] = {}
         self._pending_lock = threading.Lock()
-        self._answered = threading.Event()
+        self._wake = threading.Event()  # an answer, a failure or a new request (`wake`)
         self._tokens: weakref.WeakKeyDictionary[Any, int] = weakref.WeakKeyDictionary()
         self._dead: str = ""  # why the process is gone, for good
         self._failure: str = ""  # a failure the process reported, raised once by the next `step`
@@ -152,14 +168,18 @@ class SolverProcess:
             self._pending[rid] = on_done
         # The deadline travels as a time (CLOCK_MONOTONIC is the machine's): the child's budget counts
         # from now, however long the request waits for the child's current step.
-        self._send("admit", rid, replace(request, model=None), token, time.monotonic() + request.budget_s)
+        self._send("admit", rid, _numpy_fields(replace(request, model=None), REQUEST_TENSORS), token, time.monotonic() + request.budget_s)
+
+    def wake(self) -> None:
+        """End the current `step`'s wait: a request arrived to be admitted."""
+        self._wake.set()
 
     def step(self) -> None:
-        """Wait a little for answers (they are handed over by the reader thread)."""
+        """Wait for an answer (handed over by the reader thread) or a `wake`."""
         if self._dead:
             raise SolverProcessError(self._dead)
-        self._answered.wait(STEP_WAIT_S)
-        self._answered.clear()
+        self._wake.wait(STEP_WAIT_S)
+        self._wake.clear()
         failure, self._failure = self._failure, ""
         if failure:
             raise SolverProcessError(failure)
@@ -214,19 +234,19 @@ class SolverProcess:
                 kind, rid, payload = pickle.loads(self._conn.recv_bytes())
             except (EOFError, OSError):
                 self._dead = self._dead or "the solver process exited"
-                self._answered.set()
+                self._wake.set()
                 return
             with self._pending_lock:
                 on_done = self._pending.pop(rid, None)
             if kind == "done" and on_done is not None:
                 try:
-                    on_done(payload)
+                    on_done(_tensor_fields(payload, RESULT_TENSORS))
                 except Exception:  # the reader must live on
                     log.exception("a solve's done callback failed")
             elif kind == "error":
                 log.error("the solver process failed: %s", payload)
                 self._failure = f"the solver process failed: {payload}"
-            self._answered.set()
+            self._wake.set()
 
 
 def _serve(conn, spec: EngineSpec) -> None:
@@ -262,7 +282,8 @@ def _serve(conn, spec: EngineSpec) -> None:
     posteriors: OrderedDict[int, Any] = OrderedDict()
 
     def answer(rid: int) -> Callable[[SolveResult], None]:
-        return lambda result: conn.send_bytes(pickle.dumps(("done", rid, result), protocol=pickle.HIGHEST_PROTOCOL))
+        return lambda result: conn.send_bytes(pickle.dumps(("done", rid, _numpy_fields(result, RESULT_TENSORS)),
+                                                           protocol=pickle.HIGHEST_PROTOCOL))
 
     last_busy = time.monotonic()
     while True:
@@ -284,6 +305,7 @@ def _serve(conn, spec: EngineSpec) -> None:
                 if kind == "admit":
                     rid, request, token, deadline = args
                     budget = max(1e-3, deadline - time.monotonic())
+                    request = _tensor_fields(request, REQUEST_TENSORS)
                     solver.admit(replace(request, model=posteriors.get(token), budget_s=budget), on_done=answer(rid))
                 elif kind == "posterior":
                     token, model = args
