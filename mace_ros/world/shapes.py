@@ -46,10 +46,14 @@ class Pose:
         object.__setattr__(self, "orientation", tuple(v / norm for v in orientation))
 
     def matrix(self) -> np.ndarray:
-        m = np.eye(4)
-        m[:3, :3] = Rotation.from_quat(self.orientation).as_matrix()
-        m[:3, 3] = self.position
-        return m
+        """The 4x4 transform (a fresh copy; the pose computes it once)."""
+        m = self.__dict__.get("_matrix")
+        if m is None:
+            m = np.eye(4)
+            m[:3, :3] = Rotation.from_quat(self.orientation).as_matrix()
+            m[:3, 3] = self.position
+            object.__setattr__(self, "_matrix", m)
+        return m.copy()
 
     @staticmethod
     def from_matrix(m: np.ndarray) -> "Pose":
@@ -117,9 +121,14 @@ class Obstacle:
         if not self.primitives and not self.meshes:
             raise InvalidInputError(f"obstacle {self.id!r} has no shapes")
 
-    def shapes_in_base(self) -> list[tuple[Primitive | TriangleMesh, Pose]]:
-        """Every shape with its pose composed into the base frame."""
-        return [(s, self.pose.compose(s.pose)) for s in (*self.primitives, *self.meshes)]
+    def shapes_in_base(self) -> tuple[tuple[Primitive | TriangleMesh, Pose], ...]:
+        """Every shape with its pose composed into the base frame; composed once (an obstacle never
+        changes, and each scene version builds several views of it: FCL, spheres, PyBullet, markers)."""
+        composed = self.__dict__.get("_in_base")
+        if composed is None:
+            composed = tuple((s, self.pose.compose(s.pose)) for s in (*self.primitives, *self.meshes))
+            object.__setattr__(self, "_in_base", composed)
+        return composed
 
     def moved(self, pose: Pose) -> "Obstacle":
         return Obstacle(self.id, pose, self.primitives, self.meshes)
