@@ -1,7 +1,8 @@
 """`ik_server`: the rclpy node. A thin adapter from ROS interfaces to `IKService`.
 
 IK requests go to the service's solver thread (earliest deadline first); their callbacks wait for the
-answer, blocked (never polling), in one of `executor_threads` executor threads, and every answer comes
+answer, blocked (never polling), in one of `executor_threads` threads of an executor of their own
+(the IK services are on a node of their own, `<name>_requests`), and every answer comes
 by its deadline. Tune goals wait in the tuning thread's queue holding no thread and execute (one
 thread, blocked) while their job runs. Scene edits have a callback group of their own: they are
 taken at once however many requests wait. Parameters
@@ -73,6 +74,7 @@ from moveit_msgs.srv import ApplyPlanningScene, GetPlanningScene, GetPositionIK
 from sensor_msgs.msg import JointState
 
 SOURCE = "mace_ik_server"
+OTHER_THREADS = 4  # the executor of everything but the IK services (see `main`)
 
 # name: (default, why it cannot change while the node runs; "" = it can, and is applied at once)
 PARAMETERS: dict[str, tuple[Any, str]] = {
@@ -247,9 +249,16 @@ class IKServerNode(Node):
         goals = MutuallyExclusiveCallbackGroup()
         self.create_subscription(PointStamped, "~/goal", self._on_goal, 10, callback_group=goals)
         self.create_subscription(PoseStamped, "~/pose_goal", self._on_pose_goal, 10, callback_group=goals)
+        # The IK services live on a node of their own, spun by an executor of their own (`main`): an
+        # rclpy executor rebuilds its wait set from every entity of its nodes on each wake, and with
+        # this node's ~40 (parameter services, scene topics, QoS event handlers, the action) that was
+        # a quarter of a core at 80 requests/s (yappi). Same names: /compute_ik, ~/sample_ik.
+        self.requests_node = Node(f"{self.get_name()}_requests", namespace=self.get_namespace(), context=self.context,
+                                  start_parameter_services=False)
         requests = ReentrantCallbackGroup()
-        self.create_service(GetPositionIK, "compute_ik", self._compute_ik, callback_group=requests)
-        self.create_service(SampleIK, "~/sample_ik", self._sample_ik, callback_group=requests)
+        self.requests_node.create_service(GetPositionIK, "compute_ik", self._compute_ik, callback_group=requests)
+        self.requests_node.create_service(SampleIK, f"{self.get_fully_qualified_name()}/sample_ik", self._sample_ik,
+                                          callback_group=requests)
         self.create_service(ApplyCollisionObjects, "~/apply_collision_objects", self._apply_objects, callback_group=scene_group)
         self.create_service(Trigger, "~/clear_scene", self._clear, callback_group=scene_group)
         self._action = ActionServer(
@@ -712,6 +721,7 @@ class IKServerNode(Node):
 
     def destroy_node(self) -> None:
         self.service.shutdown()
+        self.requests_node.destroy_node()
         super().destroy_node()
 
 
@@ -726,13 +736,21 @@ def main(args: list[str] | None = None) -> int:
     # The solver thread computes while executor threads take requests and send answers: with the
     # default 5 ms switch interval each hand-over of the interpreter lock can cost an answer 5 ms.
     sys.setswitchinterval(0.001)
-    executor = MultiThreadedExecutor(num_threads=node.get_parameter("executor_threads").value)
+    # IK requests wait for their answers in threads of their own executor; everything else (scene
+    # edits, parameters, tune goals, one thread blocked while a tune runs) shares a small one.
+    requests = MultiThreadedExecutor(num_threads=node.get_parameter("executor_threads").value)
+    requests.add_node(node.requests_node)
+    executor = MultiThreadedExecutor(num_threads=OTHER_THREADS)
     executor.add_node(node)
+    serving = threading.Thread(target=requests.spin, name="mace-ik-requests", daemon=True)
+    serving.start()
     try:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        requests.shutdown()
+        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
