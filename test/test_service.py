@@ -246,6 +246,32 @@ def test_tuning_pauses_while_requests_wait(service):
     assert not during, f"{len(during)} tuning iterations ran while a request was being solved"
 
 
+def test_a_tune_under_load_that_never_pauses_still_ends_by_its_budget(service):
+    """Tuning yields to requests, but a load with no idle moment must not hold its result back."""
+    stop = threading.Event()
+
+    def load() -> None:
+        while not stop.is_set():
+            tickets = [service.submit_solve(TARGET + torch.tensor([0.0, 0.01 * k, 0.0]), 256, 0.3) for k in range(3)]
+            for ticket in tickets:
+                ticket.wait(10)
+
+    clients = [threading.Thread(target=load) for _ in range(2)]
+    for client in clients:
+        client.start()
+    try:
+        time.sleep(0.2)
+        start = time.monotonic()
+        job = service.submit(TuneJob(TARGET, service.tuner_config(1.0), "action"))
+        assert job.wait(6), "the tune never ended"
+        assert time.monotonic() - start < 4.0
+        assert job.error == "" and job.result is not None and not job.result.reached_target
+    finally:
+        stop.set()
+        for client in clients:
+            client.join()
+
+
 def test_finished_jobs_and_evicted_posteriors_free_the_tuned_model(service):
     """No reference cycle keeps a tuned model: with the collector off, eviction frees it."""
     gc.collect()

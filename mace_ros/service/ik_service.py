@@ -519,10 +519,13 @@ class IKService:
                 tuner.cancel()
         model = TargetConditioned(self.pose_prior if pose and self.pose_prior is not None else self.prior, job.target, job.rotation)
         stop = job._cancel
+        budget = job.config.time_budget_s
+        ends = time.monotonic() + budget if budget > 0 else math.inf
 
         def pause() -> None:
-            """Tuning yields to requests: between iterations, Adam steps and the refined score's chunks."""
-            self.scheduler.wait_idle(stop)
+            """Tuning yields to requests: between iterations, Adam steps and the refined score's chunks;
+            but not past its budget (a load that never pauses would hold its result back for ever)."""
+            self.scheduler.wait_idle(stop, timeout=None if math.isinf(ends) else max(0.0, ends - time.monotonic()))
 
         # Small chunks: between two pauses the tuner holds the interpreter for one chunk's refinement.
         extra = {"pause": pause, "checker": self._tuning_checker, "chunk": 8} if self.config.tuning_score == "refined" else {}
