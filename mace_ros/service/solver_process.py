@@ -314,8 +314,10 @@ def _serve(conn, spec: EngineSpec) -> None:
                         posteriors.popitem(last=False)
                 elif kind == "apply":
                     world.apply(args[0])
+                    world.scene.prepare()
                 elif kind == "clear":
                     world.clear()
+                    world.scene.prepare()
                 elif kind == "padding":
                     world.set_padding(args[0])
                 elif kind == "options":

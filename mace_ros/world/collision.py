@@ -15,11 +15,11 @@ is not thread-safe.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from dataclasses import field as dataclass_field
 
 import numpy as np
 import pybullet as pb
@@ -105,21 +105,37 @@ Edit = AddObject | AppendObject | RemoveObject | MoveObject | AttachObject | Att
 PARKING = (0.0, 0.0, -1000.0)  # where bodies out of use wait: no query reaches this far
 
 
-@dataclass(frozen=True, eq=False)
 class Scene:
     """One version of the obstacles in every form the solver needs; never changed once published.
 
     `attached`: the objects the robot holds (ids disjoint from `obstacles`'); `exact` checks them and
     `spheres` (the robot's sphere model with spheres on the held objects) lets refinement push them
-    out of the obstacles in `field`.
+    out of the obstacles in `field`. Those three are built when first read: a process that only
+    keeps the scene (the node, beside its solver process) never pays for them on an edit.
     """
 
-    version: int
-    obstacles: dict[str, Obstacle]
-    exact: ObstacleSet
-    field: ObstacleField
-    attached: dict[str, AttachedObject] = dataclass_field(default_factory=dict)
-    spheres: RobotSpheres | None = None
+    def __init__(self, version: int, obstacles: dict[str, Obstacle], attached: dict[str, AttachedObject],
+                 robot_spheres: RobotSpheres | None, device: torch.device, dtype: torch.dtype, exact: bool):
+        self.version, self.obstacles, self.attached = version, obstacles, attached
+        self._robot_spheres, self._device, self._dtype, self._exact = robot_spheres, device, dtype, exact
+
+    @functools.cached_property
+    def exact(self) -> ObstacleSet:
+        return ObstacleSet.build(self.version, self.obstacles, self.attached) if self._exact else ObstacleSet(self.version)
+
+    @functools.cached_property
+    def field(self) -> ObstacleField:
+        return ObstacleField.build(self.obstacles, self._device, self._dtype)
+
+    @functools.cached_property
+    def spheres(self) -> RobotSpheres | None:
+        spheres = self._robot_spheres
+        return spheres.holding(self.attached.values()) if spheres is not None and self.attached else spheres
+
+    def prepare(self) -> None:
+        """Build every form now (a solver does, between an edit and the next request)."""
+        for form in ("exact", "field", "spheres"):
+            getattr(self, form)  # a cached property: reading it builds it
 
     def obstacle_containing(self, point: tuple[float, float, float]) -> str | None:
         """The id of an obstacle whose solid contains `point` (base frame), if any."""
@@ -263,12 +279,8 @@ class CollisionWorld:
                 self._exact.padding = padding
 
     def _publish(self, obstacles: dict[str, Obstacle], attached: dict[str, AttachedObject]) -> Scene:
-        field = ObstacleField.build(obstacles, self.robot.device, self.robot.dtype)
-        exact = ObstacleSet.build(self._version, obstacles, attached) if self._exact is not None else ObstacleSet(self._version)
-        spheres = self._robot_spheres
-        if spheres is not None and attached:
-            spheres = spheres.holding(attached.values())
-        return Scene(self._version, dict(obstacles), exact, field, dict(attached), spheres)
+        return Scene(self._version, dict(obstacles), dict(attached), self._robot_spheres, self.robot.device, self.robot.dtype,
+                     self._exact is not None)
 
     def _base_link_name(self) -> str:
         return pb.getBodyInfo(self._robot_id, physicsClientId=self._client)[0].decode()
