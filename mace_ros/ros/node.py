@@ -58,7 +58,7 @@ from mace_ros.service.ik_service import (
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, pin_threads, split_cpus
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
-from mace_ros.world.shapes import Primitive
+from mace_ros.world.shapes import Obstacle, Primitive
 from mace_ros_interfaces.action import Tune
 from mace_ros.ros.planning_scene import (
     ALL_COMPONENTS,
@@ -222,6 +222,7 @@ class IKServerNode(Node):
         self._scene_messages = 0  # PlanningScene messages applied from the topic
         self._action_jobs: dict[bytes, TuneJob | Exception] = {}  # goal id -> its job (for cancel requests) or why it was refused
         self._jobs_lock = threading.Lock()
+        self._marker_cache: dict[str, tuple[Obstacle, list[Marker]]] = {}  # obstacle id -> (the obstacle, its markers)
         self._warm_up()
 
         reliable_latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -693,24 +694,18 @@ class IKServerNode(Node):
     # ---- visualisation -----------------------------------------------------------------------
     def _publish_markers(self, solutions: torch.Tensor | None = None) -> None:
         markers = MarkerArray()
-        clear = Marker(action=Marker.DELETEALL)
-        markers.markers.append(clear)
+        markers.markers.append(Marker(action=Marker.DELETEALL))
+        # Each obstacle's markers are made once (obstacles never change; an edit makes a new one):
+        # rclpy's message constructors cost a scene edit more than the edit itself.
+        known, cache = self._marker_cache, {}
+        for obstacle in self.service.world.obstacles().values():
+            entry = known.get(obstacle.id)
+            if entry is None or entry[0] is not obstacle:
+                entry = (obstacle, self._obstacle_markers(obstacle))
+            cache[obstacle.id] = entry
+            markers.markers.extend(entry[1])
+        self._marker_cache = cache
         frame = self.robot.spec.base_link
-        for k, obstacle in enumerate(self.service.world.obstacles().values()):
-            for j, (shape, pose) in enumerate(obstacle.shapes_in_base()):
-                m = Marker(ns=obstacle.id, id=j, action=Marker.ADD, color=ColorRGBA(r=0.3, g=0.4, b=0.9, a=0.6))
-                m.header.frame_id = frame
-                m.pose.position.x, m.pose.position.y, m.pose.position.z = pose.position
-                m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w = pose.orientation
-                if isinstance(shape, Primitive) and shape.kind != "cone":
-                    d = shape.dimensions
-                    m.type = {"box": Marker.CUBE, "sphere": Marker.SPHERE, "cylinder": Marker.CYLINDER}[shape.kind]
-                    m.scale.x, m.scale.y, m.scale.z = (
-                        d if shape.kind == "box" else (2 * d[0],) * 3 if shape.kind == "sphere" else (2 * d[1], 2 * d[1], d[0])
-                    )
-                else:
-                    m.type, m.scale.x, m.scale.y, m.scale.z = Marker.SPHERE, 0.05, 0.05, 0.05
-                markers.markers.append(m)
         if solutions is not None and len(solutions):
             tips = Marker(ns="solutions", id=0, type=Marker.SPHERE_LIST, action=Marker.ADD, color=ColorRGBA(g=0.9, a=1.0))
             tips.header.frame_id = frame
@@ -718,6 +713,24 @@ class IKServerNode(Node):
             tips.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in self.robot.tip_position(solutions).tolist()]
             markers.markers.append(tips)
         self.markers_pub.publish(markers)
+
+    def _obstacle_markers(self, obstacle: Obstacle) -> list[Marker]:
+        out = []
+        for j, (shape, pose) in enumerate(obstacle.shapes_in_base()):
+            m = Marker(ns=obstacle.id, id=j, action=Marker.ADD, color=ColorRGBA(r=0.3, g=0.4, b=0.9, a=0.6))
+            m.header.frame_id = self.robot.spec.base_link
+            m.pose.position.x, m.pose.position.y, m.pose.position.z = pose.position
+            m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z, m.pose.orientation.w = pose.orientation
+            if isinstance(shape, Primitive) and shape.kind != "cone":
+                d = shape.dimensions
+                m.type = {"box": Marker.CUBE, "sphere": Marker.SPHERE, "cylinder": Marker.CYLINDER}[shape.kind]
+                m.scale.x, m.scale.y, m.scale.z = (
+                    d if shape.kind == "box" else (2 * d[0],) * 3 if shape.kind == "sphere" else (2 * d[1], 2 * d[1], d[0])
+                )
+            else:
+                m.type, m.scale.x, m.scale.y, m.scale.z = Marker.SPHERE, 0.05, 0.05, 0.05
+            out.append(m)
+        return out
 
     def destroy_node(self) -> None:
         self.service.shutdown()
