@@ -64,6 +64,34 @@ def box_object(object_id: str, size: Sequence[float], position: Sequence[float],
     return msg
 
 
+class _ActionClient(ActionClient):
+    """rclpy 7.1's ActionClient drops a response that its executor takes between the request being
+    sent and registered (ros2/rclpy#1123, fixed upstream in #1519 by a lock across both): a tune's
+    result then never comes (seen once every few `bench load` runs). The same lock here: a response
+    is looked up only once no request is half-sent."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._sending = threading.Lock()
+
+    def send_goal_async(self, *args, **kwargs):
+        with self._sending:
+            return super().send_goal_async(*args, **kwargs)
+
+    def _cancel_goal_async(self, *args, **kwargs):
+        with self._sending:
+            return super()._cancel_goal_async(*args, **kwargs)
+
+    def _get_result_async(self, *args, **kwargs):
+        with self._sending:
+            return super()._get_result_async(*args, **kwargs)
+
+    async def execute(self, taken_data):
+        with self._sending:
+            pass  # a request being sent is registered by now
+        await super().execute(taken_data)
+
+
 class IKClient:
     def __init__(self, server: str = "mace_ik_server", timeout: float = 30.0):
         self.context = Context()
@@ -79,7 +107,7 @@ class IKClient:
         self.sample_ik_client = self.node.create_client(SampleIK, f"{prefix}/sample_ik")
         self.apply_client = self.node.create_client(ApplyCollisionObjects, f"{prefix}/apply_collision_objects")
         self.clear_client = self.node.create_client(Trigger, f"{prefix}/clear_scene")
-        self.tune_client = ActionClient(self.node, Tune, f"{prefix}/tune")
+        self.tune_client = _ActionClient(self.node, Tune, f"{prefix}/tune")
         self.get_scene_client = self.node.create_client(GetPlanningScene, "/get_planning_scene")
         self.apply_scene_client = self.node.create_client(ApplyPlanningScene, "/apply_planning_scene")
         self.scene_pub = self.node.create_publisher(PlanningScene, "/planning_scene", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
