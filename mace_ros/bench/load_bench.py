@@ -3,8 +3,9 @@
 The node runs as a subprocess (as installed) and everything reaches it through real rclpy clients:
 K client threads call `compute_ik` and `~/sample_ik` (4 solutions) with short timeouts on a scene's
 certified goals, each at most once per timeout (a planner's pace: an early TIMED_OUT is not retried
-at once), a driver flips a churn obstacle between two places at a fixed rate (alternately
-through `~/apply_collision_objects` and the `collision_object` topic), a thread keeps a `~/tune`
+at once), a driver (a process of its own, as an obstacle streamer is) flips a churn obstacle between
+two places at a fixed rate (alternately through `~/apply_collision_objects` and the `collision_object`
+topic), a thread keeps a `~/tune`
 running, and every tenth request is malformed. Every SUCCESS answer is judged by the independent
 oracle (Pinocchio + Coal) in the scene version the answer names. Phases: one client alone (the
 baseline success), the load, and closed-loop clients (each sends again as soon as it has an answer)
@@ -14,6 +15,7 @@ in free space, for throughput.
 from __future__ import annotations
 
 import math
+import multiprocessing
 import os
 import re
 import threading
@@ -227,6 +229,43 @@ def _churn(client: IKClient, log: SceneLog, hz: float, stop: threading.Event) ->
     log.elapsed_s = time.perf_counter() - start
 
 
+def _driver_main(hz: float, go, halt, out) -> None:
+    """The scene driver's process: connect, wait for `go`, churn until `halt`, send the log back."""
+    client = IKClient(timeout=60)
+    stop = threading.Event()
+    out.put("ready")
+    go.wait()
+    threading.Thread(target=lambda: (halt.wait(), stop.set()), daemon=True).start()
+    log = SceneLog()
+    _churn(client, log, hz, stop)
+    out.put(log)
+    client.close()
+
+
+class SceneDriver:
+    """The churn driver in a process of its own, as an obstacle-streaming system would be: its edits
+    and their timings do not queue behind the load clients' interpreter lock in the bench's process."""
+
+    def __init__(self, hz: float):
+        context = multiprocessing.get_context("spawn")
+        self._go, self._halt, self._out = context.Event(), context.Event(), context.Queue()
+        self._process = context.Process(target=_driver_main, args=(hz, self._go, self._halt, self._out), daemon=True)
+        self._process.start()
+        if self._out.get(timeout=120) != "ready":
+            raise RuntimeError("the scene driver did not start")
+
+    def run(self, log: SceneLog, stop: threading.Event) -> None:
+        """Churn from now until `stop`; then `log` holds what the driver did."""
+        self._go.set()
+        stop.wait()
+        self._halt.set()
+        done: SceneLog = self._out.get(timeout=60)
+        self._process.join(timeout=30)
+        place_of = {**log.place_of, **done.place_of}
+        vars(log).update(vars(done))
+        log.place_of = place_of
+
+
 def _tune_loop(client: IKClient, target: Sequence[float], budget: float, stop: threading.Event, outcomes: list[str]) -> None:
     while not stop.is_set():
         try:
@@ -294,7 +333,8 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
     try:
         requests = IKClient(timeout=120)
         extra = [IKClient(timeout=30) for _ in range(1 if s.clients > 4 else 0)]
-        driver, tuner = IKClient(timeout=30), IKClient(timeout=30)
+        tuner = IKClient(timeout=30)
+        driver = SceneDriver(s.churn_hz)
         pool = [requests, *extra]
         log = SceneLog()
         requests.clear()
@@ -313,7 +353,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
             while not stop.wait(1.0):
                 peak.append(_rss_mb(server.process.pid))
 
-        background = [lambda stop: _churn(driver, log, s.churn_hz, stop),
+        background = [lambda stop: driver.run(log, stop),
                       lambda stop: _tune_loop(tuner, targets[0].tolist(), s.tune_budget_s, stop, tunes), watch]
         calls, elapsed = _phase(pool, judge, targets, s, s.duration_s, background)
         results["load"] = _summary(calls, elapsed)
@@ -332,7 +372,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
         calls, elapsed = _phase(pool, Judge(free.obstacles, free_log), free_targets,
                                 LoadSettings(**{**vars(s), "bad_every": 0, "sample_n": 0, "paced": False}), side)
         results["free space, closed loop"] = _summary(calls, elapsed)
-        for client in [*pool, driver, tuner]:
+        for client in [*pool, tuner]:
             client.close()
     finally:
         node_log = server.stop()
@@ -383,7 +423,8 @@ def soak(report_dir: str | os.PathLike = "bench/reports", minutes: float = 10.0,
     server = ServerProcess([*POSITION_ONLY, *s.node_args])
     samples: list[tuple[float, float]] = []
     try:
-        requests, driver, tuner = IKClient(timeout=120), IKClient(timeout=30), IKClient(timeout=30)
+        requests, tuner = IKClient(timeout=120), IKClient(timeout=30)
+        driver = SceneDriver(s.churn_hz)
         log = SceneLog()
         requests.clear()
         log.place_of[requests.apply(scene_objects(scene.obstacles)).scene_version] = -1
@@ -396,12 +437,12 @@ def soak(report_dir: str | os.PathLike = "bench/reports", minutes: float = 10.0,
                 if stop.wait(10.0):
                     return
 
-        background = [lambda stop: _churn(driver, log, s.churn_hz, stop),
+        background = [lambda stop: driver.run(log, stop),
                       lambda stop: _tune_loop(tuner, targets[0].tolist(), s.tune_budget_s, stop, tunes), watch]
         calls, elapsed = _phase([requests], None, targets, LoadSettings(**{**vars(s), "clients": 1, "bad_every": 10}),
                                 minutes * 60, background)
         samples.append((time.perf_counter() - start, _rss_mb(server.process.pid)))
-        for client in (requests, driver, tuner):
+        for client in (requests, tuner):
             client.close()
     finally:
         node_log = server.stop()
