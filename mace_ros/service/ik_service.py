@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections import OrderedDict, deque
@@ -32,6 +33,9 @@ from mace_ros.service.solver_process import SolverProcess
 from mace_ros.world.collision import CollisionWorld, Edit
 
 log = logging.getLogger(__name__)
+
+
+TUNING_NICE = 10  # the tuning thread's nice value (the node's threads run at 0)
 
 
 class UnreachableTargetError(MaceError):
@@ -488,6 +492,12 @@ class IKService:
                 log.exception("tune job listener failed")
 
     def _run_jobs(self) -> None:
+        # Tuning is background work: at a lower OS priority, a chunk of it that is computing when a
+        # request or a scene edit arrives takes a tenth of the core from them, not half.
+        try:
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), TUNING_NICE)
+        except OSError:  # not allowed here: tuning still pauses for requests between its steps
+            log.warning("could not lower the tuning thread's priority")
         while True:
             with self._jobs_cv:
                 while not self._queue and not self._closed:
