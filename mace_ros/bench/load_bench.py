@@ -382,7 +382,9 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
     write_report(report_dir, "load", results,
                  f"# Load benchmark\n\n`mace-ros bench load --duration {s.duration_s:g}`: `ik_server` as a subprocess, "
                  f"{s.clients} client threads over loopback Fast DDS, scene `{s.scene}` (certified goals), {os.cpu_count()} cores "
-                 f"shared with the clients.\n\n{text}\n")
+                 f"shared with the clients; the scene driver is a process of its own, the node runs with its defaults "
+                 f"(`solver_cpus: auto`: on 2 cores the solver process has one to itself and the node's threads the other; "
+                 f"the bench's processes are not pinned).\n\n{text}\n")
     return results
 
 
