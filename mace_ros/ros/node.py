@@ -52,7 +52,6 @@ from mace_ros.service.ik_service import (
     IKService,
     ServiceConfig,
     TuneJob,
-    TuneQueueFullError,
     UnreachableTargetError,
 )
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, pin_threads, split_cpus
@@ -631,7 +630,9 @@ class IKServerNode(Node):
             with self._jobs_lock:
                 self._action_jobs[key] = job
             self.service.submit(job)
-        except (RequestError, UnreachableTargetError, TuneQueueFullError) as error:
+        except Exception as error:  # refused (bad goal, full queue, shutting down) or a bug: the goal still gets its result
+            if not isinstance(error, (RequestError, MaceError)):
+                self.get_logger().error(f"tune goal failed before it was queued: {type(error).__name__}: {error}")
             with self._jobs_lock:
                 self._action_jobs[key] = error
             execute_once()
