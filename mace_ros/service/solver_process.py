@@ -257,8 +257,6 @@ def _serve(conn, spec: EngineSpec) -> None:
     if spec.cpus:
         pin_threads(spec.cpus)
     try:
-        import torch
-
         from mace_ros.ik.solver import BatchSolver
         from mace_ros.prior.checkpoint import load_prior
         from mace_ros.world.collision import CollisionWorld
