@@ -9,12 +9,10 @@ scene the test sent, held object included.
 from __future__ import annotations
 
 import os
-import threading
 import time
 
 import numpy as np
 import pytest
-import rclpy
 from geometry_msgs.msg import Pose, PoseStamped
 from moveit_msgs.msg import (
     AllowedCollisionEntry,
@@ -26,16 +24,13 @@ from moveit_msgs.msg import (
     PlanningSceneComponents,
 )
 from moveit_msgs.srv import ApplyPlanningScene, GetPlanningScene, GetPositionIK
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from shape_msgs.msg import SolidPrimitive
 
 from mace_ros.bench.oracle import Oracle
-from mace_ros.ros.client import ServerProcess
+from mace_ros.ros.client import ServerProcess, SpinningNode
 from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive
 from mace_ros.world.shapes import Pose as CorePose
 
@@ -50,17 +45,11 @@ ROD = dict(id="rod", size=(0.03, 0.03, 0.2), position=(0.0, 0.0, 0.15))  # in pa
 OVER_TABLE = (0.5, 0.1, 0.35)
 
 
-class MoveItStyleClient:
+class MoveItStyleClient(SpinningNode):
     """The calls a MoveIt-based system makes, with moveit_msgs types only."""
 
     def __init__(self):
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = Node("moveit_style_client", context=self.context)
-        self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
-        self.executor.add_node(self.node)
-        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
-        self._spin.start()
+        super().__init__("moveit_style_client")
         self.ik = self.node.create_client(GetPositionIK, "/compute_ik")
         self.get_scene = self.node.create_client(GetPlanningScene, "/get_planning_scene")
         self.apply_scene = self.node.create_client(ApplyPlanningScene, "/apply_planning_scene")
@@ -70,13 +59,6 @@ class MoveItStyleClient:
         deadline = time.monotonic() + 10
         while self.scene_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
-
-    def call(self, client, request, timeout: float = 30.0):
-        future = client.call_async(request)
-        done = threading.Event()
-        future.add_done_callback(lambda _: done.set())
-        assert done.wait(timeout), "no answer"
-        return future.result()
 
     def compute_ik(self, position, orientation=DOWN, timeout_s: float = 0.5, seed=HOME) -> GetPositionIK.Response:
         """As pymoveit2's MoveIt2.compute_ik builds it."""
@@ -94,11 +76,6 @@ class MoveItStyleClient:
     def apply(self, scene: PlanningScene) -> bool:
         return self.call(self.apply_scene, ApplyPlanningScene.Request(scene=scene)).success
 
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        self._spin.join(timeout=5)
 
 
 def pose_stamped(position, orientation, frame: str = "panda_link0") -> PoseStamped:
@@ -273,31 +250,19 @@ def test_unsupported_request_parts_are_refused_not_ignored(client):
     assert r.error_code.val == MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS and "constraints" in r.error_code.message
 
 
-class FakeMoveGroup:
+class FakeMoveGroup(SpinningNode):
     """What the node sees of a move_group: get_planning_scene and monitored_planning_scene."""
 
     def __init__(self, world: list[CollisionObject]):
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = Node("move_group", context=self.context)
+        super().__init__("move_group")
         self.world = world
         self.node.create_service(GetPlanningScene, "/get_planning_scene", self._get)
         self.monitored = self.node.create_publisher(PlanningScene, "/monitored_planning_scene", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
-        self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
-        self.executor.add_node(self.node)
-        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
-        self._spin.start()
 
     def _get(self, request, response):
         response.scene.is_diff = False
         response.scene.world.collision_objects = list(self.world)
         return response
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        self._spin.join(timeout=5)
 
 
 def test_following_a_move_group():
@@ -309,12 +274,8 @@ def test_following_a_move_group():
     proc = ServerProcess(["--ros-args", "-p", "follow_move_group:=true"], domain_id=domain)
     move_group = FakeMoveGroup([box("crate", (0.2, 0.2, 0.2), inside)])
     try:
-        context = Context()
-        rclpy.init(context=context)
-        node = Node("planner", context=context)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        ik = node.create_client(GetPositionIK, "/compute_ik")
+        planner = SpinningNode("planner")
+        ik = planner.node.create_client(GetPositionIK, "/compute_ik")
         assert ik.wait_for_service(timeout_sec=90)
         request = GetPositionIK.Request()
         request.ik_request.group_name = "panda_arm"
@@ -323,15 +284,13 @@ def test_following_a_move_group():
         request.ik_request.timeout.nanosec = 300_000_000
 
         def ask():
-            future = ik.call_async(request)
-            executor.spin_until_future_complete(future, timeout_sec=10)
-            return future.result().error_code
+            return planner.call(ik, request, timeout=10).error_code
 
         deadline = time.monotonic() + 10
         while "inside obstacle 'crate'" not in ask().message:
             assert time.monotonic() < deadline, "move_group's scene was not fetched"
             time.sleep(0.1)
-        services = dict(node.get_service_names_and_types_by_node("mace_ik_server", "/"))
+        services = dict(planner.node.get_service_names_and_types_by_node("mace_ik_server", "/"))
         assert "/get_planning_scene" not in services and "/apply_planning_scene" not in services
         remove = PlanningScene(is_diff=True)
         remove.world.collision_objects = [box("crate", (0.2, 0.2, 0.2), inside, operation=CollisionObject.REMOVE)]
@@ -340,9 +299,7 @@ def test_following_a_move_group():
         while ask().val != MoveItErrorCodes.SUCCESS:
             assert time.monotonic() < deadline, "monitored_planning_scene was not followed"
             time.sleep(0.1)
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        planner.close()
     finally:
         log = proc.stop()
         move_group.close()

@@ -92,15 +92,38 @@ class _ActionClient(ActionClient):
         await super().execute(taken_data)
 
 
-class IKClient:
-    def __init__(self, server: str = "mace_ik_server", timeout: float = 30.0):
+class SpinningNode:
+    """A node in a context of its own, spun in the background, for callers that block on its
+    service calls from their own threads (benchmarks, tests, scripts)."""
+
+    def __init__(self, name: str):
         self.context = Context()
         rclpy.init(context=self.context)
-        self.node = Node("mace_ik_client", context=self.context)
+        self.node = Node(name, context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
         self.executor.add_node(self.node)
         self._spin = threading.Thread(target=self.executor.spin, daemon=True)
         self._spin.start()
+
+    def call(self, client, request, timeout: float = 30.0):
+        future = client.call_async(request)
+        done = threading.Event()
+        future.add_done_callback(lambda _: done.set())
+        if not done.wait(timeout):
+            client.remove_pending_request(future)
+            raise TimeoutError(f"no answer from {client.srv_name} in {timeout} s")
+        return future.result()
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self._spin.join(timeout=5)
+
+
+class IKClient(SpinningNode):
+    def __init__(self, server: str = "mace_ik_server", timeout: float = 30.0):
+        super().__init__("mace_ik_client")
         self.server = server
         prefix = f"/{server}"
         self.compute_ik_client = self.node.create_client(GetPositionIK, "/compute_ik")
@@ -125,15 +148,6 @@ class IKClient:
                 raise TimeoutError(f"service {client.srv_name} not available after {timeout} s")
         if not self.tune_client.wait_for_server(timeout_sec=max(0.1, deadline - time.monotonic())):
             raise TimeoutError("tune action server not available")
-
-    def call(self, client, request, timeout: float = 30.0):
-        future = client.call_async(request)
-        done = threading.Event()
-        future.add_done_callback(lambda _: done.set())
-        if not done.wait(timeout):
-            client.remove_pending_request(future)
-            raise TimeoutError(f"no answer from {client.srv_name} in {timeout} s")
-        return future.result()
 
     # ---- convenience wrappers ----------------------------------------------------------------
     def compute_ik(self, position: Sequence[float], timeout: float = 0.0, frame_id: str = "panda_link0",
@@ -223,12 +237,6 @@ class IKClient:
         if not done.wait(timeout):
             raise TimeoutError("no answer in time")
         return future.result()
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        self._spin.join(timeout=5)
 
 
 def scene_objects(obstacles) -> list[CollisionObject]:
