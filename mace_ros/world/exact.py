@@ -160,9 +160,9 @@ class ExactChecker:
         self._part_centre = np.stack([p.local_center for p in self._all_parts])  # (P, 3)
         self._part_radius = np.array([p.radius for p in self._all_parts])
         index = {id(p): k for k, p in enumerate(self._all_parts)}
-        pairs = [(index[id(pa)], index[id(pb)]) for a, b in self._self_pairs for pa in self._links[a] for pb in self._links[b]]
-        self._pair_a, self._pair_b = (np.array(side, dtype=int).reshape(-1) for side in zip(*pairs)) if pairs else (
-            np.zeros(0, dtype=int), np.zeros(0, dtype=int))
+        pairs = np.array([(index[id(pa)], index[id(pb)]) for a, b in self._self_pairs for pa in self._links[a] for pb in self._links[b]],
+                         dtype=int).reshape(-1, 2)
+        self._pair_a, self._pair_b = pairs[:, 0], pairs[:, 1]
 
     def set_obstacles(self, obstacles: ObstacleSet) -> None:
         self.obstacles = obstacles
@@ -237,14 +237,6 @@ class ExactChecker:
         out = np.zeros(len(configs), dtype=bool)
         with self._lock:
             for i in range(len(configs)):
-                if held:
-                    self._place(poses, held, i)
-                    out[i] = (
-                        any(self._any_closer(self._links[a], self._links[b], 0.0) for a, b in self._self_pairs)
-                        or (bool(scene) and self._any_closer(self._all_parts, scene, self.padding))
-                        or self._held_collides(held, scene)
-                    )
-                    continue
                 pairs = np.flatnonzero(near_self[i])
                 world_pairs = np.argwhere(near_world[i]) if scene else np.zeros((0, 2), dtype=int)
                 for k in {*self._pair_a[pairs].tolist(), *self._pair_b[pairs].tolist(), *world_pairs[:, 0].tolist()}:
@@ -253,6 +245,9 @@ class ExactChecker:
                 out[i] = any(self._fcl_closer(self._all_parts[a].obj, self._all_parts[b].obj, 0.0)
                              for a, b in zip(self._pair_a[pairs].tolist(), self._pair_b[pairs].tolist())) or any(
                     self._fcl_closer(self._all_parts[p].obj, scene[o].obj, self.padding) for p, o in world_pairs.tolist())
+                if held and not out[i]:
+                    self._place(poses, held, i)  # held objects' checks read every part's placed sphere
+                    out[i] = self._held_collides(held, scene)
         return out
 
     def _held_collides(self, held: list[_Holding], scene: tuple[_Part, ...]) -> bool:
