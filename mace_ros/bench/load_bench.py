@@ -189,8 +189,9 @@ class MarkerWatch:
             return self._cv.wait_for(lambda: self._place == place, timeout)
 
 
-def _churn(client: IKClient, log: SceneLog, hz: float, stop: threading.Event) -> None:
-    """Flip the churn box between its two places at `hz`: even edits by the service, odd ones by the topic.
+def _churn(client: IKClient, log: SceneLog, hz: float, stop) -> None:
+    """Flip the churn box between its two places at `hz` until `stop` (a threading or multiprocessing
+    Event) is set: even edits by the service, odd ones by the topic.
 
     A topic edit is in effect once the server's markers show the box at its new place (the server
     publishes them after the edit is applied; watching costs the server nothing, where polling its
@@ -232,12 +233,10 @@ def _churn(client: IKClient, log: SceneLog, hz: float, stop: threading.Event) ->
 def _driver_main(hz: float, go, halt, out) -> None:
     """The scene driver's process: connect, wait for `go`, churn until `halt`, send the log back."""
     client = IKClient(timeout=60)
-    stop = threading.Event()
     out.put("ready")
     go.wait()
-    threading.Thread(target=lambda: (halt.wait(), stop.set()), daemon=True).start()
     log = SceneLog()
-    _churn(client, log, hz, stop)
+    _churn(client, log, hz, halt)
     out.put(log)
     client.close()
 

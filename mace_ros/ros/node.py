@@ -417,7 +417,7 @@ class IKServerNode(Node):
                                    "request: attach objects through planning_scene, attached_collision_object or apply_planning_scene")
             seed = self._seed(ik.robot_state.joint_state)
             answer = self._solve(target, 1, self._timeout(ik.timeout), received,
-                                       avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed, rotation=rotation)
+                                 avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed, rotation=rotation)
             response.error_code = self._answer_code(answer)
             if answer.ok:
                 response.solution.joint_state = joint_state(self.robot.spec.joint_names, answer.result.solutions[0], self.get_clock().now().to_msg())
@@ -438,7 +438,7 @@ class IKServerNode(Node):
             rotation = self._rotation(request.orientation) if request.full_pose else None
             seed = self._seed(request.seed.joint_state)
             answer = self._solve(target, n, self._timeout(request.timeout), received, avoid_collisions=request.avoid_collisions,
-                                       use_tuned=request.use_tuned, seed_q=seed, raw_check=16, rotation=rotation)
+                                 use_tuned=request.use_tuned, seed_q=seed, raw_check=16, rotation=rotation)
             response.scene_version = answer.scene_version
             code = self._answer_code(answer)
             if answer.result is not None:
