@@ -1,6 +1,8 @@
 """Full-pose IK: refinement on the 6-D task, the pose score, and the solver's full-pose path."""
 
 import numpy as np
+import time
+
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
@@ -172,9 +174,10 @@ def test_orientation_input_forms_and_invalid_quaternions(world, robot, shipped_p
 def test_a_batch_mixes_position_and_pose_requests(world, robot, prior, shipped_pose_prior, oracle, free_poses):
     """One solve_batch: position-only requests go the position way (no orientation errors reported),
     pose requests the pose way, each answered within its own tolerances."""
-    requests = [SolveRequest(free_poses[0, :3, 3], 2, budget_s=2.0),
-                SolveRequest(free_poses[1, :3, 3], 2, budget_s=2.0, orientation=free_poses[1, :3, :3]),
-                SolveRequest(free_poses[2, :3, 3], 1, budget_s=2.0, orientation=free_poses[2, :3, :3])]
+    deadline = time.monotonic() + 2.0
+    requests = [SolveRequest(free_poses[0, :3, 3], deadline, 2),
+                SolveRequest(free_poses[1, :3, 3], deadline, 2, rotation=free_poses[1, :3, :3]),
+                SolveRequest(free_poses[2, :3, 3], deadline, 1, rotation=free_poses[2, :3, :3])]
     results = solve_batch(requests, world, prior, generator=torch.Generator().manual_seed(0), pose_prior=shipped_pose_prior)
     assert all(r.ok for r in results), [r.message for r in results]
     assert results[0].orientation_errors is None

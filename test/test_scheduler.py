@@ -19,9 +19,11 @@ class Recorder:
         self.batches: list[list] = []
         self.gate = threading.Event()
         self.gate.set()
+        self.entered = threading.Event()  # set once a step holds the worker
 
     def run(self, batch):
         self.batches.append([t.payload for t in batch])
+        self.entered.set()
         self.gate.wait(5)
         for ticket in batch:
             self.order.append(ticket.payload)
@@ -48,7 +50,7 @@ def test_earliest_deadline_runs_first(recorder):
         recorder.gate.clear()
         now = time.monotonic()
         blocker = s.submit("blocker", now + 5)
-        time.sleep(0.05)  # the worker holds the blocker
+        assert recorder.entered.wait(5)  # the worker holds the blocker
         tickets = [s.submit(name, now + offset) for name, offset in (("late", 3.0), ("soon", 1.0), ("middle", 2.0))]
         recorder.gate.set()
         for t in [blocker, *tickets]:
@@ -58,18 +60,16 @@ def test_earliest_deadline_runs_first(recorder):
         s.close()
 
 
-def test_a_request_that_cannot_start_in_time_is_answered_at_its_deadline_not_later(recorder):
-    s = make(recorder, min_start_s=0.01)
+def test_a_request_that_waits_until_its_deadline_is_answered_then_and_never_reaches_the_solver(recorder):
+    s = make(recorder)
     try:
         recorder.gate.clear()
-        now = time.monotonic()
-        s.submit("blocker", now + 10)
-        time.sleep(0.05)
+        s.submit("blocker", time.monotonic() + 10)
+        assert recorder.entered.wait(5)
         starved = s.submit("starved", time.monotonic() + 0.1)
-        kind, cause, at = starved.wait(2)
-        assert kind == "expired" and "could not start before its deadline" in cause
-        assert at <= starved.deadline, "answered after its deadline"
-        assert at >= starved.deadline - 0.01 - 0.02, "answered long before it had to give up"
+        kind, cause, at = starved.wait(5)
+        assert kind == "expired" and "overloaded" in cause and "until its deadline" in cause
+        assert at >= starved.deadline, "answered before its deadline came"
         assert "starved" not in recorder.order
         recorder.gate.set()
     finally:
@@ -77,9 +77,9 @@ def test_a_request_that_cannot_start_in_time_is_answered_at_its_deadline_not_lat
 
 
 def test_already_late_requests_never_reach_the_solver(recorder):
-    s = make(recorder, min_start_s=0.05)
+    s = make(recorder)
     try:
-        t = s.submit("late", time.monotonic() + 0.01)
+        t = s.submit("late", time.monotonic() - 0.01)
         assert t.wait(2)[0] == "expired"
         assert recorder.order == []
     finally:
@@ -92,7 +92,7 @@ def test_batches_take_the_earliest_waiting_requests(recorder):
         recorder.gate.clear()
         now = time.monotonic()
         s.submit("blocker", now + 5)
-        time.sleep(0.05)
+        assert recorder.entered.wait(5)
         tickets = [s.submit(name, now + offset) for name, offset in (("c", 3.0), ("a", 1.0), ("b", 2.0))]
         recorder.gate.set()
         for t in tickets:
@@ -108,16 +108,15 @@ def test_wait_idle_blocks_while_requests_wait_or_run(recorder):
         assert s.wait_idle(timeout=0.1) and not s.busy
         recorder.gate.clear()
         s.submit("work", time.monotonic() + 5)
-        time.sleep(0.02)
+        assert recorder.entered.wait(5)
         assert s.busy
         assert not s.wait_idle(timeout=0.1)
         stop = threading.Event()
         stop.set()
         assert not s.wait_idle(stop)
         threading.Timer(0.1, recorder.gate.set).start()
-        start = time.monotonic()
         assert s.wait_idle(timeout=5)
-        assert 0.05 < time.monotonic() - start < 1.0
+        assert recorder.order == ["work"], "idle only once the work is done"
     finally:
         s.close()
 
@@ -157,9 +156,10 @@ def test_done_callbacks_run_once_even_when_added_late(recorder):
 
 
 def test_close_answers_what_waits():
-    s = DeadlineScheduler(lambda batch: time.sleep(0.2) or 0, lambda t, cause: cause)
+    entered = threading.Event()
+    s = DeadlineScheduler(lambda batch: entered.set() or time.sleep(0.2) or 0, lambda t, cause: cause)
     s.submit("running", time.monotonic() + 5)
-    time.sleep(0.05)
+    assert entered.wait(5)
     queued = s.submit("queued", time.monotonic() + 5)
     s.close()
     assert queued.wait(1) == "the server is shutting down"
@@ -170,8 +170,10 @@ def test_requests_join_a_solve_in_progress_between_steps():
     not after the first is answered, and each is answered as soon as its own work is done."""
     work: dict[Ticket, int] = {}
     steps: list[list] = []
+    first_step = threading.Event()
 
     def step(arrived):
+        first_step.set()
         for ticket in arrived:
             work[ticket] = 3 if ticket.payload == "long" else 1  # steps each needs
         steps.append(sorted(t.payload for t in work))
@@ -186,7 +188,7 @@ def test_requests_join_a_solve_in_progress_between_steps():
     s = DeadlineScheduler(step, expire, max_batch=4)
     try:
         long = s.submit("long", time.monotonic() + 5)
-        time.sleep(0.01)  # inside the long request's first step
+        assert first_step.wait(5)  # inside the long request's first step
         short = s.submit("short", time.monotonic() + 5)
         short_done, long_done = short.wait(5)[1], long.wait(5)[1]
         assert short_done < long_done

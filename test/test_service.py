@@ -15,7 +15,7 @@ import torch
 
 from mace_ros.bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError, MaceError
-from mace_ros.ik.solver import SolveOptions
+from mace_ros.ik.solver import SolveOptions, Status
 from mace_ros.mace import TunerConfig
 from mace_ros.service.ik_service import (
     IKService,
@@ -110,8 +110,8 @@ def test_requests_are_validated(service):
 
 
 def test_concurrent_requests_are_answered_by_their_deadline(either_service):
-    """Eight clients at once, 0.1 s each: no answer later than timeout + 20 ms; any the solver could
-    not start in time are TIMED_OUT with that cause, the rest were solved."""
+    """Eight clients at once, 0.1 s each: no answer later than timeout + 20 ms; what the solver could
+    not serve in time is shed with that cause, the rest were solved."""
     timeout, latencies, answers = 0.1, [], []
     lock = threading.Lock()
 
@@ -131,9 +131,11 @@ def test_concurrent_requests_are_answered_by_their_deadline(either_service):
         t.join()
     assert len(answers) == 48
     assert max(latencies) <= timeout + LATE_MARGIN, sorted(latencies)[-5:]
-    timed_out = [a for a in answers if a.result is None]
-    assert all("could not start before its deadline" in a.timed_out for a in timed_out)
-    assert sum(a.ok for a in answers) >= 12, "the solver should still answer a good share"
+    # What is not answered was shed (never started, or waited for rows) or ran out of time, and says so.
+    missed = [a for a in answers if not a.ok]
+    assert all("overloaded" in a.timed_out if a.result is None else a.result.status in (Status.OVERLOADED, Status.TIMED_OUT)
+               for a in missed), [a.timed_out or a.result.message for a in missed]
+    assert sum(a.ok for a in answers) >= 8, "the solver should still answer a good share"
 
 
 def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(either_service):

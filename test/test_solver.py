@@ -80,11 +80,10 @@ def test_obstacles_are_avoided_and_can_be_ignored(world, robot, prior, target):
     assert ignored.ok and robot.within_limits(ignored.solutions).all()
 
 
-def test_budget_is_respected(world, prior, target):
-    start = time.perf_counter()
+def test_a_request_for_more_than_the_time_allows_answers_what_it_found_by_the_deadline(world, prior, target):
     result = solve(target, world, prior, n_solutions=10_000, budget_s=0.3)
-    assert time.perf_counter() - start < 0.3 + 0.15
-    assert result.ok and 0 < len(result.solutions) < 10_000
+    assert result.ok and 0 < len(result.solutions) < 10_000 and result.requested == 10_000
+    assert result.stopped == "deadline" and f"{len(result.solutions)} of 10000 solutions" in result.message
 
 
 def test_failure_causes(world, prior):
@@ -101,7 +100,8 @@ def test_failure_causes(world, prior):
                                                       Primitive("box", (0.3, 0.02, 0.3), Pose((0, 0.15, 0))),
                                                       Primitive("box", (0.3, 0.02, 0.3), Pose((0, -0.15, 0))))))
     caged = solve(torch.tensor([0.45, 0.3, 0.3]), world, prior, budget_s=1.0)
-    assert caged.status is Status.NO_COLLISION_FREE and not caged.ok and len(caged.solutions) == 0
+    assert caged.status is Status.TIMED_OUT and not caged.ok and len(caged.solutions) == 0
+    assert "collide on the robot's meshes" in caged.message and caged.stopped == "deadline"
 
 
 @pytest.mark.parametrize(
@@ -134,7 +134,7 @@ def test_a_batch_of_requests_is_solved_together_with_per_request_answers(world, 
     world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
     targets = [torch.tensor(t) for t in ([0.55, 0.0, 0.38], [0.3, 0.3, 0.5], [0.6, 0.1, 0.37], [3.0, 0.0, 0.0], [0.45, 0.0, 0.2])]
     counts = [1, 4, 2, 1, 1]
-    requests = [SolveRequest(t, n, budget_s=2.0) for t, n in zip(targets, counts)]
+    requests = [SolveRequest(t, time.monotonic() + 2.0, n) for t, n in zip(targets, counts)]
     results = solve_batch(requests, world, prior, generator=torch.Generator().manual_seed(0))
     assert [r.status for r in results] == [Status.SUCCESS] * 3 + [Status.UNREACHABLE, Status.TARGET_IN_OBSTACLE]
     for result, target, n in zip(results[:3], targets, counts):

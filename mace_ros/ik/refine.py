@@ -143,36 +143,75 @@ def probe(
     return Probe(residual, converged, contact, robot.clamp(q + step + null * aware.unsqueeze(1).to(q.dtype)))
 
 
+@dataclass
+class Advanced:
+    """One step of the refinement policy over a batch: where each candidate is now and whether it is done."""
+
+    probe: Probe  # the forward pass at the rows' previous q
+    q: torch.Tensor  # (B, dof) after the step (rows that are done keep their q)
+    iterations: torch.Tensor  # (B,) contact-descent steps taken
+    polished: torch.Tensor  # (B,) task-only steps taken
+    finished: torch.Tensor  # (B,) converged, and clear while it still descends the contact cost
+    spent: torch.Tensor  # (B,) out of steps without converging
+
+    @property
+    def done(self) -> torch.Tensor:
+        return self.finished | self.spent
+
+
+def advance(
+    robot: RobotModel, q: torch.Tensor, iterations: torch.Tensor, polished: torch.Tensor, task: Task, options: RefineOptions,
+    spheres: RobotSpheres | None, field: ObstacleField | None, late: torch.Tensor | bool = False, over: torch.Tensor | bool = False,
+) -> Advanced:
+    """The one refinement policy, for serving (`BatchSolver`) and tuning (`refine`) alike.
+
+    Among obstacles each candidate first descends the contact cost in the task's null space for up
+    to `iterations` steps (until converged and clear, or `late`), then polishes on the task alone for
+    up to `polish` steps (without obstacles: `iterations + polish` task steps). Once `over`, a
+    candidate still polishing stops after `MIN_POLISH` steps, so that one pushed off the target by the
+    descent comes back to it first.
+    """
+    aware_scene = spheres is not None and field is not None and not field.empty
+    aware = (iterations < options.iterations) & ~torch.as_tensor(late, device=q.device) if aware_scene else None
+    p = probe(robot, q, task, options, spheres if aware_scene else None, field if aware_scene else None, aware)
+    descending = aware if aware is not None else torch.zeros_like(p.converged)
+    finished = p.converged & ((p.contact <= 0) | ~descending)
+    limit = options.polish if aware_scene else options.iterations + options.polish
+    over = torch.as_tensor(over, device=q.device)
+    spent = ~finished & ~descending & ((polished >= limit) | ((polished >= MIN_POLISH) & over))
+    moving = ~(finished | spent)
+    return Advanced(p, torch.where(moving.unsqueeze(1), p.stepped, q), iterations + (moving & descending),
+                    polished + (moving & ~descending), finished, spent)
+
+
+def _rows(value: torch.Tensor, rows: torch.Tensor, single: int) -> torch.Tensor:
+    """`value` for the candidates `rows`: one shared target (`single` dimensions) or one per candidate."""
+    return value if value.dim() == single else value[rows]
+
+
 def _descend(
-    robot: RobotModel, q: torch.Tensor, task: Task, options: RefineOptions, spheres: RobotSpheres | None,
+    robot: RobotModel, q: torch.Tensor, task_for: Callable[[torch.Tensor], Task], options: RefineOptions, spheres: RobotSpheres | None,
     field: ObstacleField | None, deadline: float, enough: int, enough_in_free_space: bool = False,
 ) -> torch.Tensor:
-    """The refinement loop for any task: damped least squares plus the null-space contact descent,
-    then a polish on the task alone.
-
-    `enough` stops it once that many candidates are converged and clear; among no obstacles only
-    with `enough_in_free_space`. At the deadline the contact descent stops; the polish still takes
-    `MIN_POLISH` steps, so that candidates pushed off the target come back to it.
-    """
+    """Refine a batch until every candidate is done (`advance`), or `enough` of them are converged and
+    clear (among no obstacles only with `enough_in_free_space`); past `deadline` the contact descent
+    stops and the polish ends after `MIN_POLISH` steps. `task_for(rows)` is the task of those candidates."""
     aware = spheres is not None and field is not None and not field.empty
-    everyone = torch.ones(len(q), dtype=torch.bool, device=q.device)
+    count_enough = enough > 0 and (aware or enough_in_free_space)
     q = q.detach().clone()
-    for iteration in range(options.iterations if aware else 0):
-        p = probe(robot, q, task, options, spheres, field, everyone)
-        active = ~p.converged | (p.contact > 0)
-        if enough and int((~active).sum()) >= enough:
-            return q
-        if not active.any() or time.perf_counter() > deadline:
+    rows = torch.arange(len(q), device=q.device)  # the candidates still moving
+    iterations = torch.zeros(len(q), dtype=torch.long, device=q.device)
+    polished = torch.zeros_like(iterations)
+    good = 0
+    while len(rows):
+        over = time.monotonic() > deadline
+        a = advance(robot, q[rows], iterations, polished, task_for(rows), options, spheres, field, late=over, over=over)
+        q[rows] = a.q
+        good += int((a.finished & (a.probe.contact <= 0)).sum())
+        if count_enough and good >= enough:
             break
-        q = torch.where(active.unsqueeze(1), p.stepped, q)
-    polish = options.polish if aware else options.iterations + options.polish
-    for iteration in range(polish):
-        p = probe(robot, q, task, options, None, None, None)
-        if enough and enough_in_free_space and not aware and int(p.converged.sum()) >= enough:
-            break
-        if not (~p.converged).any() or (iteration >= MIN_POLISH and time.perf_counter() > deadline):
-            break
-        q = torch.where((~p.converged).unsqueeze(1), p.stepped, q)
+        keep = ~a.done
+        rows, iterations, polished = rows[keep], a.iterations[keep], a.polished[keep]
     return q
 
 
@@ -209,7 +248,7 @@ def refine(
     stops as soon as that many candidates are converged and clear: a request for one answer need
     not wait for the hardest candidates of the batch.
     """
-    q = _descend(robot, q, position_task(target, options), options, spheres, field, deadline, enough)
+    q = _descend(robot, q, lambda rows: position_task(_rows(target, rows, 1), options), options, spheres, field, deadline, enough)
     tip, _, links, _, _ = robot.kinematics(q)
     return Refined(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q))
 
@@ -233,7 +272,8 @@ def refine_pose(
     a joint limit and never converge, so without it every call would run all its iterations.
     """
     tip_link = robot.spec.tip_link
-    q = _descend(robot, q, pose_task(tip_link, target, rotation, options), options, spheres, field, deadline, enough, enough_in_free_space=True)
+    q = _descend(robot, q, lambda rows: pose_task(tip_link, _rows(target, rows, 1), _rows(rotation, rows, 2), options), options,
+                 spheres, field, deadline, enough, enough_in_free_space=True)
     tip, _, links, _, _ = robot.kinematics(q)
     angle = rotation_error(rotation, links[tip_link][:, :3, :3]).norm(dim=1)
     return RefinedPose(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q), angle)

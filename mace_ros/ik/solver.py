@@ -1,16 +1,21 @@
 """The IK solve pipeline: candidates → screen → obstacle-aware refine → exact check → distinct, ranked answers.
 
-Candidates come from a model (the prior, or a posterior MACE tuned for this target and scene). The
-cheap stages run on tensors over the whole batch (FK screen, refinement against the sphere model);
-only the best refined candidates pay for the exact check on the robot's meshes, which decides. The
-loop draws new batches until it has enough distinct verified solutions or the budget is spent, and
-returns what it has then. Many requests are solved together, one refinement iteration at a time
+Candidates come from a model (the prior, or a posterior MACE tuned for this target and scene) and,
+first of all, the request's seed. The cheap stages run on tensors over the whole batch (FK screen,
+refinement against the sphere model); only refined candidates pay for the exact check on the robot's
+meshes, which decides. Many requests are solved together, one refinement iteration at a time
 (`BatchSolver`).
+
+The solver is anytime: verified answers are the state that survives, and every stage is sized to the
+time left from its measured cost (`budget.StageCosts`). The first round always starts; near its
+deadline a request's candidates that are within tolerance get their exact check in the time kept
+for it, and it is answered with what it has. Work that cannot finish by its deadline is not started:
+such a request is answered OVERLOADED at once, so that the others get the slices they need.
 
 A request with an orientation is a full-pose request: its candidates come from the pose prior when
 the solver has one (else the position prior at the target position), are screened by position error
-plus `rotation_scale` x orientation error, refined with `refine_pose`, and answer only within both
-tolerances. Position-only requests take the position path unchanged.
+plus `rotation_scale` x orientation error, refined on the 6-D task, and answer only within both
+tolerances. Position-only requests take the position path.
 """
 
 from __future__ import annotations
@@ -24,27 +29,32 @@ from enum import Enum
 import torch
 
 from mace_ros.errors import InvalidInputError
-from mace_ros.ik.refine import MIN_POLISH, RefineOptions, pose_task, position_task, probe
+from mace_ros.ik.budget import StageCosts
+from mace_ros.ik.refine import MIN_POLISH, RefineOptions, Task, advance, pose_task, position_task, probe
 from mace_ros.ik.score import TargetConditioned
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld, Scene
 from mace_ros.world.rotation import as_rotation_matrix, rotation_error
 
 
-CHECK_RESERVE_S = 0.008  # of a request's time, kept for exact checks after refinement (a chunk takes a few ms)
+CHECK_CHUNK = 8  # configurations per exact check call: the clock is read between chunks
+STEP_MARGIN = 1.5  # a step may take this much longer than predicted before a request's final checks are late
+MIN_STEPS = 4  # refinement iterations a new round of candidates needs at the least to converge
+MIN_ROWS = 4  # candidate rows a request's first round needs at the least
+DRAW_SHARE = 0.3  # of the time left, at most, for one sampling pass
 
 
 class Status(str, Enum):
-    SUCCESS = "success"
+    SUCCESS = "success"  # k >= 1 verified solutions (of the n asked)
+    TIMED_OUT = "timed_out"  # none found before the deadline; the message says how far it got
+    OVERLOADED = "overloaded"  # not started (or not given candidates): it could not have finished in time
     UNREACHABLE = "unreachable"
     TARGET_IN_OBSTACLE = "target_in_obstacle"
-    NO_COLLISION_FREE = "no_collision_free"
-    NOT_CONVERGED = "not_converged"
 
 
 @dataclass(frozen=True)
 class SolveOptions:
-    batch_size: int = 256  # candidates drawn per round
+    batch_size: int = 256  # candidates drawn per round, at most
     refine_top_k: int = 64  # closest candidates refined per round
     position_tolerance: float = 1e-3  # metres
     orientation_tolerance: float = 0.01  # rad, for requests with an orientation
@@ -60,8 +70,10 @@ class SolveOptions:
         if not self.position_tolerance > 0 or not self.orientation_tolerance > 0 or not self.distinct_threshold >= 0:
             raise InvalidInputError("position_tolerance and orientation_tolerance must be positive and distinct_threshold non-negative")
 
-    def refine_options(self) -> RefineOptions:
-        return replace(self.refine, position_tolerance=self.position_tolerance, orientation_tolerance=self.orientation_tolerance)
+    def refine_options(self, position_tolerance: float | None = None, orientation_tolerance: float | None = None) -> RefineOptions:
+        """Refinement as the solver runs it, converging to these tolerances (default: the options')."""
+        return replace(self.refine, position_tolerance=position_tolerance or self.position_tolerance,
+                       orientation_tolerance=orientation_tolerance or self.orientation_tolerance)
 
 
 @dataclass
@@ -75,48 +87,51 @@ class SolveResult:
     stats: dict[str, int] = field(default_factory=dict)
     scene_version: int = -1  # the scene every solution was verified in
     orientation_errors: torch.Tensor | None = None  # (k,) rad; None for a position-only request
+    requested: int = 1  # solutions asked for
+    stopped: str = ""  # why the search ended: "enough", "deadline", "overloaded" or the failure's cause
 
     @property
     def ok(self) -> bool:
         return self.status is Status.SUCCESS
 
 
-def _as_model(model: AutoregressiveGMM | TargetConditioned, target: torch.Tensor) -> TargetConditioned:
-    return TargetConditioned(model, target) if isinstance(model, AutoregressiveGMM) else model
-
-
 @dataclass(frozen=True)
 class SolveRequest:
-    """One IK request as the solver takes it: already validated at the edge (see `check_request`)."""
+    """One IK request as the solver takes it, made and validated at the edge; the solver asserts its contract."""
 
     target: torch.Tensor  # (3,) base frame
+    deadline: float  # time.monotonic() by which the answer leaves the solver
     n_solutions: int = 1
-    budget_s: float = 0.1
-    seed_q: torch.Tensor | None = None  # (dof,): rank answers by distance to it
+    seed_q: torch.Tensor | None = None  # (dof,): refined as the first candidate; answers ranked by distance to it
     model: TargetConditioned | None = None  # a posterior tuned for this target; None: the prior alone
     avoid_collisions: bool = True
     raw_check: int = 0  # first draws followed through refinement unscreened: how many become valid answers (of those done in time)
-    orientation: torch.Tensor | None = None  # unit quaternion (x, y, z, w) or 3x3 matrix: a full-pose request
+    rotation: torch.Tensor | None = None  # (3, 3) target orientation: a full-pose request
+    position_tolerance: float | None = None  # m; None: the solver's options
+    orientation_tolerance: float | None = None  # rad; None: the solver's options
 
 
 class _Job:
     """The solver's working state for one request of a batch."""
 
-    def __init__(self, request: SolveRequest, rotation: torch.Tensor | None, prior: AutoregressiveGMM,
-                 pose_prior: AutoregressiveGMM | None, options: SolveOptions, start: float, scene_version: int):
+    def __init__(self, request: SolveRequest, prior: AutoregressiveGMM, pose_prior: AutoregressiveGMM | None,
+                 options: SolveOptions, start: float, scene_version: int, step: int):
         self.request = request
         self.target = request.target
-        self.rotation = rotation  # (3, 3) for a full-pose request
+        self.rotation = request.rotation  # (3, 3) for a full-pose request
         self.start = start
-        self.deadline = start + request.budget_s
+        self.deadline = request.deadline
         self.scene_version = scene_version
+        self.admitted_step = step
         self.n = request.n_solutions
+        self.position_tolerance = request.position_tolerance or options.position_tolerance
+        self.orientation_tolerance = request.orientation_tolerance or options.orientation_tolerance
         self.rotation_scale = options.refine.rotation_scale  # m per rad, to rank full-pose answers
         self.sampler = request.model
         # The prior that draws (or backs up) this request's candidates, and its condition vector.
-        self.prior = pose_prior if rotation is not None and pose_prior is not None else prior
-        self.condition = self.prior.condition(self.target, rotation)[0]
-        self.backup = TargetConditioned(self.prior, self.target, rotation) if request.model is not None else None
+        self.prior = pose_prior if self.rotation is not None and pose_prior is not None else prior
+        self.condition = self.prior.condition(self.target, self.rotation)[0]
+        self.backup = TargetConditioned(self.prior, self.target, self.rotation) if request.model is not None else None
         # One answer wanted: half batches, so the first round (and the first answer) comes sooner.
         self.batch, self.top_k = (options.batch_size, options.refine_top_k) if self.n > 1 else (
             max(1, options.batch_size // 2), max(1, options.refine_top_k // 2))
@@ -124,9 +139,11 @@ class _Job:
         self.errors: list[float] = []
         self.angles: list[float] = []
         self.time_to_first = math.nan
+        self.steps_to_first = -1
         self.stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
                       "raw_checked": 0, "raw_answers": 0}
         self.reserve = torch.empty(0, self.prior.dof)  # screened draws waiting for refinement (see BatchSolver._draw)
+        self.seed_pending = False  # the seed's row is being refined: the answer waits for it (it ranks first)
         self.result: SolveResult | None = None
 
     @property
@@ -135,13 +152,13 @@ class _Job:
 
     @property
     def open(self) -> bool:
-        return self.result is None and self.needs_answers and time.perf_counter() < self.deadline
+        return self.result is None and (self.needs_answers or self.seed_pending) and time.monotonic() < self.deadline
 
     @property
     def wanted(self) -> int:
         return max(4, 2 * (self.n - len(self.found)))
 
-    def add(self, q: torch.Tensor, error: float, distinct: float, angle: float = 0.0) -> None:
+    def add(self, q: torch.Tensor, error: float, distinct: float, angle: float, step: int) -> None:
         if self.found and torch.stack(self.found).sub(q).norm(dim=1).min() <= distinct:
             return
         self.stats["verified"] += 1
@@ -149,60 +166,58 @@ class _Job:
         self.errors.append(error)
         self.angles.append(angle)
         if len(self.found) == 1:
-            self.time_to_first = time.perf_counter() - self.start
+            self.time_to_first = time.monotonic() - self.start
+            self.steps_to_first = step - self.admitted_step
 
-    def finish(self, status: Status, message: str, dof: int, device: torch.device) -> SolveResult:
+    def finish(self, status: Status, message: str, stopped: str, dof: int, device: torch.device) -> SolveResult:
         order: list[int] = list(range(len(self.found)))
         if self.found:
             seed = self.request.seed_q
             rank = torch.stack(self.found).sub(seed).norm(dim=1) if seed is not None else (
                 torch.tensor(self.errors) + self.rotation_scale * torch.tensor(self.angles))
             order = torch.argsort(rank).tolist()
+            order = order[: self.n]  # the seed's answer may have come on top of the n others
         q = torch.stack([self.found[i] for i in order]) if self.found else torch.empty(0, dof, device=device)
         angles = torch.tensor([self.angles[i] for i in order]) if self.rotation is not None else None
         self.result = SolveResult(status, message, q, torch.tensor([self.errors[i] for i in order]),
-                                  time.perf_counter() - self.start, self.time_to_first, self.stats, self.scene_version, angles)
+                                  time.monotonic() - self.start, self.time_to_first, self.stats, self.scene_version, angles,
+                                  self.n, stopped)
         return self.result
 
-    def conclude(self, options: SolveOptions, dof: int, device: torch.device) -> SolveResult:
+    def conclude(self, dof: int, device: torch.device) -> SolveResult:
         """The answer once the request has what it asked for or its time is up."""
-        s, elapsed, version = self.stats, time.perf_counter() - self.start, self.scene_version
+        s, elapsed, version = self.stats, time.monotonic() - self.start, self.scene_version
+        stopped = "deadline" if self.needs_answers else "enough"
         if self.found:
-            return self.finish(Status.SUCCESS, f"{len(self.found)} of {self.n} solutions in {elapsed:.3f} s (scene {version})", dof, device)
+            return self.finish(Status.SUCCESS, f"{min(len(self.found), self.n)} of {self.n} solutions in {elapsed:.3f} s "
+                               f"(stopped: {stopped}; scene {version})", stopped, dof, device)
         if s["converged"] == 0:
-            angle = f" and {options.orientation_tolerance:.3f} rad" if self.rotation is not None else ""
-            return self.finish(Status.NOT_CONVERGED, f"no candidate converged to {options.position_tolerance * 1000:.1f} mm{angle} "
-                               f"in {self.request.budget_s:.3f} s ({s['sampled']} sampled)", dof, device)
-        return self.finish(Status.NO_COLLISION_FREE, f"all {s['checked']} checked of {s['converged']} converged candidates "
-                           f"collide on the robot's meshes ({s['sampled']} sampled in {self.request.budget_s:.3f} s, scene {version})",
-                           dof, device)
+            angle = f" and {self.orientation_tolerance:.3f} rad" if self.rotation is not None else ""
+            why = f"no candidate converged to {self.position_tolerance * 1000:.1f} mm{angle}"
+        else:
+            why = f"all {s['checked']} checked of {s['converged']} converged candidates collide on the robot's meshes"
+        return self.finish(Status.TIMED_OUT, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s['sampled']} sampled; "
+                           f"stopped: deadline; scene {version})", "deadline", dof, device)
 
 
-def check_request(robot_dof: int, request: SolveRequest) -> torch.Tensor | None:
-    """The solver's own contract on a request (the ROS edge validates messages before this).
-
-    Returns the request's target rotation (3, 3), None for a position-only request; a quaternion is
-    normalised, one that cannot be (zero, NaN) raises InvalidInputError.
-    """
-    if request.target.shape != (3,) or not torch.isfinite(request.target).all():
-        raise InvalidInputError(f"target must be 3 finite coordinates, got {request.target.tolist()}")
-    if request.n_solutions < 1:
-        raise InvalidInputError(f"n_solutions must be positive, got {request.n_solutions}")
-    if not request.budget_s > 0 or not math.isfinite(request.budget_s):
-        raise InvalidInputError(f"budget must be a positive number of seconds, got {request.budget_s}")
-    if request.seed_q is not None and request.seed_q.shape != (robot_dof,):
-        raise InvalidInputError(f"seed must have {robot_dof} joints, got shape {tuple(request.seed_q.shape)}")
-    if request.orientation is None:
-        return None
-    return as_rotation_matrix(request.orientation, dtype=request.target.dtype, device=request.target.device)
+def check_request(robot_dof: int, target: torch.Tensor, n_solutions: int, budget_s: float, seed_q: torch.Tensor | None) -> None:
+    """The library edge's checks (`solve`), for callers that do not come through the ROS edge."""
+    if target.shape != (3,) or not torch.isfinite(target).all():
+        raise InvalidInputError(f"target must be 3 finite coordinates, got {target.tolist()}")
+    if n_solutions < 1:
+        raise InvalidInputError(f"n_solutions must be positive, got {n_solutions}")
+    if not budget_s > 0 or not math.isfinite(budget_s):
+        raise InvalidInputError(f"budget must be a positive number of seconds, got {budget_s}")
+    if seed_q is not None and seed_q.shape != (robot_dof,):
+        raise InvalidInputError(f"seed must have {robot_dof} joints, got shape {tuple(seed_q.shape)}")
 
 
 class _Group:
-    """The candidates being refined for requests that share a scene, collision awareness and task kind
-    (position or pose): one tensor row per candidate, `slot` naming its request in `jobs`."""
+    """The candidates being refined for requests that share a scene, collision awareness, task kind
+    (position or pose) and tolerances: one tensor row per candidate, `slot` naming its request in `jobs`."""
 
-    def __init__(self, scene: Scene, avoid: bool, pose: bool):
-        self.scene, self.avoid, self.pose = scene, avoid, pose
+    def __init__(self, scene: Scene, avoid: bool, pose: bool, options: RefineOptions, tip_link: str):
+        self.scene, self.avoid, self.pose, self.options, self.tip_link = scene, avoid, pose, options, tip_link
         self.jobs: list[_Job] = []
         self.q: torch.Tensor | None = None  # (R, dof)
         self.target: torch.Tensor | None = None  # (R, 3)
@@ -211,10 +226,16 @@ class _Group:
         self.iterations: torch.Tensor | None = None  # (R,) steps with the contact descent taken
         self.polished: torch.Tensor | None = None  # (R,) task-only steps taken
         self.raw: torch.Tensor | None = None  # (R,) unscreened first draws (see SolveRequest.raw_check)
+        self.seed: torch.Tensor | None = None  # (R,) the request's seed
 
     @property
     def rows(self) -> int:
         return 0 if self.q is None else len(self.q)
+
+    @property
+    def aware(self) -> bool:
+        """Refinement descends the contact cost: collisions matter and there are obstacles."""
+        return self.avoid and not self.scene.field.empty
 
     def live(self) -> list[int]:
         """Rows being refined per request, in `jobs` order."""
@@ -222,18 +243,23 @@ class _Group:
             return [0] * len(self.jobs)
         return torch.bincount(self.slot, minlength=len(self.jobs)).tolist()
 
-    def add(self, job: _Job, q: torch.Tensor, raw: int) -> None:
-        """Append candidates for `job` (the first `raw` of them unscreened draws)."""
+    def task(self, rows: torch.Tensor | slice = slice(None)) -> Task:
+        if self.pose:
+            return pose_task(self.tip_link, self.target[rows], self.rotation[rows], self.options)
+        return position_task(self.target[rows], self.options)
+
+    def add(self, job: _Job, q: torch.Tensor, raw: int, seed_row: int = -1) -> None:
+        """Append candidates for `job` (the first `raw` of them unscreened draws; row `seed_row` its seed)."""
         if job not in self.jobs:
             self.jobs.append(job)
         n, device = len(q), q.device
         slot = torch.full((n,), self.jobs.index(job), dtype=torch.long, device=device)
         zeros = torch.zeros(n, dtype=torch.long, device=device)
-        raw_rows = torch.arange(n, device=device) < raw
-        fields = [q, job.target.expand(n, 3), slot, zeros, zeros.clone(), raw_rows]
+        index = torch.arange(n, device=device)
+        fields = [q, job.target.expand(n, 3), slot, zeros, zeros.clone(), index < raw, index == seed_row]
         if self.pose:
             fields.append(job.rotation.expand(n, 3, 3))
-        names = ["q", "target", "slot", "iterations", "polished", "raw"] + (["rotation"] if self.pose else [])
+        names = ["q", "target", "slot", "iterations", "polished", "raw", "seed"] + (["rotation"] if self.pose else [])
         for name, value in zip(names, fields):
             current = getattr(self, name)
             setattr(self, name, value.clone() if current is None else torch.cat([current, value]))
@@ -251,82 +277,96 @@ class _Group:
         self.jobs = [self.jobs[i] for i in kept]
         new_slot = remap[self.slot]
         rows = rows & (new_slot >= 0)
-        for name in ("q", "target", "iterations", "polished", "raw") + (("rotation",) if self.pose else ()):
+        for name in ("q", "target", "iterations", "polished", "raw", "seed") + (("rotation",) if self.pose else ()):
             setattr(self, name, getattr(self, name)[rows])
         self.slot = new_slot[rows]
 
 
 class BatchSolver:
-    """Continuous batching at the granularity of one refinement iteration.
+    """Continuous batching at the granularity of one refinement iteration, anytime and deadline-aware.
 
     Each `step()` is one iteration over every open request's candidates together: requests that
     need candidates get them (one sampling pass for all the targets a prior serves), every candidate
     takes one refinement step, and those that finished (converged and clear, or out of steps) get
-    their exact check, split back per request. A step takes a few milliseconds, so a request that
-    arrives while others are being solved starts refining within one, and one answered early leaves
-    at once; no request's deadline cuts another's refinement short: each candidate stops its
-    contact descent, and then its polish, by its own request's deadline. Each request reads the
+    their exact check, split back per request. Rows go to requests in deadline order, each a full
+    slice (`refine_top_k`), up to `max_rows`; a request admitted when the work ahead of it cannot
+    leave it time is answered OVERLOADED at once. A request whose deadline is nearer than the next
+    step and its final checks is finished now: its candidates within tolerance are checked exactly,
+    in small chunks that read the clock, and it is answered with what it has. Each request reads the
     scene published when it joined.
     """
 
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, options: SolveOptions = SolveOptions(),
-                 generator: torch.Generator | None = None, max_rows: int = 128, pose_prior: AutoregressiveGMM | None = None):
+                 generator: torch.Generator | None = None, max_rows: int = 128, pose_prior: AutoregressiveGMM | None = None,
+                 costs: StageCosts | None = None):
         options.validate()
         self.world, self.prior, self.options, self.generator = world, prior, options, generator
         self.pose_prior = pose_prior  # draws full-pose requests' candidates; None: the position prior does
-        self.max_rows = max_rows  # screened candidates in refinement, over all requests: bounds a step's time
-        self._jobs: list[tuple[_Job, Scene, Callable[[SolveResult], None] | None]] = []
-        self._groups: dict[tuple[int, bool, bool], _Group] = {}
-        self._step_s = 0.003  # running estimate of one step's wall time
+        self.max_rows = max_rows  # candidates in refinement, over all requests: bounds a step's time
+        self.costs = costs or StageCosts.defaults()
+        self._jobs: list[tuple[_Job, Callable[[SolveResult], None] | None]] = []
+        self._groups: dict[tuple, _Group] = {}
+        self._steps = 0  # steps taken so far
+        self._steps_to_first = 2.0 * MIN_STEPS  # steps from admission to a first answer, running mean
 
     @property
     def active(self) -> int:
         return len(self._jobs)
 
     def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None] | None = None) -> _Job:
-        """Start a request now (its budget counts from here); `on_done(result)` once it is answered."""
+        """Start a request now; `on_done(result)` once it is answered (at once when it is shed)."""
         robot = self.world.robot
+        assert request.target.shape == (3,) and request.n_solutions >= 1, request
+        assert request.rotation is None or request.rotation.shape == (3, 3), request.rotation
         # The edge builds requests on the CPU; the solver works on the robot's device (cpu or cuda).
-        request = replace(
-            request, target=request.target.to(robot.device, robot.dtype),
-            seed_q=request.seed_q.to(robot.device, robot.dtype) if request.seed_q is not None else None,
-        )
-        rotation = check_request(robot.dof, request)
-        scene = self.world.scene
-        job = _Job(request, rotation, self.prior, self.pose_prior, self.options, time.perf_counter(), scene.version)
+        to = dict(device=robot.device, dtype=robot.dtype)
+        request = replace(request, target=request.target.to(**to),
+                          seed_q=request.seed_q.to(**to) if request.seed_q is not None else None,
+                          rotation=request.rotation.to(**to) if request.rotation is not None else None)
+        scene, now = self.world.scene, time.monotonic()
+        job = _Job(request, self.prior, self.pose_prior, self.options, now, scene.version, self._steps)
         spec = robot.spec
         reach = (job.target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()
         inside = scene.obstacle_containing(tuple(job.target.tolist())) if request.avoid_collisions else None
         if reach > spec.reach_radius:
             job.finish(Status.UNREACHABLE, f"target is {reach:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m",
-                       robot.dof, robot.device)
+                       "unreachable", robot.dof, robot.device)
         elif inside is not None:
-            job.finish(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", robot.dof, robot.device)
-        self._jobs.append((job, scene, on_done))
+            job.finish(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", "target in obstacle", robot.dof, robot.device)
+        else:
+            ahead = self._work_ahead(job, now)
+            if ahead:
+                job.finish(Status.OVERLOADED, ahead, "overloaded", robot.dof, robot.device)
+        self._jobs.append((job, on_done))
         if job.result is not None:
             self._retire()
         else:
-            key = (scene.version, request.avoid_collisions, rotation is not None)
-            self._groups.setdefault(key, _Group(scene, request.avoid_collisions, rotation is not None)).jobs.append(job)
+            pose = job.rotation is not None
+            key = (scene.version, request.avoid_collisions, pose, job.position_tolerance, job.orientation_tolerance)
+            if key not in self._groups:
+                refine_options = self.options.refine_options(job.position_tolerance, job.orientation_tolerance)
+                self._groups[key] = _Group(scene, request.avoid_collisions, pose, refine_options, robot.spec.tip_link)
+            self._groups[key].jobs.append(job)
         return job
 
     def step(self) -> None:
-        """One refinement iteration over every open request, then answer each that is done or out of time.
-
-        A request whose deadline comes before another step could end is answered now, with what it
-        has: never late (a step's length is a running estimate).
-        """
-        started = time.perf_counter()
+        """One refinement iteration over every open request; answer each that is done or out of time."""
+        self._steps += 1
+        now = time.monotonic()
         robot = self.world.robot
-        for job, _, _ in self._jobs:
-            if job.result is None and job.deadline - started < self._step_s:
-                job.conclude(self.options, robot.dof, robot.device)
+        next_step = self.costs.iterate(sum(g.rows for g in self._groups.values()))
+        for group in list(self._groups.values()):
+            for job, live in zip(list(group.jobs), group.live()):
+                if job.result is not None:
+                    continue
+                if job.deadline - now <= STEP_MARGIN * next_step + self._final_reserve(job, live):
+                    self._finalise(job)
         self._retire()
-        self._draw(started)
+        self._draw(time.monotonic())
+        self._retire()
         for group in self._groups.values():
             if group.rows:
                 self._iterate(group)
-        self._step_s = 0.8 * self._step_s + 0.2 * (time.perf_counter() - started)
         self._retire()
 
     def abandon(self) -> None:
@@ -334,111 +374,243 @@ class BatchSolver:
         self._jobs = []
         self._groups = {}
 
+    # ---- how the time is spent -----------------------------------------------------------------
+    def _final_reserve(self, job: _Job, rows: int) -> float:
+        """The time kept at the end of a request for its last probe and exact checks."""
+        return self.costs.final_reserve(max(rows, 1), min(job.wanted, CHECK_CHUNK))
+
+    def _round_time(self, job: _Job, rows: int) -> float:
+        """The least time a new round of `job`'s candidates needs: a sampling pass and MIN_STEPS steps."""
+        return self.costs.sample(job.top_k) + MIN_STEPS * self.costs.iterate(rows)
+
+    def _viable(self, job: _Job, now: float) -> bool:
+        """Whether a round started now could still answer `job` by its deadline."""
+        rows = min(self.max_rows, sum(g.rows for g in self._groups.values()) + job.top_k)
+        return job.deadline - now >= self._round_time(job, rows) + self._final_reserve(job, job.top_k)
+
+    def _work_ahead(self, job: _Job, now: float) -> str:
+        """Why `job` cannot be answered by its deadline behind the requests due before it ("" if it can).
+
+        Rows go to requests in deadline order: those due first take their slices, and `job` waits for
+        as many waves of the solver's rows as they fill, each about one request's time to its first
+        answer (measured in steps). Alone, a request always starts.
+        """
+        ahead = [j for j, _ in self._jobs if j.result is None and j.needs_answers and j.deadline <= job.deadline]
+        if not ahead:
+            return ""
+        demand = sum(j.top_k for j in ahead) + job.top_k
+        waves = math.ceil(demand / self.max_rows)
+        step = self.costs.iterate(min(demand, self.max_rows))
+        wave = self.costs.sample(job.batch) + self._steps_to_first * step
+        needed = waves * wave + self._final_reserve(job, job.top_k)
+        left = job.deadline - now
+        if needed <= left:
+            return ""
+        return (f"overloaded: {len(ahead)} requests due before this one; an answer would take about {needed * 1000:.0f} ms "
+                f"of the {left * 1000:.0f} ms left")
+
+    # ---- the stages ----------------------------------------------------------------------------
     def _draw(self, now: float) -> None:
-        """Candidates for the open requests that are running low: drawn, screened, added to their group."""
-        open_jobs = sum(len(g.jobs) for g in self._groups.values())
-        share = max(4, self.max_rows // max(1, open_jobs))
-        needy: list[tuple[_Group, _Job]] = []
-        for group in self._groups.values():
-            for job, live in zip(group.jobs, group.live()):
-                picks = min(job.top_k, share)
-                time_left = job.deadline - now > CHECK_RESERVE_S + (MIN_POLISH + 1) * self._step_s
-                if not (job.open and job.needs_answers and live <= picks // 4 and time_left):
+        """Candidates for the open requests that are running low, earliest deadline first, while rows are
+        free: drawn (as many as the time allows), screened, added to their group."""
+        in_use = sum(g.rows for g in self._groups.values())
+        room = self.max_rows - in_use
+        waiting = sorted(((job, group, live) for group in self._groups.values() for job, live in zip(group.jobs, group.live())),
+                         key=lambda entry: entry[0].deadline)
+        needy: list[tuple[_Group, _Job, int]] = []  # (group, job, rows to refine)
+        robot = self.world.robot
+        for job, group, live in waiting:
+            if not (job.open and job.needs_answers and live <= job.top_k // 4):
+                continue
+            picks = min(job.top_k, room)
+            if not job.stats["rounds"]:  # the first round always starts when there are rows for it
+                if picks < min(job.top_k, MIN_ROWS):
+                    if not self._viable(job, now):
+                        job.finish(Status.OVERLOADED, f"overloaded: waited {(now - job.start) * 1000:.0f} ms for candidate rows "
+                                   f"({self.active} requests in the solver); too little time left to solve", "overloaded",
+                                   robot.dof, robot.device)
                     continue
-                if len(job.reserve):  # screened last time, not refined yet: no sampling pass needed
-                    group.add(job, job.reserve[:picks], 0)
-                    job.reserve = job.reserve[picks:]
-                else:
-                    needy.append((group, job))
+            elif picks < 1 or job.deadline - now - self._final_reserve(job, picks) < self._round_time(job, in_use + picks):
+                if live == 0 and not len(job.reserve):  # nothing left to refine and no time for more: answer now
+                    job.conclude(robot.dof, robot.device)
+                continue
+            room -= picks
+            in_use += picks
+            if len(job.reserve):  # screened last time, not refined yet: no sampling pass needed
+                group.add(job, job.reserve[:picks], 0)
+                job.reserve = job.reserve[picks:]
+            else:
+                needy.append((group, job, picks))
         if not needy:
             return
-        sizes = {id(j): min(j.batch, 2 * share) for _, j in needy}  # under load, sampling is the dearest stage
+        # Sized to the time left: the first round always starts, with a batch the time allows.
+        sizes = {id(j): self.costs.draw_size(DRAW_SHARE * (j.deadline - now), picks, j.batch) for _, j, picks in needy}
         drawn: dict[int, torch.Tensor] = {}
         by_prior: dict[int, list[_Job]] = {}
-        for _, job in needy:
+        for _, job, _ in needy:
             if job.sampler is None:
                 by_prior.setdefault(id(job.prior), []).append(job)
+        started = time.monotonic()
         for plain in by_prior.values():  # a prior batches over targets: one pass for every request it serves
             batch = max(sizes[id(j)] for j in plain)
             samples = plain[0].prior.sample(torch.stack([j.condition for j in plain]), batch, generator=self.generator)
             for job, q in zip(plain, samples):
                 drawn[id(job)] = q[: sizes[id(job)]]
-        for _, job in needy:
+        for _, job, _ in needy:
             if job.sampler is not None:
                 n_backup = round(sizes[id(job)] * self.options.fallback_fraction)
                 q = job.sampler.sample(sizes[id(job)] - n_backup, generator=self.generator)
                 drawn[id(job)] = torch.cat([q, job.backup.sample(n_backup, generator=self.generator)]) if n_backup else q
         robot, scale = self.world.robot, self.options.refine.rotation_scale
         # Screen every request's draws by one forward pass: the tip pose (full-pose requests) or position.
-        everything = torch.cat([drawn[id(job)] for _, job in needy])
-        tips = robot.tip_pose(everything) if any(g.pose for g, _ in needy) else None
+        everything = torch.cat([drawn[id(job)] for _, job, _ in needy])
+        tips = robot.tip_pose(everything) if any(g.pose for g, _, _ in needy) else None
         positions = tips[:, :3, 3] if tips is not None else robot.tip_position(everything)
+        self.costs.sample.observe(len(everything), time.monotonic() - started)
         offset = 0
-        for group, job in needy:
+        for group, job, picks in needy:
             candidates = drawn[id(job)]
             span = slice(offset, offset + len(candidates))
             offset += len(candidates)
+            first_round = job.stats["rounds"] == 0
             job.stats["rounds"] += 1
             job.stats["sampled"] += len(candidates)
             error = (positions[span] - job.target).norm(dim=1)
             if group.pose:  # the pose distance refinement descends: metres plus rotation_scale x radians
                 error = error + scale * rotation_error(job.rotation, tips[span, :3, :3]).norm(dim=1)
             # The closer half, best first: refined now and, once these run low, next (the reserve).
-            picks = min(job.top_k, share, len(error))
+            picks = min(picks, len(error))
             ranked = torch.topk(error, min(2 * picks, len(error)), largest=False).indices
             picked, job.reserve = ranked[:picks], candidates[ranked[picks:]]
             raw = 0
-            if job.stats["rounds"] == 1 and job.request.raw_check:
+            if first_round and job.request.raw_check:
                 # How good is the model itself? Its first draws, unselected, go through refinement too
-                # (at most half the request's share; their verdicts count as they finish).
-                raw = min(job.request.raw_check, share // 2, len(candidates))
+                # (at most half the request's rows; their verdicts count as they finish).
+                raw = min(job.request.raw_check, picks // 2, len(candidates))
                 first = torch.arange(raw, device=picked.device)
-                picked = torch.cat([first, picked[~torch.isin(picked, first)]])
-            group.add(job, candidates[picked], raw)
+                picked = torch.cat([first, picked[~torch.isin(picked, first)]])[:picks]
+            rows, seed_row = candidates[picked], -1
+            if first_round and job.request.seed_q is not None:
+                # The seed is the first candidate, as in MoveIt's solvers: a request near the current
+                # state gets the answer nearest to it, not the nearest of random ones.
+                rows, seed_row, job.seed_pending = torch.cat([rows[:raw], job.request.seed_q.unsqueeze(0), rows[raw:]]), raw, True
+            group.add(job, rows, raw, seed_row)
 
     def _iterate(self, group: _Group) -> None:
         """One refinement step for a group's candidates; exact checks for those that finished."""
-        robot, options, refine_options = self.world.robot, self.options, self.options.refine_options()
-        now = time.perf_counter()
-        aware_scene = group.avoid and not group.scene.field.empty
-        # Per request: past the time for the contact descent (the polish and the checks must fit), past all refinement.
-        deadlines = torch.tensor([j.deadline for j in group.jobs], dtype=torch.float64)
-        late = (now > deadlines - CHECK_RESERVE_S - MIN_POLISH * self._step_s).to(group.q.device)[group.slot]
-        over = (now > deadlines - CHECK_RESERVE_S).to(group.q.device)[group.slot]
-        if group.pose:
-            task = pose_task(robot.spec.tip_link, group.target, group.rotation, refine_options)
-        else:
-            task = position_task(group.target, refine_options)
-        aware = (group.iterations < refine_options.iterations) & ~late if aware_scene else None
-        p = probe(robot, group.q, task, refine_options, group.scene.spheres if aware_scene else None,
-                  group.scene.field if aware_scene else None, aware)
-        descending = aware if aware is not None else torch.zeros_like(p.converged)
-        # A candidate is done when converged (and clear, while it still descends the contact cost), or out of polish.
-        finished = p.converged & ((p.contact <= 0) | ~descending)
-        polish = refine_options.polish if aware_scene else refine_options.iterations + refine_options.polish
-        spent = ~finished & ~descending & ((group.polished >= polish) | ((group.polished >= MIN_POLISH) & over))
-        moving = ~(finished | spent)
-        group.q = torch.where(moving.unsqueeze(1), p.stepped, group.q)
-        group.iterations = group.iterations + (moving & descending)
-        group.polished = group.polished + (moving & ~descending)
-        done = finished | spent
+        robot = self.world.robot
+        started = time.monotonic()
+        # A request near its end stops the contact descent: its polish and its final checks must fit.
+        step = self.costs.iterate(group.rows)
+        late_by_job = torch.tensor([j.deadline - started < self._final_reserve(j, 1) + (MIN_POLISH + 1) * step for j in group.jobs],
+                                   dtype=torch.bool, device=group.q.device)
+        scene = group.scene
+        a = advance(robot, group.q, group.iterations, group.polished, group.task(), group.options,
+                    scene.spheres if group.aware else None, scene.field if group.aware else None, late=late_by_job[group.slot])
+        self.costs.iterate.observe(group.rows, time.monotonic() - started)
+        group.q, group.iterations, group.polished = a.q, a.iterations, a.polished
+        done = a.done
         if done.any():
-            error = p.residual[:, :3].norm(dim=1)
-            angle = p.residual[:, 3:].norm(dim=1) / refine_options.rotation_scale if group.pose else torch.zeros_like(error)
-            for index in torch.unique(group.slot[done]).tolist():
-                rows = done & (group.slot == index)
-                _check(group.jobs[index], group.q[rows], error[rows], angle[rows], finished[rows], p.contact[rows],
-                       group.raw[rows], self.world, group.scene, options, group.avoid)
+            self._check_rows(group, done, a.probe.residual, a.finished, a.probe.contact, q=a.q)
         group.keep(~done)
+
+    def _finalise(self, job: _Job) -> None:
+        """A request at its end: one probe of its rows, exact checks of those within tolerance (by
+        the clock), and its answer with what it has."""
+        robot = self.world.robot
+        for group in self._groups.values():
+            if job not in group.jobs or not group.rows:
+                continue
+            rows = group.slot == group.jobs.index(job)
+            if not rows.any():
+                continue
+            scene = group.scene
+            everyone = torch.ones(int(rows.sum()), dtype=torch.bool, device=rows.device)
+            p = probe(robot, group.q[rows], group.task(rows), group.options, scene.spheres if group.aware else None,
+                      scene.field if group.aware else None, everyone if group.aware else None)
+            within = torch.zeros_like(rows)
+            within[rows] = p.converged
+            residual = torch.zeros(group.rows, p.residual.shape[1], dtype=p.residual.dtype, device=rows.device)
+            residual[rows] = p.residual
+            contact = torch.zeros(group.rows, dtype=p.contact.dtype, device=rows.device)
+            contact[rows] = p.contact
+            self._check_rows(group, rows, residual, within, contact, q=group.q)
+        job.conclude(robot.dof, robot.device)
+
+    def _check_rows(self, group: _Group, done: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
+                    contact: torch.Tensor, q: torch.Tensor) -> None:
+        """Exact checks of the `done` rows, split by request; `converged` rows are the candidates."""
+        error = residual[:, :3].norm(dim=1)
+        angle = residual[:, 3:].norm(dim=1) / group.options.rotation_scale if group.pose else torch.zeros_like(error)
+        for index in torch.unique(group.slot[done]).tolist():
+            rows = done & (group.slot == index)
+            job = group.jobs[index]
+            self._check(job, q[rows], error[rows], angle[rows], converged[rows], contact[rows], group.raw[rows], group.seed[rows],
+                        group.scene, group.avoid)
+
+    def _check(self, job: _Job, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor, converged: torch.Tensor,
+               contact: torch.Tensor, raw: torch.Tensor, seed: torch.Tensor, scene: Scene, avoid: bool) -> None:
+        """Exact checks for one request's finished candidates: its seed's, its raw draws all (they measure
+        the model), the others lazily, best-ranked first, in chunks that read the clock, until it has its answers."""
+        distinct = self.options.distinct_threshold
+        if seed.any():
+            job.seed_pending = False
+            picked = seed & converged
+            if picked.any() and self._verify(q[picked], avoid, scene).all():
+                i = int(torch.nonzero(picked)[0])
+                job.add(q[i], float(error[i]), distinct, float(angle[i]), self._steps)
+            converged = converged & ~seed
+        if raw.any():
+            job.stats["raw_checked"] += int(raw.sum())
+            picked = raw & converged
+            if picked.any():
+                valid = torch.from_numpy(self._verify(q[picked], avoid, scene)).to(q.device)
+                job.stats["raw_answers"] += int(valid.sum())
+                job.stats["converged"] += int(picked.sum())
+                job.stats["checked"] += int(picked.sum())
+                for i in torch.nonzero(picked).flatten()[valid].tolist():
+                    if job.needs_answers:
+                        job.add(q[i], float(error[i]), distinct, float(angle[i]), self._steps)
+            converged = converged & ~raw
+        job.stats["converged"] += int(converged.sum())
+        q, error, angle, contact = q[converged], error[converged], angle[converged], contact[converged]
+        job.stats["clear"] += int((contact == 0).sum())
+        if len(q) == 0:
+            return
+        seed = job.request.seed_q
+        rank = (q - seed).norm(dim=1) if seed is not None else error + job.rotation_scale * angle
+        # Candidates the sphere model sees clear go first: they are the likeliest to pass.
+        order = torch.argsort(rank + (contact > 0).to(rank.dtype) * 1e3)
+        position = 0
+        # By the clock; a request that has nothing yet checks one chunk even at its deadline (a few ms
+        # of its reply reserve): an answer found is worth more than a TIMED_OUT on time.
+        while position < len(order) and job.needs_answers and (job.open or (not job.found and position == 0)):
+            chunk = order[position : position + min(job.wanted, CHECK_CHUNK)]
+            position += len(chunk)
+            job.stats["checked"] += len(chunk)
+            valid = self._verify(q[chunk], avoid, scene)
+            for i in chunk[torch.from_numpy(valid).to(chunk.device)].tolist():
+                job.add(q[i], float(error[i]), distinct, float(angle[i]), self._steps)
+                if len(job.found) >= job.n:
+                    break
+
+    def _verify(self, q: torch.Tensor, avoid: bool, scene: Scene):
+        started = time.monotonic()
+        valid = self.world.verify(q, include_world=avoid, scene=scene)
+        self.costs.check.observe(len(q), time.monotonic() - started)
+        return valid
 
     def _retire(self) -> None:
         robot = self.world.robot
         keep = []
-        for job, scene, on_done in self._jobs:
+        for job, on_done in self._jobs:
             if job.result is None and job.open:
-                keep.append((job, scene, on_done))
+                keep.append((job, on_done))
                 continue
-            result = job.result or job.conclude(self.options, robot.dof, robot.device)
+            result = job.result or job.conclude(robot.dof, robot.device)
+            if job.steps_to_first >= 0:
+                self._steps_to_first = 0.8 * self._steps_to_first + 0.2 * job.steps_to_first
+                job.steps_to_first = -1
             if on_done is not None:
                 on_done(result)
         self._jobs = keep
@@ -449,6 +621,9 @@ class BatchSolver:
                 del self._groups[key]
 
 
+MACHINE_COSTS = StageCosts.defaults()  # what `solve_batch` has measured on this machine so far, shared by its calls
+
+
 def solve_batch(
     requests: list[SolveRequest],
     world: CollisionWorld,
@@ -456,50 +631,15 @@ def solve_batch(
     options: SolveOptions = SolveOptions(),
     generator: torch.Generator | None = None,
     pose_prior: AutoregressiveGMM | None = None,
+    costs: StageCosts = MACHINE_COSTS,
 ) -> list[SolveResult]:
-    """Solve several requests together (a `BatchSolver` run to completion); results in request order."""
-    solver = BatchSolver(world, prior, options, generator, pose_prior=pose_prior)
+    """Solve several requests together (a `BatchSolver` run to completion); results in request order.
+    `costs` are measured as it runs; by default one set for every call in this process."""
+    solver = BatchSolver(world, prior, options, generator, pose_prior=pose_prior, costs=costs)
     jobs = [solver.admit(r) for r in requests]
     while solver.active:
         solver.step()
     return [job.result for job in jobs]
-
-
-def _check(job: _Job, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor, converged: torch.Tensor, contact: torch.Tensor,
-           raw: torch.Tensor, world: CollisionWorld, scene: Scene, options: SolveOptions, avoid: bool) -> None:
-    """Exact checks for one request's finished candidates: its raw draws all (they measure the model),
-    the others lazily, best-ranked first, in chunks, until it has its answers."""
-    if raw.any():
-        job.stats["raw_checked"] += int(raw.sum())
-        picked = raw & converged
-        if picked.any():
-            valid = torch.from_numpy(world.verify(q[picked], include_world=avoid, scene=scene)).to(q.device)
-            job.stats["raw_answers"] += int(valid.sum())
-            job.stats["converged"] += int(picked.sum())
-            job.stats["checked"] += int(picked.sum())
-            for i in torch.nonzero(picked).flatten()[valid].tolist():
-                if job.needs_answers:
-                    job.add(q[i], float(error[i]), options.distinct_threshold, float(angle[i]))
-        converged = converged & ~raw
-    job.stats["converged"] += int(converged.sum())
-    q, error, angle, contact = q[converged], error[converged], angle[converged], contact[converged]
-    job.stats["clear"] += int((contact == 0).sum())
-    if len(q) == 0:
-        return
-    seed = job.request.seed_q
-    rank = (q - seed).norm(dim=1) if seed is not None else error + job.rotation_scale * angle
-    # Candidates the sphere model sees clear go first: they are the likeliest to pass.
-    order = torch.argsort(rank + (contact > 0).to(rank.dtype) * 1e3)
-    position = 0
-    while position < len(order) and job.open and job.needs_answers:
-        chunk = order[position : position + job.wanted]
-        position += len(chunk)
-        job.stats["checked"] += len(chunk)
-        valid = world.verify(q[chunk], include_world=avoid, scene=scene)
-        for i in chunk[torch.from_numpy(valid).to(chunk.device)].tolist():
-            job.add(q[i], float(error[i]), options.distinct_threshold, float(angle[i]))
-            if len(job.found) >= job.n:
-                break
 
 
 def solve(
@@ -519,13 +659,16 @@ def solve(
     """Up to `n_solutions` distinct, verified IK solutions for a tip position (with `orientation`, a
     quaternion x, y, z, w or a 3x3 matrix: for the full pose), within `budget_s` seconds.
 
-    A batch of one (`solve_batch`). With a tuned posterior as `model`, pass the prior as `fallback`:
-    a share of prior samples keeps the rest of the solution set in play. For a full pose, `model` is
-    best the pose prior (a position prior samples at the target position only).
+    A batch of one (`solve_batch`), for callers without the ROS edge: it validates its arguments.
+    With a tuned posterior as `model`, pass the prior as `fallback`: a share of prior samples keeps
+    the rest of the solution set in play. For a full pose, `model` is best the pose prior (a position
+    prior samples at the target position only).
     """
     robot = world.robot
     target = robot.as_point(target)
     seed = robot.as_batch(seed_q)[0] if seed_q is not None else None
+    check_request(robot.dof, target, n_solutions, budget_s, seed)
+    rotation = None if orientation is None else as_rotation_matrix(orientation, dtype=target.dtype, device=target.device)
     if isinstance(model, AutoregressiveGMM):
         prior, posterior = model, None
     else:
@@ -533,5 +676,5 @@ def solve(
         posterior = model
         if prior is None:
             raise InvalidInputError("a posterior needs the prior as fallback")
-    request = SolveRequest(target, n_solutions, budget_s, seed, posterior, avoid_collisions, raw_check, orientation)
+    request = SolveRequest(target, time.monotonic() + budget_s, n_solutions, seed, posterior, avoid_collisions, raw_check, rotation)
     return solve_batch([request], world, prior, options, generator)[0]

@@ -36,7 +36,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mace_ros.errors import InvalidInputError, MaceError, UnknownFrameError
-from mace_ros.ik.solver import SolveOptions
+from mace_ros.ik.solver import SolveOptions, Status
 from mace_ros.mace import Progress, TunerConfig
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR, portable
 from mace_ros.prior.checkpoint import load_prior
@@ -375,6 +375,10 @@ class IKServerNode(Node):
         if answer.result is None:
             return error_code(MoveItErrorCodes.TIMED_OUT, f"timed out: {answer.timed_out} (scene {answer.scene_version})")
         result = answer.result
+        if result.status is Status.OVERLOADED:
+            return error_code(MoveItErrorCodes.TIMED_OUT, f"timed out: {result.message} (scene {answer.scene_version})")
+        if result.status is Status.TIMED_OUT:
+            return error_code(MoveItErrorCodes.TIMED_OUT, f"timed out: {result.message}")
         if result.ok:
             errors = f"position error {float(result.errors[0]) * 1000:.2f} mm"
             if result.orientation_errors is not None:
@@ -383,13 +387,18 @@ class IKServerNode(Node):
                                                         f"{answer.scene_version}; best: {errors}")
         return error_code(MoveItErrorCodes.NO_IK_SOLUTION, f"no IK solution ({result.status.value}): {result.message}")
 
-    def _solve(self, target: torch.Tensor, n: int, timeout_s: float, received: float, **options) -> Answer:
-        """Queue the request and wait for its answer in this executor thread. Blocking, not awaiting:
-        rclpy runs every pending coroutine again on each executor wake, which under load cost the
-        solver as much interpreter time as it used itself; a blocked thread costs nothing. The
-        scheduler answers every ticket by its deadline."""
-        ticket = self.service.submit_solve(target, n, timeout_s, received=received, **options)
-        return ticket.wait(timeout_s + 10.0)
+    def _solve(self, target: torch.Tensor, n: int, timeout_s: float, received: float, **fields) -> Answer:
+        """Make the typed request (the one validation; a bad one is a RequestError), queue it and wait
+        for its answer in this executor thread. Blocking, not awaiting: rclpy runs every pending
+        coroutine again on each executor wake, which under load cost the solver as much interpreter
+        time as it used itself; a blocked thread costs nothing. The scheduler answers every ticket by
+        its deadline."""
+        try:
+            query = self.service.query(target, n, timeout_s, received=received, **fields)
+        except InvalidInputError as error:
+            raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS if "target" in str(error) else MoveItErrorCodes.FAILURE,
+                               str(error)) from None
+        return self.service.submit_query(query).wait(query.budget.timeout_s + 10.0)
 
     # ---- services ----------------------------------------------------------------------------
     def _compute_ik(self, request: GetPositionIK.Request, response: GetPositionIK.Response) -> GetPositionIK.Response:
@@ -431,9 +440,6 @@ class IKServerNode(Node):
         received = time.monotonic()
         try:
             n = request.num_solutions
-            limit = self.service.config.max_solutions
-            if n < 1 or n > limit:
-                raise RequestError(MoveItErrorCodes.FAILURE, f"num_solutions must be in [1, {limit}] (max_solutions), got {n}")
             target = self._target(request.target.header.frame_id, request.target.point)
             rotation = self._rotation(request.orientation) if request.full_pose else None
             seed = self._seed(request.seed.joint_state)

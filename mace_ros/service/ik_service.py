@@ -24,10 +24,12 @@ from enum import Enum
 import torch
 
 from mace_ros.errors import InvalidInputError, MaceError
+from mace_ros.ik.budget import REPLY_RESERVE_S
 from mace_ros.ik.score import SCORES, TargetConditioned, tuning_score
-from mace_ros.ik.solver import BatchSolver, SolveOptions, SolveRequest, SolveResult, Status
+from mace_ros.ik.solver import BatchSolver, SolveOptions, SolveRequest, SolveResult
 from mace_ros.mace import MaceTuner, Progress, TunerConfig
 from mace_ros.prior.model import AutoregressiveGMM
+from mace_ros.service.query import IKQuery, make_query
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
 from mace_ros.service.solver_process import SolverProcess
 from mace_ros.world.collision import CollisionWorld, Edit
@@ -57,12 +59,9 @@ class ServiceConfig:
     target_resolution: float = 1e-3  # targets closer than this share a cached posterior
     solve: SolveOptions = SolveOptions()
     goal_solutions: int = 8  # verified solutions published after a ~/goal job
-    response_margin_s: float = 0.02  # of each request's timeout (at most a fifth), reserved for the answer's trip back
-    # A request with less time than this left is answered TIMED_OUT instead of started: a solve needs
-    # about this long for its first verified answer, and the time goes to the next request instead.
-    min_solve_s: float = 0.015
+    reply_reserve_s: float = REPLY_RESERVE_S  # of each request's timeout (at most a fifth), kept for the answer's trip back
     tune_queue_size: int = 2  # tune (action) jobs that may wait behind the running one
-    max_batch: int = 8  # requests solved together (continuous batching in BatchSolver)
+    max_batch: int = 32  # requests in the solver at once (it gives them rows by deadline and sheds what cannot finish)
     # What a tune optimises: "refined" (samples that refine into valid exact answers) or "paper" (Table 1's).
     tuning_score: str = "refined"
     # Pose-conditioned posteriors move far on a step that suits position ones: tunes for a full pose use this rate.
@@ -90,24 +89,13 @@ class ServiceConfig:
 
 
 @dataclass(frozen=True)
-class IKRequest:
-    target: torch.Tensor
-    n_solutions: int
-    avoid_collisions: bool
-    use_tuned: bool
-    seed_q: torch.Tensor | None
-    raw_check: int
-    rotation: torch.Tensor | None  # (3, 3) target orientation: a full-pose request; None: position only
-
-
-@dataclass(frozen=True)
 class Answer:
     """What one IK request got. `result` is None when it never ran: `timed_out` then says why."""
 
     result: SolveResult | None
     source: str  # which model answered
     scene_version: int  # the scene every returned solution was verified in
-    timed_out: str = ""  # why it never ran (it could not start before its deadline)
+    timed_out: str = ""  # why it never ran (its deadline came while it waited for a place in the solver)
     error: str = ""  # an internal failure, logged
 
     @property
@@ -207,14 +195,12 @@ class IKService:
         self._goal_on_done: Callable[[TuneJob], None] | None = None
         self._closed = False
         self.scene_listeners: list[Callable[[int], None]] = []
-        self._overrun = 0.0  # how far past its deadline the solver last ran, decaying (see _answered)
-        self._solve_time = config.min_solve_s  # running mean of successful solves' durations (see _answered)
         self._process = solver_process
         self._solver = solver_process or BatchSolver(world, prior, config.solve, pose_prior=pose_prior)
         self._edit_lock = threading.Lock()  # a scene change and its forwarding to the solver process, as one
         self._tuning_checker = world.exact_checker()  # the tuner's exact checks never wait for the solver's
         self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
-        self.scheduler = DeadlineScheduler(self._step, self._expired, min_start_s=config.min_solve_s, max_batch=config.max_batch,
+        self.scheduler = DeadlineScheduler(self._step, self._expired, max_batch=config.max_batch,
                                            on_submit=solver_process.wake if solver_process is not None else None)
         self._worker = threading.Thread(target=self._run_jobs, name="mace-tuner", daemon=True)
         self._worker.start()
@@ -298,64 +284,44 @@ class IKService:
                 self._cache.popitem(last=False)
 
     # ---- IK ----------------------------------------------------------------------------------
-    def submit_solve(
-        self,
-        target: torch.Tensor,
-        n_solutions: int = 1,
-        timeout_s: float = 0.0,
-        avoid_collisions: bool = True,
-        use_tuned: bool = True,
-        seed_q: torch.Tensor | None = None,
-        raw_check: int = 0,
-        received: float | None = None,
-        rotation: torch.Tensor | None = None,
-    ) -> Ticket:
-        """Queue a request; its ticket's outcome is an `Answer`, there by `received + timeout`.
-
-        `received` (`time.monotonic()`) is when the request arrived; the timeout counts from then.
-        `rotation` (3, 3), a rotation matrix the edge made from the request's quaternion, asks for the
-        full pose. Malformed requests raise InvalidInputError here, before they take a place in the queue.
-        """
-        target = self.robot.as_point(target)
+    def query(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, received: float | None = None,
+              **fields) -> IKQuery:
+        """A typed request under this server's settings (a zero timeout: `default_timeout_s`);
+        InvalidInputError says what is wrong with one that cannot be served. `fields`: see `IKQuery`."""
         config = self.config
-        if n_solutions < 1 or n_solutions > config.max_solutions:
-            raise InvalidInputError(f"num_solutions must be in [1, {config.max_solutions}], got {n_solutions}")
         if not math.isfinite(timeout_s) or timeout_s < 0:
             raise InvalidInputError(f"timeout must be a non-negative number of seconds, got {timeout_s}")
-        timeout = timeout_s or config.default_timeout_s
-        start = time.monotonic() if received is None else received
-        # Keep a little of the timeout for the answer's trip back (serialisation, DDS).
-        deadline = start + timeout - min(config.response_margin_s, 0.2 * timeout)
-        request = IKRequest(target, n_solutions, avoid_collisions, use_tuned, seed_q, raw_check, rotation)
-        return self.scheduler.submit(request, deadline)
+        return make_query(self.robot, target, n_solutions, timeout_s or config.default_timeout_s, max_solutions=config.max_solutions,
+                          received=received, reply_reserve_s=config.reply_reserve_s, **fields)
 
-    def solve(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, **options) -> Answer:
+    def submit_query(self, query: IKQuery) -> Ticket:
+        """Queue a request; its ticket's outcome is an `Answer`, there by the query's deadline."""
+        return self.scheduler.submit(query, query.budget.deadline)
+
+    def submit_solve(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, **fields) -> Ticket:
+        """`query` and `submit_query` in one, for callers without a ROS edge (tests, benchmarks, job hooks)."""
+        return self.submit_query(self.query(target, n_solutions, timeout_s, **fields))
+
+    def solve(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, **fields) -> Answer:
         """`submit_solve` and wait for the answer (for callers that may block: tests, benchmarks, job hooks)."""
-        ticket = self.submit_solve(target, n_solutions, timeout_s, **options)
+        ticket = self.submit_solve(target, n_solutions, timeout_s, **fields)
         return ticket.wait(timeout_s + 60.0)
 
     def _expired(self, ticket: Ticket, cause: str) -> Answer:
         return Answer(None, "", self.world.version, timed_out=cause)
 
     def _step(self, arrived: Sequence[Ticket]) -> int:
-        """The solver worker's step: admit the requests that arrived (each with the time left to its
-        own deadline and the best model for its target), run one round over every open request, and
-        answer each the moment it is done. Returns how many are still being solved."""
-        now = time.monotonic()
-        guard = self._overrun
+        """The solver worker's step: admit the requests that arrived (each with its deadline and the best
+        model for its target), run one round over every open request, and answer each the moment it is
+        done. Returns how many are still being solved."""
         for ticket in arrived:
-            if now > ticket.start_by(self.scheduler.min_start_s, self.scheduler.floor_s):
-                ticket.finish(self._expired(ticket, "could not start before its deadline: too little time left for a solve "
-                                                    f"({(ticket.deadline - now) * 1000:.0f} ms)"))
-                continue
-            r: IKRequest = ticket.payload
-            post = self.posterior_for(r.target, rotation=r.rotation) if r.use_tuned and r.avoid_collisions else None
+            q: IKQuery = ticket.payload
+            post = self.posterior_for(q.target, rotation=q.rotation) if q.use_tuned and q.avoid_collisions else None
             source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
-            model = post.model if post is not None else None
-            budget = max(1e-3, ticket.deadline - now - guard)
-            request = SolveRequest(r.target, r.n_solutions, budget, r.seed_q, model, r.avoid_collisions, r.raw_check, r.rotation)
+            request = SolveRequest(q.target, q.budget.deadline, q.n_solutions, q.seed_q, post.model if post is not None else None,
+                                   q.avoid_collisions, q.raw_check, q.rotation, q.position_tolerance, q.orientation_tolerance)
             try:
-                self._solver.admit(request, on_done=lambda result, t=ticket, src=source, b=budget: self._answered(t, src, b, result))
+                self._solver.admit(request, on_done=lambda result, t=ticket, src=source: t.finish(Answer(result, src, result.scene_version)))
             except Exception as error:  # a bug must cost this answer, not the worker
                 log.exception("admitting a request failed")
                 ticket.finish(Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}"))
@@ -368,30 +334,7 @@ class IKService:
                 ticket.finish(Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}"))
             self._in_flight.clear()
         self._in_flight = [t for t in self._in_flight if not t.done()] + [t for t in arrived if not t.done()]
-        if not self._solver.active:
-            self._overrun *= 0.9
         return self._solver.active
-
-    def _answered(self, ticket: Ticket, source: str, budget: float, result: SolveResult) -> None:
-        """Finish a request's ticket and learn from its timing."""
-        ticket.finish(Answer(result, source, result.scene_version))
-        # The solver looks at its deadlines between steps, and a step can run past one. Learn by how
-        # much (the recent worst, decaying: a sum would ratchet up to the cap under load), and stop
-        # that much earlier next time.
-        overrun = time.monotonic() - ticket.deadline
-        self._overrun = max(0.9 * self._overrun, min(0.03, overrun))
-        # Under overload, a request started with less time than a solve takes fails after using the
-        # solver up, and the next one starts later still (earliest deadline first collapses). Start
-        # only those with the typical solve time (a running mean of successful solves) and the guard
-        # left; the rest are answered TIMED_OUT at once. Capped, so that a fresh request always starts.
-        # What a request needs is the time to its first answer (a request for many answers uses all
-        # of its budget by design); one that ran out of time without any needed more than it had.
-        if result.ok:
-            self._solve_time = 0.8 * self._solve_time + 0.2 * result.time_to_first_s
-        elif result.status in (Status.NOT_CONVERGED, Status.NO_COLLISION_FREE):
-            self._solve_time = 0.8 * self._solve_time + 0.2 * min(1.5 * budget, self.config.default_timeout_s)
-        need = max(self.config.min_solve_s, self._solve_time) + self._overrun
-        self.scheduler.min_start_s = min(need, 0.5 * self.config.default_timeout_s)
 
     # ---- tuning ------------------------------------------------------------------------------
     def tuner_config(self, time_budget_s: float = 0.0, max_iterations: int = 0, target_success_rate: float = -1.0) -> TunerConfig:
@@ -538,7 +481,9 @@ class IKService:
             self.scheduler.wait_idle(stop, timeout=None if math.isinf(ends) else max(0.0, ends - time.monotonic()))
 
         # Small chunks: between two pauses the tuner holds the interpreter for one chunk's refinement.
-        extra = {"pause": pause, "checker": self._tuning_checker, "chunk": 8} if self.config.tuning_score == "refined" else {}
+        # The refined score refines as the solver does (`refine.advance`), to the server's tolerances.
+        extra = {"pause": pause, "checker": self._tuning_checker, "chunk": 8, "refine_options": self.config.solve.refine_options()} \
+            if self.config.tuning_score == "refined" else {}
         score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target, job.rotation, **extra)
         result = tuner.tune(model, score, job.on_progress, pause=pause)
         cached = not result.cancelled and job.scene_version == self.world.version

@@ -4,9 +4,9 @@ Why one thread: on two cores, solves running in many executor threads fight over
 lock; each gets a sliver of compute for its wall-clock budget, none converges, and all overrun their
 deadlines. Here requests wait in a heap ordered by deadline and a single worker steps a batching
 solver: before each step it hands over the waiting requests, earliest first, while fewer than
-`max_batch` are being solved; the step answers those that are done. A request that can no longer
-start in time is answered at once by a second, mostly sleeping thread, never late; the solver gives
-each request the time left to its deadline, so work for a request whose deadline passed stops.
+`max_batch` are being solved; the step answers those that are done. Whether a request can still be
+served is the solver's to judge (it knows what its stages cost); a request still waiting here when
+its deadline comes is answered by a second, mostly sleeping thread, never late.
 """
 
 from __future__ import annotations
@@ -54,12 +54,6 @@ class Ticket:
                 return
         _call(callback, self.outcome)
 
-    def start_by(self, min_start_s: float, floor_s: float = 0.0) -> float:
-        """The latest time this request may start: `min_start_s` before its deadline, but no more than
-        half its timeout before it (a fresh request starts however slow solves have lately been),
-        and never less than `floor_s` before it (a solve needs at least that)."""
-        return self.deadline - max(floor_s, min(min_start_s, 0.5 * (self.deadline - self.submitted)))
-
     def done(self) -> bool:
         return self._done.is_set()
 
@@ -82,25 +76,23 @@ class DeadlineScheduler:
 
     `step(arrived)` takes the newly started tickets, runs one solver step over every ticket in progress,
     finishes those that are done and returns how many are still in progress; `expire(ticket, cause)`
-    is the outcome of a ticket that cannot start before its deadline (`min_start_s` or less left).
+    is the outcome of a ticket whose deadline came while it waited to start.
     """
 
     def __init__(
         self,
         step: Callable[[Sequence[Ticket]], int],
         expire: Callable[[Ticket, str], Any],
-        min_start_s: float = 0.005,
         max_batch: int = 1,
         name: str = "mace-solver",
         on_submit: Callable[[], None] | None = None,
     ):
         """`on_submit()` is called after each submission: a `step` that waits (for a solver process's
         answers) returns at once and the request starts without waiting out that wait."""
-        if max_batch < 1 or min_start_s < 0:
-            raise ValueError("max_batch must be >= 1 and min_start_s >= 0")
+        if max_batch < 1:
+            raise ValueError("max_batch must be >= 1")
         self._step, self._expire, self._on_submit = step, expire, on_submit
-        self.min_start_s, self.max_batch = min_start_s, max_batch
-        self.floor_s = min_start_s  # the fixed part; `min_start_s` may be raised by a caller that learns
+        self.max_batch = max_batch
         self._heap: list[tuple[float, int, Ticket]] = []
         self._order = itertools.count()
         self._cv = threading.Condition()
@@ -146,7 +138,7 @@ class DeadlineScheduler:
 
     @staticmethod
     def _cause(ticket: Ticket, now: float) -> str:
-        return f"could not start before its deadline: waited {(now - ticket.submitted) * 1000:.0f} ms for the solver"
+        return f"overloaded: waited {(now - ticket.submitted) * 1000:.0f} ms for a place in the solver, until its deadline"
 
     def _work(self) -> None:
         in_progress = 0
@@ -160,7 +152,7 @@ class DeadlineScheduler:
                 arrived, late = [], []
                 while self._heap and in_progress + len(arrived) < self.max_batch:
                     ticket = heapq.heappop(self._heap)[2]
-                    (late if now > ticket.start_by(self.min_start_s, self.floor_s) else arrived).append(ticket)
+                    (late if now >= ticket.deadline else arrived).append(ticket)
                 causes = [self._cause(t, now) for t in late]
                 self._running = in_progress + len(arrived)
             for ticket, cause in zip(late, causes):
@@ -179,18 +171,18 @@ class DeadlineScheduler:
                         self._cv.notify_all()  # idle: background work waiting in `wait_idle` may go on
 
     def _reap(self) -> None:
-        """Answer queued tickets whose deadline is too close to start them; sleep until the next one."""
+        """Answer queued tickets whose deadline came; sleep until the next one's."""
         while True:
             with self._cv:
                 if self._closed:
                     return
                 now = time.monotonic()
                 expired = []
-                while self._heap and now > self._heap[0][2].start_by(self.min_start_s, self.floor_s):
+                while self._heap and now >= self._heap[0][2].deadline:
                     expired.append(heapq.heappop(self._heap)[2])
                 causes = [self._cause(t, now) for t in expired]
                 if not expired:
-                    wake = self._heap[0][2].start_by(self.min_start_s, self.floor_s) - now if self._heap else None
+                    wake = self._heap[0][2].deadline - now if self._heap else None
                     self._cv.wait(wake)
                     continue
             for ticket, cause in zip(expired, causes):

@@ -28,6 +28,7 @@ from typing import Any
 import torch
 
 from mace_ros.errors import MaceError
+from mace_ros.ik.budget import StageCosts
 from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult
 
 log = logging.getLogger(__name__)
@@ -90,7 +91,7 @@ def pin_threads(cpus: tuple[int, ...]) -> None:
 
 # The tensor fields of what crosses the pipe, sent as numpy arrays: a pickled tensor costs ~0.2 ms
 # each way (torch's own storage serialisation), an array a few microseconds.
-REQUEST_TENSORS = ("target", "seed_q", "orientation")
+REQUEST_TENSORS = ("target", "seed_q", "rotation")
 RESULT_TENSORS = ("solutions", "errors", "orientation_errors")
 
 
@@ -166,9 +167,8 @@ class SolverProcess:
         rid = next(self._ids)
         with self._pending_lock:
             self._pending[rid] = on_done
-        # The deadline travels as a time (CLOCK_MONOTONIC is the machine's): the child's budget counts
-        # from now, however long the request waits for the child's current step.
-        self._send("admit", rid, _numpy_fields(replace(request, model=None), REQUEST_TENSORS), token, time.monotonic() + request.budget_s)
+        # The deadline travels as a time (CLOCK_MONOTONIC is the machine's, the same in both processes).
+        self._send("admit", rid, _numpy_fields(replace(request, model=None), REQUEST_TENSORS), token)
 
     def wake(self) -> None:
         """End the current `step`'s wait: a request arrived to be admitted."""
@@ -270,9 +270,10 @@ def _serve(conn, spec: EngineSpec) -> None:
         solver = BatchSolver(world, prior, spec.options, pose_prior=pose_prior)
         home = robot.tip_pose(torch.tensor([[0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]]))[0]
         for rotation in (None, home[:3, :3]):  # pay the one-off costs before the first request
-            solver.admit(SolveRequest(home[:3, 3], 1, 0.3, orientation=rotation))
+            solver.admit(SolveRequest(home[:3, 3], time.monotonic() + 0.3, rotation=rotation))
             while solver.active:
                 solver.step()
+        solver.costs = StageCosts.defaults()  # the first calls' one-off costs are not what a stage costs
     except Exception as error:
         conn.send_bytes(pickle.dumps(("failed", f"{type(error).__name__}: {error}")))
         return
@@ -301,10 +302,9 @@ def _serve(conn, spec: EngineSpec) -> None:
                 return
             try:
                 if kind == "admit":
-                    rid, request, token, deadline = args
-                    budget = max(1e-3, deadline - time.monotonic())
+                    rid, request, token = args
                     request = _tensor_fields(request, REQUEST_TENSORS)
-                    solver.admit(replace(request, model=posteriors.get(token), budget_s=budget), on_done=answer(rid))
+                    solver.admit(replace(request, model=posteriors.get(token)), on_done=answer(rid))
                 elif kind == "posterior":
                     token, model = args
                     posteriors[token] = model

@@ -1,0 +1,98 @@
+"""A request's time and how the solver spends it: one budget made at the edge, stage costs measured as it runs.
+
+Why one place: the deadline used to be cut in four layers (a reply margin, a learned start-by time,
+an overrun guard, gates on a running step time) by nine constants, and on a slower or busier core
+the cuts added up to no time at all. Now the edge makes a `TimeBudget` once from the request's
+timeout (what is kept for the reply's trip back is part of it), and the solver sizes each stage from
+`StageCosts`, per-unit costs it measures on the machine it runs on, under the load it runs under.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+REPLY_RESERVE_S = 0.02  # of a request's timeout (at most a fifth of it), kept for the answer's trip back
+REPLY_RESERVE_SHARE = 0.2
+
+
+@dataclass(frozen=True)
+class TimeBudget:
+    """When a request arrived, how long its caller waits, and by when the solver must have answered."""
+
+    received: float  # time.monotonic() when the request arrived
+    timeout_s: float
+    reply_reserve_s: float = 0.0  # the end of the timeout, kept for serialising and sending the answer
+
+    @classmethod
+    def starting(cls, timeout_s: float, received: float | None = None, reply_reserve_s: float = REPLY_RESERVE_S) -> TimeBudget:
+        """The budget of a request that arrived at `received` (default: now)."""
+        assert timeout_s > 0, timeout_s
+        received = time.monotonic() if received is None else received
+        return cls(received, timeout_s, min(reply_reserve_s, REPLY_RESERVE_SHARE * timeout_s))
+
+    @property
+    def deadline(self) -> float:
+        """`time.monotonic()` by which the answer leaves the solver."""
+        return self.received + self.timeout_s - self.reply_reserve_s
+
+    def left(self, now: float | None = None) -> float:
+        return self.deadline - (time.monotonic() if now is None else now)
+
+
+class LinearCost:
+    """seconds = scale x (fixed + per_unit x units): a stage's cost, its shape measured once, its level
+    followed online.
+
+    What moves from machine to machine, and from minute to minute on a busy one, is mostly the level
+    (a slower core, a share of one): one factor, the geometric running mean of measured / predicted,
+    is always well posed, whatever sizes the stage runs at. One call moves it by at most `max_jump`,
+    so that a one-off slow call (a cold cache, a preemption) does not shut the solver's gates.
+    """
+
+    def __init__(self, fixed_s: float, per_unit_s: float, rate: float = 0.1, max_jump: float = 2.0):
+        assert fixed_s >= 0 and per_unit_s >= 0 and fixed_s + per_unit_s > 0
+        self.fixed_s, self.per_unit_s, self.rate, self.max_jump = fixed_s, per_unit_s, rate, max_jump
+        self._log_scale = 0.0
+
+    @property
+    def scale(self) -> float:
+        return math.exp(self._log_scale)
+
+    def observe(self, units: float, seconds: float) -> None:
+        predicted = self(units)
+        if predicted <= 0 or not seconds > 0:
+            return
+        jump = math.log(self.max_jump)
+        self._log_scale += max(-jump, min(jump, self.rate * math.log(seconds / predicted)))
+
+    def __call__(self, units: float) -> float:
+        return self.scale * (self.fixed_s + self.per_unit_s * units)
+
+
+@dataclass
+class StageCosts:
+    """What each stage of a solve costs on this machine now, per unit of its work.
+
+    The defaults were measured on a 2-core 2.x GHz VM (one torch thread); the solver measures every
+    stage as it runs and the fit replaces them within a few requests.
+    """
+
+    sample: LinearCost  # a sampling pass with its FK screen, per candidate drawn
+    iterate: LinearCost  # one refinement iteration, per candidate row
+    check: LinearCost  # exact checks on the meshes, per configuration
+
+    @classmethod
+    def defaults(cls) -> StageCosts:
+        return cls(LinearCost(0.004, 4e-5), LinearCost(0.0025, 2e-5), LinearCost(0.001, 2e-4))
+
+    def final_reserve(self, rows: int, checks: int) -> float:
+        """Time kept at the end of a request: one probe of its rows and exact checks of `checks` of them."""
+        return self.iterate(rows) + self.check(checks)
+
+    def draw_size(self, time_s: float, least: int, most: int) -> int:
+        """How many candidates one sampling pass may draw in `time_s`, within [least, most]."""
+        sample = self.sample
+        fits = most if sample.per_unit_s <= 0 else int((time_s / sample.scale - sample.fixed_s) / sample.per_unit_s)
+        return max(least, min(most, fits))

@@ -1,0 +1,132 @@
+"""The anytime solver and its one time budget: measured stage costs, the seed as the first candidate,
+answers with what was found by the deadline, and overload shed at once instead of spread thin.
+
+No test here asserts a wall-clock latency: each asserts codes, counts, validity and ordering, so that
+it holds on a machine of any speed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from mace_ros.bench.oracle import Oracle
+from mace_ros.ik.budget import REPLY_RESERVE_S, LinearCost, StageCosts, TimeBudget
+from mace_ros.ik.solver import BatchSolver, SolveRequest, Status, solve
+from mace_ros.world.shapes import box
+
+FREE_TARGET = torch.tensor([0.5, 0.1, 0.4])
+
+
+@pytest.mark.parametrize("timeout", [0.001, 0.04, 0.1, 1.0, 30.0])
+def test_the_budget_keeps_at_most_a_fifth_of_the_timeout_for_the_reply(timeout):
+    budget = TimeBudget.starting(timeout, received=100.0)
+    assert budget.reply_reserve_s == pytest.approx(min(REPLY_RESERVE_S, 0.2 * timeout))
+    assert 100.0 + 0.8 * timeout <= budget.deadline < 100.0 + timeout
+    assert budget.left(now=100.0) == pytest.approx(budget.deadline - 100.0)
+
+
+@pytest.mark.parametrize("slowdown", [0.3, 1.0, 3.0, 10.0])
+def test_a_stage_cost_follows_the_machine_it_runs_on_and_never_goes_negative(slowdown):
+    rng = np.random.default_rng(0)
+    cost = LinearCost(0.002, 5e-5)
+    for _ in range(120):
+        units = float(rng.integers(1, 200))
+        cost.observe(units, slowdown * (0.002 + 5e-5 * units) * rng.uniform(0.9, 1.1))
+    assert cost(64) == pytest.approx(slowdown * (0.002 + 5e-5 * 64), rel=0.1)
+    for units, seconds in ((0.0, 0.0), (10.0, -1.0), (10.0, math.nan), (0.0, 1e-9)):  # degenerate calls are ignored or bounded
+        cost.observe(units, seconds)
+        assert cost(10.0) > 0 and math.isfinite(cost(10.0))
+
+
+def test_one_slow_call_moves_a_stage_cost_a_bounded_step():
+    cost = LinearCost(0.002, 5e-5)
+    before = cost(64)
+    cost.observe(64, 1000 * before)  # a preemption, a cold cache
+    assert before < cost(64) <= cost.max_jump * before
+
+
+def test_a_slower_machine_measured_makes_the_costs_follow():
+    costs = StageCosts.defaults()
+    before = costs.iterate(64)
+    for _ in range(60):
+        costs.iterate.observe(64, 3 * before)
+    assert costs.iterate(64) == pytest.approx(3 * before, rel=0.15)
+    assert costs.draw_size(0.0, 8, 256) == 8 and costs.draw_size(10.0, 8, 256) == 256
+
+
+def test_a_seed_one_small_step_from_an_answer_yields_that_answer_along_a_path(world, robot, prior):
+    """Continuity: each target a centimetre along a line, seeded with the previous answer, gets the
+    answer next to it (MoveIt's solvers start from the seed; random draws would jump between branches)."""
+    gen = torch.Generator().manual_seed(3)
+    start = solve(FREE_TARGET, world, prior, budget_s=2.0, generator=gen)
+    assert start.ok
+    q, path = start.solutions[0], []
+    oracle = Oracle([])
+    for k in range(1, 6):
+        target = FREE_TARGET + torch.tensor([0.0, 0.01 * k, 0.0])
+        step = solve(target, world, prior, budget_s=2.0, seed_q=q, generator=gen)
+        assert step.ok, step.message
+        assert oracle.valid(step.solutions[0].double().numpy(), target.tolist())
+        path.append(float((step.solutions[0] - q).norm()))
+        q = step.solutions[0]
+    assert max(path) < 0.1, path  # a 1 cm move of the tip is a few hundredths of a radian near the seed
+
+
+def test_the_seed_is_refined_first_and_answers_are_ranked_by_distance_to_it(world, robot, prior):
+    seed = torch.tensor([0.3, 0.2, -0.2, -2.0, 0.1, 2.2, 0.5])
+    target = robot.tip_position((seed + 0.02).unsqueeze(0))[0]
+    result = solve(target, world, prior, n_solutions=4, budget_s=2.0, seed_q=seed)
+    assert result.ok and float((result.solutions[0] - seed).norm()) < 0.1
+    distances = (result.solutions - seed).norm(dim=1)
+    assert (distances.diff() >= 0).all()
+
+
+def test_many_answers_in_a_short_time_answers_with_what_it_found(world, prior):
+    """256 asked in 40 ms: SUCCESS with the k found (k >= 1), and the result says how many were asked and why it stopped."""
+    result = solve(FREE_TARGET, world, prior, n_solutions=256, budget_s=0.04)
+    assert result.ok, result.message
+    assert 1 <= len(result.solutions) < 256 and result.requested == 256 and result.stopped == "deadline"
+    assert world.verify(result.solutions).all()
+
+
+def _slow_costs() -> StageCosts:
+    """The costs of a machine where one refinement step over the rows takes 10 ms."""
+    return StageCosts(LinearCost(0.01, 1e-4), LinearCost(0.01, 1e-5), LinearCost(0.001, 2e-4))
+
+
+def test_overload_is_shed_at_once_and_the_admitted_are_served(world, robot, prior):
+    """Eight requests due in 0.1 s on a solver whose steps are slow: the first always starts; those
+    that the work ahead of them leaves no time are answered OVERLOADED at admission, not started."""
+    world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
+    solver = BatchSolver(world, prior, costs=_slow_costs(), generator=torch.Generator().manual_seed(0))
+    deadline = time.monotonic() + 0.1
+    targets = [torch.tensor([0.55, -0.15 + 0.05 * k, 0.38]) for k in range(8)]
+    jobs = [solver.admit(SolveRequest(t, deadline)) for t in targets]
+    shed = [j for j in jobs if j.result is not None]
+    assert jobs[0].result is None, "a request alone always starts"
+    assert shed and all(j.result.status is Status.OVERLOADED and "overloaded" in j.result.message for j in shed)
+    assert all(len(j.result.solutions) == 0 and j.result.stats["sampled"] == 0 for j in shed), "shed work never ran"
+    while solver.active:
+        solver.step()
+    for job in jobs:
+        assert job.result.status in (Status.SUCCESS, Status.TIMED_OUT, Status.OVERLOADED)
+        if job.result.ok:
+            assert world.verify(job.result.solutions).all()
+
+
+def test_requests_get_rows_earliest_deadline_first(world, prior):
+    """With rows for only one request at a time, the one due first is refined first."""
+    solver = BatchSolver(world, prior, max_rows=32, generator=torch.Generator().manual_seed(0))
+    now = time.monotonic()
+    late = solver.admit(SolveRequest(FREE_TARGET, now + 5.0))
+    soon = solver.admit(SolveRequest(FREE_TARGET + torch.tensor([0.0, 0.05, 0.0]), now + 2.0))
+    solver.step()
+    assert soon.stats["rounds"] == 1 and late.stats["rounds"] == 0
+    while solver.active:
+        solver.step()
+    assert soon.result.ok and late.result.ok
