@@ -261,9 +261,11 @@ def _pose(pose) -> Pose:
 
 
 class ServerProcess:
-    """`ik_server` as a subprocess in its own session, on loopback, stopped with SIGINT to its group."""
+    """`ik_server` as a subprocess in its own session, on loopback, stopped with SIGINT to its group.
 
-    def __init__(self, args: Sequence[str] = (), domain_id: int | None = None):
+    `prefix` goes before the command, for a wrapper that execs it (`taskset -c 0` pins the node)."""
+
+    def __init__(self, args: Sequence[str] = (), domain_id: int | None = None, prefix: Sequence[str] = ()):
         env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
         if domain_id is not None:
             env["ROS_DOMAIN_ID"] = str(domain_id)
@@ -272,7 +274,7 @@ class ServerProcess:
         exe = executable("ik_server")
         command = [str(exe)] if exe is not None else [sys.executable, "-m", "mace_ros.ros.node"]
         self.log = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a full pipe would block the node
-        self.process = subprocess.Popen(command + list(args), env=env, start_new_session=True,
+        self.process = subprocess.Popen([*prefix, *command, *args], env=env, start_new_session=True,
                                         stdout=self.log, stderr=subprocess.STDOUT, text=True)
 
     def alive(self) -> bool:
@@ -291,10 +293,10 @@ class ServerProcess:
 
 
 @contextlib.contextmanager
-def running_server(args: Sequence[str] = ()) -> Iterator[tuple[ServerProcess, IKClient]]:
-    """`ik_server` as a subprocess and a client connected to it; if the node does not come up, what it
-    printed is shown. The caller stops the process (and may keep its log)."""
-    proc = ServerProcess(args)
+def running_server(args: Sequence[str] = (), prefix: Sequence[str] = ()) -> Iterator[tuple[ServerProcess, IKClient]]:
+    """`ik_server` as a subprocess (behind `prefix`, see ServerProcess) and a client connected to it; if
+    the node does not come up, what it printed is shown. The caller stops the process (and may keep its log)."""
+    proc = ServerProcess(args, prefix=prefix)
     try:
         client = IKClient(timeout=90)
     except Exception:
