@@ -91,12 +91,18 @@ def _bench(args: argparse.Namespace) -> int:
     if "load" in suites:
         from mace_ros.bench import load_bench
 
-        load_bench.run(args.report_dir, load_bench.LoadSettings(duration_s=args.duration, clients=args.clients,
+        duration = {} if args.duration is None else {"duration_s": args.duration}
+        load_bench.run(args.report_dir, load_bench.LoadSettings(**duration, clients=args.clients,
                                                                 node_args=tuple(a for p in args.node_param for a in ("-p", p))))
     if "soak" in suites:
         from mace_ros.bench import load_bench
 
         load_bench.soak(args.report_dir, args.minutes)
+    if "contention" in suites:
+        from mace_ros.bench import contention_bench
+
+        given = {"goals": args.goals, "duration_s": args.duration, "scenes": tuple(args.scenes) or None}
+        contention_bench.run(args.report_dir, contention_bench.ContentionSettings(**{k: v for k, v in given.items() if v is not None}))
     return 0
 
 
@@ -187,8 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
-    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak"])
-    be.add_argument("--duration", type=float, default=60.0, help="seconds of load for the load suite")
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak", "contention"])
+    be.add_argument("--duration", type=float, default=None,
+                    help="seconds of load: the load suite's (default 60); contention: per closed-loop client count (default 15)")
     be.add_argument("--clients", type=int, default=8, help="client threads for the load suite")
     be.add_argument("--minutes", type=float, default=10.0, help="length of the soak suite")
     be.add_argument("--node-param", nargs="*", default=[], metavar="NAME:=VALUE",
@@ -196,9 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--prior", default=str(DEFAULT_PRIOR))
     be.add_argument("--report-dir", default="bench/reports")
     be.add_argument("--targets", type=int, default=1000, help="held-out targets for the prior suite")
-    be.add_argument("--goals", type=int, default=None, help="certified goals per scene for the scenes and pose suites (default: all)")
+    be.add_argument("--goals", type=int, default=None,
+                    help="certified goals per scene for the scenes and pose suites (default: all) and, per condition, contention (default: 30)")
     be.add_argument("--scenes", nargs="+", default=[], metavar="SCENE",
-                    help="scenes for the scenes suite (default: all) and the pose suite (default: free table shelf shelf3 side_box)")
+                    help="scenes for the scenes and contention suites (default: all) and the pose suite (default: free table shelf shelf3 side_box)")
     be.add_argument("--no-node", action="store_true", help="pose suite: the peers only, no ik_server")
     be.add_argument("--model-card", metavar="TRAIN_COMMAND", default="",
                     help="also write <prior>.md from the checkpoint's metadata, this run and the training command given")
