@@ -62,4 +62,4 @@ def test_tiny_bench_end_to_end(tmp_path):
     assert data["verdicts"] == {"1 hog": data["verdicts"]["1 hog"], "false claims": "meets"}  # no goodput bar without 8 and 1 clients
     assert list(data["nodes"]) == ["default"] and data["nodes"]["default"]["alive_to_the_end"]
     report = (tmp_path / "contention.md").read_text()
-    assert "| condition | scene | call |" in report and "Closed loop on `wall`" in report
+    assert report.index("| condition | compute_ik success |") < report.index("Closed loop on `wall`") < report.index("| condition | scene | call |")

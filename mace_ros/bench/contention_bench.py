@@ -238,6 +238,15 @@ def versus_quiet(conditions: dict[str, dict]) -> None:
                                      "lowest": ratios.get(lowest), "lowest_scene": lowest}
 
 
+def goodput_ratio(loop: dict[int, dict], s: ContentionSettings) -> float | None:
+    """Goodput of the bar's many clients over its few (None: a count not run)."""
+    many, few, _ = s.goodput_bar
+    if many not in loop or few not in loop:
+        return None
+    base = loop[few]["goodput_per_s"]
+    return loop[many]["goodput_per_s"] / base if base else float("nan")
+
+
 def verdicts(results: dict, s: ContentionSettings) -> dict:
     """Issue 15's targets read off the measured rows: per condition, the closed loop's goodput, and
     false claims everywhere."""
@@ -246,12 +255,10 @@ def verdicts(results: dict, s: ContentionSettings) -> dict:
         bar, lowest = CONDITIONS[name].min_vs_quiet, row["vs_quiet"]["compute_ik"]["lowest"]
         if bar is not None:
             out[name] = "-" if lowest is None else ("meets" if lowest >= bar else "misses")
-    many, few, ratio = s.goodput_bar
     loop = results["closed_loop"]
-    if many in loop and few in loop:
-        base = loop[few]["goodput_per_s"]
-        measured = loop[many]["goodput_per_s"] / base if base else float("nan")
-        out["goodput"] = "meets" if measured >= ratio else "misses"
+    ratio = goodput_ratio(loop, s)
+    if ratio is not None:
+        out["goodput"] = "meets" if ratio >= s.goodput_bar[2] else "misses"
     false = sum(r[kind]["false_claims"] for row in results["conditions"].values() for r in row["scenes"].values() for kind in KINDS)
     false += sum(r["false_claims"] for r in loop.values())
     out["false claims"] = "meets" if false == 0 else f"misses ({false})"
@@ -271,27 +278,19 @@ def _codes(codes: dict[str, int]) -> str:
 
 
 def tables(results: dict, s: ContentionSettings) -> str:
+    """The summary per condition, the closed loop, the verdicts, then every condition and scene."""
     kind_name = {"compute_ik": "compute_ik", "sample_ik": f"sample_ik({s.sample_n})"}
     q = "/".join(f"p{v}" for v in QUANTILES)
-    lines = [f"| condition | scene | call | calls | success | ttf {q} ms | round trip {q} ms | late | codes | false claims |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, row in results["conditions"].items():
-        for scene, r in [*row["scenes"].items(), ("all scenes", row["all"])]:
-            for kind in KINDS:
-                x = r[kind]
-                lines.append(f"| {name} | {scene} | {kind_name[kind]} | {x['calls']} | {x['success']:.1%} | {_quantiles(x['ttf_ms'])} | "
-                             f"{_quantiles(x['round_trip_ms'])} | {x['late']:.1%} | {_codes(x['codes'])} | {x['false_claims']} |")
     judged = results["verdicts"]
-    lines += ["", "| condition | compute_ik success | vs quiet | lowest scene vs quiet | sample_ik success | vs quiet | late (compute / sample) | "
-              "false claims | load average (1 min) | issue 15: compute_ik vs quiet in every scene |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| condition | compute_ik success | vs quiet | lowest scene vs quiet | sample_ik success | vs quiet | late (compute / sample) | "
+             "false claims | load average (1 min) | issue 15: compute_ik vs quiet in every scene |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, row in results["conditions"].items():
         c, m, v = row["all"]["compute_ik"], row["all"]["sample_ik"], row["vs_quiet"]
         low = v["compute_ik"]
         bar = CONDITIONS[name].min_vs_quiet
         lines.append(f"| {name} | {c['success']:.1%} | {_fmt(low['all'], '.2f')} | {_fmt(low['lowest'], '.2f')} "
                      f"({low['lowest_scene'] or '-'}) | {m['success']:.1%} | {_fmt(v['sample_ik']['all'], '.2f')} | "
-                     f"{c['late']:.1%} / {m['late']:.1%} | "
-                     f"{c['false_claims'] + m['false_claims']} | {row['load_average_1min']:.1f} | "
+                     f"{c['late']:.1%} / {m['late']:.1%} | {c['false_claims'] + m['false_claims']} | {row['load_average_1min']:.1f} | "
                      f"{'-' if bar is None else f'>= {bar:.2f}: {judged[name]}'} |")
     loop = results["closed_loop"]
     if loop:
@@ -302,11 +301,19 @@ def tables(results: dict, s: ContentionSettings) -> str:
             lines.append(f"| {k} | {x['calls']} | {x['requests_per_s']:.1f} | {x['goodput_per_s']:.1f} | {x['success']:.1%} | "
                          f"{x['timed_out']:.1%} | {x['late']:.1%} | {_quantiles(x['round_trip_ms'])} | {_codes(x['codes'])} | "
                          f"{x['false_claims']} |")
-        many, few, ratio = s.goodput_bar
-        if "goodput" in judged:
-            measured = loop[many]["goodput_per_s"] / loop[few]["goodput_per_s"] if loop[few]["goodput_per_s"] else float("nan")
-            lines += ["", f"Goodput of {many} clients / {few}: {_fmt(measured, '.2f')}x (issue 15: >= {ratio:g}x): {judged['goodput']}."]
-    lines += ["", f"False claims, everywhere (issue 15: 0): {judged['false claims']}."]
+    ratio = goodput_ratio(loop, s)
+    if ratio is not None:
+        many, few, bar = s.goodput_bar
+        lines += ["", f"Goodput of {many} clients / {few}: {_fmt(ratio, '.2f')}x (issue 15: >= {bar:g}x): {judged['goodput']}."]
+    lines += ["", f"False claims, everywhere (issue 15: 0): {judged['false claims']}.", "",
+              f"| condition | scene | call | calls | success | ttf {q} ms | round trip {q} ms | late | codes | false claims |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, row in results["conditions"].items():
+        for scene, r in [*row["scenes"].items(), ("all scenes", row["all"])]:
+            for kind in KINDS:
+                x = r[kind]
+                lines.append(f"| {name} | {scene} | {kind_name[kind]} | {x['calls']} | {x['success']:.1%} | {_quantiles(x['ttf_ms'])} | "
+                             f"{_quantiles(x['round_trip_ms'])} | {x['late']:.1%} | {_codes(x['codes'])} | {x['false_claims']} |")
     return "\n".join(lines)
 
 
