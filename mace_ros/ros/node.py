@@ -98,7 +98,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "max_solutions": (256, ""),
     "cache_size": (16, ""),
     "tune_queue_size": (2, ""),
-    "max_batch": (8, ""),
+    "max_batch": (32, ""),
     "goal_solutions": (8, ""),
     "static_frames": ([""], ""),
     "mace.n_samples": (256, ""),
