@@ -14,7 +14,7 @@ PACKAGE_FILES := $(shell find mace_ros config scenes scripts -type f -not -name 
 INTERFACE_FILES := $(shell find srv_defs -type f)
 MOVEIT_MSGS_FILES := $(shell find moveit_msgs_subset -type f)
 
-.PHONY: test run bench venv clean
+.PHONY: test test-unit test-node run bench venv clean
 
 venv: $(STAMP).package
 
@@ -38,6 +38,13 @@ $(STAMP).package: $(STAMP).interfaces $(PACKAGE_FILES)
 
 test: $(STAMP).package
 	$(VENV)/bin/python -m pytest -q test
+
+# One side of the suite (setup.cfg's markers): in-process tests, or those that start ik_server / ROS nodes.
+test-unit: $(STAMP).package
+	$(VENV)/bin/python -m pytest -q -m unit test
+
+test-node: $(STAMP).package
+	$(VENV)/bin/python -m pytest -q -m node test
 
 run: $(STAMP).package
 	$(VENV)/bin/ik_server --ros-args --params-file $(VENV)/share/mace_ros/config/ik_server.yaml

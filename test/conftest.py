@@ -15,6 +15,19 @@ torch.set_num_threads(1)
 HOME = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
 
 
+def pytest_collection_modifyitems(config, items):
+    """Every test is `node` or `unit` (setup.cfg's markers; `make test-node`, `make test-unit`).
+
+    Node modules say so with `pytestmark`; a test marked neither is a node test if it uses a module's
+    `server` fixture (a running ik_server, as `client` below does) and a unit test otherwise, so a new
+    test lands on one side without anyone remembering to mark it.
+    """
+    for item in items:
+        if item.get_closest_marker("node") or item.get_closest_marker("unit"):
+            continue
+        item.add_marker(pytest.mark.node if "server" in getattr(item, "fixturenames", ()) else pytest.mark.unit)
+
+
 @pytest.fixture(scope="session")
 def robot() -> RobotModel:
     return RobotModel.from_config()

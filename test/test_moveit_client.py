@@ -34,7 +34,7 @@ from mace_ros.ros.client import ServerProcess, SpinningNode
 from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive
 from mace_ros.world.shapes import Pose as CorePose
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.node, pytest.mark.timeout(300)]
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 HOME = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
 DOWN = (1.0, 0.0, 0.0, 0.0)  # panda_hand pointing down (x, y, z, w)

@@ -334,6 +334,7 @@ def call(client, srv_type, name, request):
     return future.result()
 
 
+@pytest.mark.node  # two rclpy nodes talking over DDS; the rest of this module is unit tests
 def test_get_position_ik_and_apply_planning_scene_round_trip(ros_pair):
     server, client, suffix = ros_pair
     seen = {}

@@ -27,7 +27,7 @@ from mace_ros.ros.client import ServerProcess, box_object, running_server, scene
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 from moveit_msgs.msg import CollisionObject, MoveItErrorCodes
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.node, pytest.mark.timeout(300)]
 PADDING = 0.01
 SUCCEEDED, CANCELED, ABORTED = 4, 5, 6
 FREE_TARGET = (0.5, 0.1, 0.4)

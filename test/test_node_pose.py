@@ -26,7 +26,7 @@ from mace_ros.ros.client import running_server, scene_objects
 from moveit_msgs.msg import MoveItErrorCodes
 from test_node import set_parameters, wait_for
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.node, pytest.mark.timeout(300)]
 SUCCEEDED = 4
 POSITION_TOLERANCE, ORIENTATION_TOLERANCE = 1e-3, 0.01
 

@@ -37,7 +37,7 @@ from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive
 from mace_ros_interfaces.msg import IKSolutions
 from moveit_msgs.msg import MoveItErrorCodes
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.node, pytest.mark.timeout(120)]
 README = Path(__file__).resolve().parent.parent / "README.md"
 NODE = "/mace_ik_server"
 SUCCEEDED = 4
