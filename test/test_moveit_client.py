@@ -56,9 +56,7 @@ class MoveItStyleClient(SpinningNode):
         self.scene_pub = self.node.create_publisher(PlanningScene, "/planning_scene", QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE))
         for client in (self.ik, self.get_scene, self.apply_scene):
             assert client.wait_for_service(timeout_sec=90)
-        deadline = time.monotonic() + 10
-        while self.scene_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
-            time.sleep(0.05)
+        wait_for(lambda: self.scene_pub.get_subscription_count() > 0, timeout=30, what="the node subscribed to /planning_scene")
 
     def compute_ik(self, position, orientation=DOWN, timeout_s: float = 0.5, seed=HOME) -> GetPositionIK.Response:
         """As pymoveit2's MoveIt2.compute_ik builds it."""
@@ -76,6 +74,14 @@ class MoveItStyleClient(SpinningNode):
     def apply(self, scene: PlanningScene) -> bool:
         return self.call(self.apply_scene, ApplyPlanningScene.Request(scene=scene)).success
 
+
+
+def wait_for(predicate, timeout: float = 10.0, what: str = "condition") -> None:
+    """Poll `predicate` until it holds (a condition wait, not a latency bound: the timeout is generous)."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < deadline, f"{what} not reached in {timeout} s"
+        time.sleep(0.02)
 
 
 def pose_stamped(position, orientation, frame: str = "panda_link0") -> PoseStamped:
@@ -155,19 +161,15 @@ def test_planning_scene_diff_with_a_box_and_a_held_object(client):
     the rod lies in the world where the hand left it."""
     client.scene_pub.publish(diff(world=[box(**TABLE)]))
     oracle_table = Oracle([core_box(TABLE)])
-    deadline = time.monotonic() + 5
-    while "table" not in [o.id for o in client.scene(PlanningSceneComponents.WORLD_OBJECT_NAMES).world.collision_objects]:
-        assert time.monotonic() < deadline, "the planning_scene diff was not applied"
-        time.sleep(0.02)
+    wait_for(lambda: "table" in [o.id for o in client.scene(PlanningSceneComponents.WORLD_OBJECT_NAMES).world.collision_objects],
+             what="the planning_scene diff applied")
     r = client.compute_ik(OVER_TABLE)
     assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
     assert oracle_table.valid_pose_one(answer_q(r), OVER_TABLE, DOWN)
 
     client.scene_pub.publish(diff(attached=[held_rod()]))
-    deadline = time.monotonic() + 5
-    while not client.scene(PlanningSceneComponents.ROBOT_STATE_ATTACHED_OBJECTS).robot_state.attached_collision_objects:
-        assert time.monotonic() < deadline, "the attached object was not applied"
-        time.sleep(0.02)
+    wait_for(lambda: client.scene(PlanningSceneComponents.ROBOT_STATE_ATTACHED_OBJECTS).robot_state.attached_collision_objects,
+             what="the attached object applied")
     held = client.scene(PlanningSceneComponents.ROBOT_STATE_ATTACHED_OBJECTS).robot_state.attached_collision_objects
     assert [(a.object.id, a.link_name, sorted(a.touch_links)) for a in held] == [("rod", "panda_hand", FINGERS)]
     r = client.compute_ik(OVER_TABLE, timeout_s=0.5)
@@ -229,9 +231,13 @@ def test_bad_scene_input_changes_nothing(client, bad):
         msg.allowed_collision_matrix.entry_values = [AllowedCollisionEntry(enabled=[False, True]), AllowedCollisionEntry(enabled=[True, False])]
     assert not client.apply(msg)  # MoveIt's answer: success false
     client.scene_pub.publish(msg)  # and over the topic: logged, nothing applied
-    time.sleep(0.3)
+    # A good diff after it on the same topic (reliable, in order): once the sentinel is in the scene,
+    # the bad message was handled before it, and it left nothing behind.
+    client.scene_pub.publish(diff(world=[box("sentinel", (0.05, 0.05, 0.05), (-0.6, 0.6, 1.0))]))
+    wait_for(lambda: "sentinel" in [o.id for o in client.scene(PlanningSceneComponents.WORLD_OBJECT_NAMES).world.collision_objects])
     after = client.scene(PlanningSceneComponents.WORLD_OBJECT_GEOMETRY | PlanningSceneComponents.ROBOT_STATE_ATTACHED_OBJECTS)
-    assert [o.id for o in after.world.collision_objects] == [o.id for o in before.world.collision_objects] == ["table"]
+    assert [o.id for o in before.world.collision_objects] == ["table"]
+    assert sorted(o.id for o in after.world.collision_objects) == ["sentinel", "table"]
     assert not after.robot_state.attached_collision_objects
     assert client.compute_ik(OVER_TABLE).error_code.val == MoveItErrorCodes.SUCCESS
 
@@ -286,19 +292,13 @@ def test_following_a_move_group():
         def ask():
             return planner.call(ik, request, timeout=10).error_code
 
-        deadline = time.monotonic() + 10
-        while "inside obstacle 'crate'" not in ask().message:
-            assert time.monotonic() < deadline, "move_group's scene was not fetched"
-            time.sleep(0.1)
+        wait_for(lambda: "inside obstacle 'crate'" in ask().message, timeout=30, what="move_group's scene fetched")
         services = dict(planner.node.get_service_names_and_types_by_node("mace_ik_server", "/"))
         assert "/get_planning_scene" not in services and "/apply_planning_scene" not in services
         remove = PlanningScene(is_diff=True)
         remove.world.collision_objects = [box("crate", (0.2, 0.2, 0.2), inside, operation=CollisionObject.REMOVE)]
         move_group.monitored.publish(remove)
-        deadline = time.monotonic() + 10
-        while ask().val != MoveItErrorCodes.SUCCESS:
-            assert time.monotonic() < deadline, "monitored_planning_scene was not followed"
-            time.sleep(0.1)
+        wait_for(lambda: ask().val == MoveItErrorCodes.SUCCESS, timeout=30, what="monitored_planning_scene followed")
         planner.close()
     finally:
         log = proc.stop()

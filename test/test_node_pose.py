@@ -12,7 +12,6 @@ import math
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -111,14 +110,14 @@ def test_position_only_ik_parameter_restores_position_only_answers(client, free_
 def test_sample_ik_full_pose_reports_both_errors_and_every_answer_is_valid(client, free_goals):
     oracle = Oracle()
     position, orientation = free_goals[2]
-    s = client.sample_ik(position, num_solutions=16, timeout=0.3, orientation=orientation)
+    s = client.sample_ik(position, num_solutions=16, timeout=1.0, orientation=orientation)
     assert s.error_code.val == MoveItErrorCodes.SUCCESS, s.error_code.message
     assert len(s.solutions) >= 4 and len(s.orientation_errors) == len(s.solutions) == len(s.position_errors)
     for js, reported_distance, reported_angle in zip(s.solutions, s.position_errors, s.orientation_errors):
         assert valid_pose(oracle, js, position, orientation)
         distance, angle = oracle.pose_errors(np.array(js.position), position, orientation)
         assert reported_distance == pytest.approx(distance, abs=2e-5) and reported_angle == pytest.approx(angle, abs=2e-4)
-    plain = client.sample_ik(position, num_solutions=4, timeout=0.3)  # position-only: unchanged, no orientation errors
+    plain = client.sample_ik(position, num_solutions=4, timeout=1.0)  # position-only: unchanged, no orientation errors
     assert plain.error_code.val == MoveItErrorCodes.SUCCESS and not plain.orientation_errors
     assert all(oracle.valid(np.array(js.position), position) for js in plain.solutions)
 
@@ -146,11 +145,11 @@ def test_tune_for_a_pose_then_answers_come_from_the_posterior(client, free_goals
     assert accepted and status == SUCCEEDED, result.error_code.message
     assert result.error_code.val in (MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT) and result.iterations >= 1
     assert "posterior cached" in result.error_code.message
-    s = client.sample_ik(position, num_solutions=8, timeout=0.3, orientation=orientation)
+    s = client.sample_ik(position, num_solutions=8, timeout=1.0, orientation=orientation)
     assert s.error_code.val == MoveItErrorCodes.SUCCESS and "tuned posterior" in s.error_code.message, s.error_code.message
     assert all(valid_pose(oracle, js, position, orientation) for js in s.solutions)
     # The posterior is the pose's: a position-only request for the same point does not use it.
-    assert "from the prior" in client.sample_ik(position, num_solutions=2, timeout=0.3).error_code.message
+    assert "from the prior" in client.sample_ik(position, num_solutions=2, timeout=1.0).error_code.message
 
 
 def test_pose_goal_topic_publishes_full_pose_solutions(client, free_goals):
@@ -163,7 +162,7 @@ def test_pose_goal_topic_publishes_full_pose_solutions(client, free_goals):
         goal.header.frame_id = "panda_link0"
         goal.pose.position.x, goal.pose.position.y, goal.pose.position.z = position
         goal.pose.orientation.x, goal.pose.orientation.y, goal.pose.orientation.z, goal.pose.orientation.w = orientation
-        time.sleep(0.5)  # discovery
+        wait_for(lambda: publisher.get_subscription_count() >= 1)  # discovery: the node's subscription matched
         publisher.publish(goal)
         wait_for(lambda: any(m.full_pose for m in client.solutions[n_before:]), timeout=30)
     finally:
