@@ -69,18 +69,36 @@ def test_respects_the_time_budget():
         time.sleep(0.05)
         return toy_score(x)
 
-    start = time.perf_counter()
-    result = MaceTuner(TunerConfig(n_samples=64, time_budget_s=0.3)).tune(Gaussian(), slow_score)
-    assert time.perf_counter() - start < 0.3 + 0.2
-    assert 1 <= result.iterations <= 7
+    seen = []
+    result = MaceTuner(TunerConfig(n_samples=64, time_budget_s=0.3)).tune(Gaussian(), slow_score, on_progress=seen.append)
+    # Each iteration sleeps 50 ms, so at most 7 fit in 0.3 s on any machine; it ran until the budget
+    # was spent (not cancelled, no other limit), and no iteration started once it was: the one before
+    # the last ended inside the budget, by the tuner's own clock. (How long it overran is a bench's.)
+    assert 1 <= result.iterations <= 7 and len(seen) == result.iterations and not result.cancelled
+    assert result.elapsed_s >= 0.3
+    assert len(seen) < 2 or seen[-2].elapsed_s < 0.3, [p.elapsed_s for p in seen]
 
 
 def test_cancellation_from_another_thread():
+    """Cancelled from another thread while it runs, a 60 s tune stops after the iteration it is in."""
     tuner = MaceTuner(TunerConfig(n_samples=64, time_budget_s=60))
-    threading.Timer(0.2, tuner.cancel).start()
-    start = time.perf_counter()
-    result = tuner.tune(Gaussian(), toy_score)
-    assert result.cancelled and time.perf_counter() - start < 2
+    running, cancelled = threading.Event(), threading.Event()
+
+    def canceller():
+        assert running.wait(60)
+        tuner.cancel()
+        cancelled.set()
+
+    def on_progress(p):
+        if p.iteration == 3:  # the tune runs: cancel it from the other thread, and wait until that is done
+            running.set()
+            assert cancelled.wait(60)
+
+    thread = threading.Thread(target=canceller)
+    thread.start()
+    result = tuner.tune(Gaussian(), toy_score, on_progress=on_progress)
+    thread.join(60)
+    assert cancelled.is_set() and result.cancelled and result.iterations == 3
 
 
 @pytest.mark.parametrize(
