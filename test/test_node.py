@@ -401,7 +401,7 @@ def test_a_padding_change_applies_to_the_next_answer(client):
 
 def test_concurrent_requests_are_answered_by_their_deadline(client):
     """Six clients at once, 0.1 s each: every one answered (none hangs or comes back much later, DDS and
-    this process included); what the solver could not start in time is TIMED_OUT with the cause."""
+    this process included); what was shed or found nothing in time is TIMED_OUT and says which."""
     import threading
 
     results, lock = [], threading.Lock()
@@ -432,8 +432,8 @@ def test_concurrent_requests_are_answered_by_their_deadline(client):
         for names, positions in answers:
             check_valid(names, positions, target)
     codes = [c.val for _, c, _ in results]
-    assert set(codes) <= {MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT, MoveItErrorCodes.NO_IK_SOLUTION}
-    assert all("could not start before its deadline" in c.message for _, c, _ in results if c.val == MoveItErrorCodes.TIMED_OUT)
+    assert set(codes) <= {MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT}, "free-space goals: no cause for NO_IK_SOLUTION"
+    assert all("overloaded" in c.message or " 0 of " in c.message for _, c, _ in results if c.val == MoveItErrorCodes.TIMED_OUT)
     assert codes.count(MoveItErrorCodes.SUCCESS) >= 3, sorted({c.message for _, c, _ in results})[:5]
 
 

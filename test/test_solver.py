@@ -100,8 +100,8 @@ def test_failure_causes(world, prior):
                                                       Primitive("box", (0.3, 0.02, 0.3), Pose((0, 0.15, 0))),
                                                       Primitive("box", (0.3, 0.02, 0.3), Pose((0, -0.15, 0))))))
     caged = solve(torch.tensor([0.45, 0.3, 0.3]), world, prior, budget_s=1.0)
-    assert caged.status is Status.TIMED_OUT and not caged.ok and len(caged.solutions) == 0
-    assert "collide on the robot's meshes" in caged.message and caged.stopped == "deadline"
+    assert caged.status is Status.NO_COLLISION_FREE and not caged.ok and len(caged.solutions) == 0
+    assert "collide on the robot's meshes" in caged.message and caged.stopped == "collisions"
 
 
 @pytest.mark.parametrize(

@@ -41,6 +41,7 @@ CHECK_CHUNK = 8  # configurations per exact check call: the clock is read betwee
 STEP_MARGIN = 1.5  # a step may take this much longer than predicted before a request's final checks are late
 MIN_STEPS = 4  # refinement iterations a new round of candidates needs at the least to converge
 MIN_ROWS = 4  # candidate rows a request's first round needs at the least
+EVIDENCE_CHECKS = 16  # converged candidates that all collide: enough to answer "no collision-free solution", not "timed out"
 DRAW_SHARE = 0.3  # of the time left, at most, for one sampling pass
 
 
@@ -48,6 +49,7 @@ class Status(str, Enum):
     SUCCESS = "success"  # k >= 1 verified solutions (of the n asked)
     TIMED_OUT = "timed_out"  # none found before the deadline; the message says how far it got
     OVERLOADED = "overloaded"  # not started (or not given candidates): it could not have finished in time
+    NO_COLLISION_FREE = "no_collision_free"  # a cause: at least EVIDENCE_CHECKS candidates reached the target, every one collided
     UNREACHABLE = "unreachable"
     TARGET_IN_OBSTACLE = "target_in_obstacle"
 
@@ -196,6 +198,9 @@ class _Job:
             why = f"no candidate converged to {self.position_tolerance * 1000:.1f} mm{angle}"
         else:
             why = f"all {s['checked']} checked of {s['converged']} converged candidates collide on the robot's meshes"
+            if s["checked"] >= EVIDENCE_CHECKS:
+                return self.finish(Status.NO_COLLISION_FREE, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s['sampled']} "
+                                   f"sampled; scene {version})", "collisions", dof, device)
         return self.finish(Status.TIMED_OUT, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s['sampled']} sampled; "
                            f"stopped: deadline; scene {version})", "deadline", dof, device)
 
