@@ -36,7 +36,7 @@ def test_tiny_pose_prior_trains_and_its_samples_come_closer_to_the_pose(tmp_path
     data, out = tmp_path / "d.npz", tmp_path / "pose.pt"
     assert cli(["gen-data", "--n", "20000", "--seed", "1", "--workers", "1", "--out", str(data)]) == 0
     assert cli(["train-prior", "--data", str(data), "--out", str(out), "--batch-size", "256", "--lr", "3e-3",
-                "--threads", "1", "--epochs", "6", "--condition", "pose"]) == 0
+                "--threads", "1", "--epochs", "12", "--condition", "pose"]) == 0
     prior = load_prior(out, robot.spec)
     assert prior.config.condition == "pose" and read_checkpoint(out)["architecture"]["condition"] == "pose"
     held_out = generate(200, seed=5, workers=1, progress=False)
