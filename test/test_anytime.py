@@ -94,17 +94,13 @@ def test_many_answers_in_a_short_time_answers_with_what_it_found(world, prior):
     assert world.verify(result.solutions).all()
 
 
-def _slow_costs() -> StageCosts:
-    """The costs of a machine where one refinement step over the rows takes 10 ms."""
-    return StageCosts(LinearCost(0.01, 1e-4), LinearCost(0.01, 1e-5), LinearCost(0.001, 2e-4))
-
-
 def test_overload_is_shed_at_once_and_the_admitted_are_served(world, robot, prior):
-    """Eight requests due in 0.1 s on a solver whose steps are slow: the first always starts; those
-    that the work ahead of them leaves no time are answered OVERLOADED at admission, not started."""
+    """Eight requests due in 60 ms, rows for four at a time and a fresh solver's estimate of 40 ms per
+    request: the first always starts; those that the work ahead of them leaves no time are answered
+    OVERLOADED at admission, never started."""
     world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
-    solver = BatchSolver(world, prior, costs=_slow_costs(), generator=torch.Generator().manual_seed(0))
-    deadline = time.monotonic() + 0.1
+    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0))
+    deadline = time.monotonic() + 0.06
     targets = [torch.tensor([0.55, -0.15 + 0.05 * k, 0.38]) for k in range(8)]
     jobs = [solver.admit(SolveRequest(t, deadline)) for t in targets]
     shed = [j for j in jobs if j.result is not None]

@@ -117,14 +117,13 @@ class _Job:
     """The solver's working state for one request of a batch."""
 
     def __init__(self, request: SolveRequest, prior: AutoregressiveGMM, pose_prior: AutoregressiveGMM | None,
-                 options: SolveOptions, start: float, scene_version: int, step: int):
+                 options: SolveOptions, start: float, scene_version: int):
         self.request = request
         self.target = request.target
         self.rotation = request.rotation  # (3, 3) for a full-pose request
         self.start = start
         self.deadline = request.deadline
         self.scene_version = scene_version
-        self.admitted_step = step
         self.n = request.n_solutions
         self.position_tolerance = request.position_tolerance or options.position_tolerance
         self.orientation_tolerance = request.orientation_tolerance or options.orientation_tolerance
@@ -141,7 +140,8 @@ class _Job:
         self.errors: list[float] = []
         self.angles: list[float] = []
         self.time_to_first = math.nan
-        self.steps_to_first = -1
+        self.rows_at = math.nan  # when it first got candidate rows
+        self.solve_s = math.nan  # from then to its first verified answer
         self.stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
                       "raw_checked": 0, "raw_answers": 0}
         self.reserve = torch.empty(0, self.prior.dof)  # screened draws waiting for refinement (see BatchSolver._draw)
@@ -160,7 +160,7 @@ class _Job:
     def wanted(self) -> int:
         return max(4, 2 * (self.n - len(self.found)))
 
-    def add(self, q: torch.Tensor, error: float, distinct: float, angle: float, step: int) -> None:
+    def add(self, q: torch.Tensor, error: float, distinct: float, angle: float) -> None:
         if self.found and torch.stack(self.found).sub(q).norm(dim=1).min() <= distinct:
             return
         self.stats["verified"] += 1
@@ -168,8 +168,9 @@ class _Job:
         self.errors.append(error)
         self.angles.append(angle)
         if len(self.found) == 1:
-            self.time_to_first = time.monotonic() - self.start
-            self.steps_to_first = step - self.admitted_step
+            now = time.monotonic()
+            self.time_to_first = now - self.start
+            self.solve_s = now - self.rows_at
 
     def finish(self, status: Status, message: str, stopped: str, dof: int, device: torch.device) -> SolveResult:
         order: list[int] = list(range(len(self.found)))
@@ -311,8 +312,10 @@ class BatchSolver:
         self.costs = costs or StageCosts.defaults()
         self._jobs: list[tuple[_Job, Callable[[SolveResult], None] | None]] = []
         self._groups: dict[tuple, _Group] = {}
-        self._steps = 0  # steps taken so far
-        self._steps_to_first = 2.0 * MIN_STEPS  # steps from admission to a first answer, running mean
+        # A request's time from its first candidate rows to its first verified answer: running mean and
+        # mean deviation over answered requests. It sizes admission (how long rows stay taken) and whether
+        # a request still waiting for rows could yet be answered.
+        self._solve_mean, self._solve_dev = 0.03, 0.01
 
     @property
     def active(self) -> int:
@@ -329,7 +332,7 @@ class BatchSolver:
                           seed_q=request.seed_q.to(**to) if request.seed_q is not None else None,
                           rotation=request.rotation.to(**to) if request.rotation is not None else None)
         scene, now = self.world.scene, time.monotonic()
-        job = _Job(request, self.prior, self.pose_prior, self.options, now, scene.version, self._steps)
+        job = _Job(request, self.prior, self.pose_prior, self.options, now, scene.version)
         spec = robot.spec
         reach = (job.target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()
         inside = scene.obstacle_containing(tuple(job.target.tolist())) if request.avoid_collisions else None
@@ -356,7 +359,6 @@ class BatchSolver:
 
     def step(self) -> None:
         """One refinement iteration over every open request; answer each that is done or out of time."""
-        self._steps += 1
         now = time.monotonic()
         robot = self.world.robot
         next_step = self.costs.iterate(sum(g.rows for g in self._groups.values()))
@@ -388,26 +390,28 @@ class BatchSolver:
         """The least time a new round of `job`'s candidates needs: a sampling pass and MIN_STEPS steps."""
         return self.costs.sample(job.top_k) + MIN_STEPS * self.costs.iterate(rows)
 
+    @property
+    def _solve_time(self) -> float:
+        """What a request typically needs from its first rows to its first answer, with a deviation's margin."""
+        return self._solve_mean + self._solve_dev
+
     def _viable(self, job: _Job, now: float) -> bool:
-        """Whether a round started now could still answer `job` by its deadline."""
-        rows = min(self.max_rows, sum(g.rows for g in self._groups.values()) + job.top_k)
-        return job.deadline - now >= self._round_time(job, rows) + self._final_reserve(job, job.top_k)
+        """Whether `job`, given rows now, could still be answered by its deadline."""
+        return job.deadline - now >= self._solve_time + self._final_reserve(job, job.top_k)
 
     def _work_ahead(self, job: _Job, now: float) -> str:
         """Why `job` cannot be answered by its deadline behind the requests due before it ("" if it can).
 
-        Rows go to requests in deadline order: those due first take their slices, and `job` waits for
-        as many waves of the solver's rows as they fill, each about one request's time to its first
-        answer (measured in steps). Alone, a request always starts.
+        Rows go to requests in deadline order, a slice each: `max_rows // top_k` requests are refined
+        at once, and each holds its rows for about the measured solve time. A request with more due
+        before it than there are slices waits for that many to finish first. Alone, a request always starts.
         """
         ahead = [j for j, _ in self._jobs if j.result is None and j.needs_answers and j.deadline <= job.deadline]
         if not ahead:
             return ""
-        demand = sum(j.top_k for j in ahead) + job.top_k
-        waves = math.ceil(demand / self.max_rows)
-        step = self.costs.iterate(min(demand, self.max_rows))
-        wave = self.costs.sample(job.batch) + self._steps_to_first * step
-        needed = waves * wave + self._final_reserve(job, job.top_k)
+        slices = max(1, self.max_rows // job.top_k)
+        wait = max(0, len(ahead) - slices + 1) * self._solve_time / slices
+        needed = wait + self._solve_time + self._final_reserve(job, job.top_k)
         left = job.deadline - now
         if needed <= left:
             return ""
@@ -428,9 +432,11 @@ class BatchSolver:
             if not (job.open and job.needs_answers and live <= job.top_k // 4):
                 continue
             picks = min(job.top_k, room)
-            if not job.stats["rounds"]:  # the first round always starts when there are rows for it
-                if picks < min(job.top_k, MIN_ROWS):
-                    if not self._viable(job, now):
+            if not job.stats["rounds"]:  # the first round starts when there are rows for it and time to use them (alone: always)
+                alone = not any(other is not job and other.result is None and other.needs_answers for other, _ in self._jobs)
+                viable = alone or self._viable(job, now)
+                if picks < min(job.top_k, MIN_ROWS) or not viable:
+                    if not viable:
                         job.finish(Status.OVERLOADED, f"overloaded: waited {(now - job.start) * 1000:.0f} ms for candidate rows "
                                    f"({self.active} requests in the solver); too little time left to solve", "overloaded",
                                    robot.dof, robot.device)
@@ -441,6 +447,8 @@ class BatchSolver:
                 continue
             room -= picks
             in_use += picks
+            if not job.stats["rounds"]:
+                job.rows_at = now
             if len(job.reserve):  # screened last time, not refined yet: no sampling pass needed
                 group.add(job, job.reserve[:picks], 0)
                 job.reserve = job.reserve[picks:]
@@ -563,7 +571,7 @@ class BatchSolver:
             picked = seed & converged
             if picked.any() and self._verify(q[picked], avoid, scene).all():
                 i = int(torch.nonzero(picked)[0])
-                job.add(q[i], float(error[i]), distinct, float(angle[i]), self._steps)
+                job.add(q[i], float(error[i]), distinct, float(angle[i]))
             converged = converged & ~seed
         if raw.any():
             job.stats["raw_checked"] += int(raw.sum())
@@ -575,7 +583,7 @@ class BatchSolver:
                 job.stats["checked"] += int(picked.sum())
                 for i in torch.nonzero(picked).flatten()[valid].tolist():
                     if job.needs_answers:
-                        job.add(q[i], float(error[i]), distinct, float(angle[i]), self._steps)
+                        job.add(q[i], float(error[i]), distinct, float(angle[i]))
             converged = converged & ~raw
         job.stats["converged"] += int(converged.sum())
         q, error, angle, contact = q[converged], error[converged], angle[converged], contact[converged]
@@ -595,7 +603,7 @@ class BatchSolver:
             job.stats["checked"] += len(chunk)
             valid = self._verify(q[chunk], avoid, scene)
             for i in chunk[torch.from_numpy(valid).to(chunk.device)].tolist():
-                job.add(q[i], float(error[i]), distinct, float(angle[i]), self._steps)
+                job.add(q[i], float(error[i]), distinct, float(angle[i]))
                 if len(job.found) >= job.n:
                     break
 
@@ -613,9 +621,10 @@ class BatchSolver:
                 keep.append((job, on_done))
                 continue
             result = job.result or job.conclude(robot.dof, robot.device)
-            if job.steps_to_first >= 0:
-                self._steps_to_first = 0.8 * self._steps_to_first + 0.2 * job.steps_to_first
-                job.steps_to_first = -1
+            if not math.isnan(job.solve_s):
+                self._solve_dev = 0.9 * self._solve_dev + 0.1 * abs(job.solve_s - self._solve_mean)
+                self._solve_mean = 0.9 * self._solve_mean + 0.1 * job.solve_s
+                job.solve_s = math.nan
             if on_done is not None:
                 on_done(result)
         self._jobs = keep
