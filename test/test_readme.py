@@ -29,13 +29,12 @@ import yaml
 from builtin_interfaces.msg import Duration
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.srv import GetParameters, SetParameters
-from rclpy.action import ActionClient
 from rclpy.parameter import get_parameter_value, parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosidl_parser.definition import AbstractNestedType, NamespacedType
 
 from mace_ros.bench.oracle import Oracle
-from mace_ros.ros.client import IKClient, running_server
+from mace_ros.ros.client import IKClient, LockedActionClient, running_server
 from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive
 from mace_ros_interfaces.msg import IKSolutions
 from moveit_msgs.msg import MoveItErrorCodes
@@ -211,7 +210,7 @@ class Cli:
     def action_send_goal(self, argv):
         (name, type_name, values), flags = _args(argv, {"--feedback", "-f"})
         cls, goal = cli_message(type_name, values, "Goal")
-        action = ActionClient(self.node, cls, name)
+        action = LockedActionClient(self.node, cls, name)  # rclpy 7.1 drops a goal response otherwise (ros2/rclpy#1123)
         feedback = []
         try:
             assert action.wait_for_server(timeout_sec=10)

@@ -64,7 +64,7 @@ def box_object(object_id: str, size: Sequence[float], position: Sequence[float],
     return msg
 
 
-class _ActionClient(ActionClient):
+class LockedActionClient(ActionClient):
     """rclpy 7.1's ActionClient drops a response that its executor takes between the request being
     sent and registered (ros2/rclpy#1123, fixed upstream in #1519 by a lock across both): a tune's
     result then never comes (seen once every few `bench load` runs). The same lock here: a response
@@ -130,7 +130,7 @@ class IKClient(SpinningNode):
         self.sample_ik_client = self.node.create_client(SampleIK, f"{prefix}/sample_ik")
         self.apply_client = self.node.create_client(ApplyCollisionObjects, f"{prefix}/apply_collision_objects")
         self.clear_client = self.node.create_client(Trigger, f"{prefix}/clear_scene")
-        self.tune_client = _ActionClient(self.node, Tune, f"{prefix}/tune")
+        self.tune_client = LockedActionClient(self.node, Tune, f"{prefix}/tune")
         self.get_scene_client = self.node.create_client(GetPlanningScene, "/get_planning_scene")
         self.apply_scene_client = self.node.create_client(ApplyPlanningScene, "/apply_planning_scene")
         self.scene_pub = self.node.create_publisher(PlanningScene, "/planning_scene", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
