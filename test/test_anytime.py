@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from mace_ros.bench.oracle import Oracle
-from mace_ros.ik.budget import REPLY_RESERVE_S, LinearCost, StageCosts, TimeBudget
+from mace_ros.ik.budget import REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
 from mace_ros.ik.solver import BatchSolver, SolveRequest, Status, solve
 from mace_ros.world.shapes import box
 
@@ -27,7 +27,6 @@ def test_the_budget_keeps_at_most_a_fifth_of_the_timeout_for_the_reply(timeout):
     budget = TimeBudget.starting(timeout, received=100.0)
     assert budget.reply_reserve_s == pytest.approx(min(REPLY_RESERVE_S, 0.2 * timeout))
     assert 100.0 + 0.8 * timeout <= budget.deadline < 100.0 + timeout
-    assert budget.left(now=100.0) == pytest.approx(budget.deadline - 100.0)
 
 
 @pytest.mark.parametrize("slowdown", [0.3, 1.0, 3.0, 10.0])
@@ -57,6 +56,14 @@ def test_a_slower_machine_measured_makes_the_costs_follow():
         costs.iterate.observe(64, 3 * before)
     assert costs.iterate(64) == pytest.approx(3 * before, rel=0.15)
     assert costs.draw_size(0.0, 8, 256) == 8 and costs.draw_size(10.0, 8, 256) == 256
+
+
+def test_the_solve_time_follows_what_requests_take_with_a_margin_for_their_spread():
+    solve = SolveTime()
+    for seconds in [0.05, 0.07] * 60:
+        solve.observe(seconds)
+    assert solve.mean_s == pytest.approx(0.06, abs=0.005) and solve.deviation_s == pytest.approx(0.01, abs=0.003)
+    assert solve.needed_s > solve.mean_s
 
 
 def test_a_seed_one_small_step_from_an_answer_yields_that_answer_along_a_path(world, robot, prior):

@@ -37,9 +37,6 @@ class TimeBudget:
         """`time.monotonic()` by which the answer leaves the solver."""
         return self.received + self.timeout_s - self.reply_reserve_s
 
-    def left(self, now: float | None = None) -> float:
-        return self.deadline - (time.monotonic() if now is None else now)
-
 
 class LinearCost:
     """seconds = scale x (fixed + per_unit x units): a stage's cost, its shape measured once, its level
@@ -71,6 +68,22 @@ class LinearCost:
         return self.scale * (self.fixed_s + self.per_unit_s * units)
 
 
+class SolveTime:
+    """How long a request takes from its first candidate rows to its first verified answer: a running
+    mean and mean deviation over answered requests. Their sum is what admission counts on."""
+
+    def __init__(self, mean_s: float = 0.03, deviation_s: float = 0.01, rate: float = 0.1):
+        self.mean_s, self.deviation_s, self.rate = mean_s, deviation_s, rate
+
+    def observe(self, seconds: float) -> None:
+        self.deviation_s += self.rate * (abs(seconds - self.mean_s) - self.deviation_s)
+        self.mean_s += self.rate * (seconds - self.mean_s)
+
+    @property
+    def needed_s(self) -> float:
+        return self.mean_s + self.deviation_s
+
+
 @dataclass
 class StageCosts:
     """What each stage of a solve costs on this machine now, per unit of its work.
@@ -82,10 +95,11 @@ class StageCosts:
     sample: LinearCost  # a sampling pass with its FK screen, per candidate drawn
     iterate: LinearCost  # one refinement iteration, per candidate row
     check: LinearCost  # exact checks on the meshes, per configuration
+    solve: SolveTime  # a request, from its first rows to its first answer
 
     @classmethod
     def defaults(cls) -> StageCosts:
-        return cls(LinearCost(0.004, 4e-5), LinearCost(0.0025, 2e-5), LinearCost(0.001, 2e-4))
+        return cls(LinearCost(0.004, 4e-5), LinearCost(0.0025, 2e-5), LinearCost(0.001, 2e-4), SolveTime())
 
     def final_reserve(self, rows: int, checks: int) -> float:
         """Time kept at the end of a request: one probe of its rows and exact checks of `checks` of them."""

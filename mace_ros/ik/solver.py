@@ -309,13 +309,9 @@ class BatchSolver:
         self.world, self.prior, self.options, self.generator = world, prior, options, generator
         self.pose_prior = pose_prior  # draws full-pose requests' candidates; None: the position prior does
         self.max_rows = max_rows  # candidates in refinement, over all requests: bounds a step's time
-        self.costs = costs or StageCosts.defaults()
+        self.costs = costs or StageCosts.defaults()  # what each stage, and a request's solve, takes here: measured as it runs
         self._jobs: list[tuple[_Job, Callable[[SolveResult], None] | None]] = []
         self._groups: dict[tuple, _Group] = {}
-        # A request's time from its first candidate rows to its first verified answer: running mean and
-        # mean deviation over answered requests. It sizes admission (how long rows stay taken) and whether
-        # a request still waiting for rows could yet be answered.
-        self._solve_mean, self._solve_dev = 0.03, 0.01
 
     @property
     def active(self) -> int:
@@ -390,14 +386,9 @@ class BatchSolver:
         """The least time a new round of `job`'s candidates needs: a sampling pass and MIN_STEPS steps."""
         return self.costs.sample(job.top_k) + MIN_STEPS * self.costs.iterate(rows)
 
-    @property
-    def _solve_time(self) -> float:
-        """What a request typically needs from its first rows to its first answer, with a deviation's margin."""
-        return self._solve_mean + self._solve_dev
-
     def _viable(self, job: _Job, now: float) -> bool:
         """Whether `job`, given rows now, could still be answered by its deadline."""
-        return job.deadline - now >= self._solve_time + self._final_reserve(job, job.top_k)
+        return job.deadline - now >= self.costs.solve.needed_s + self._final_reserve(job, job.top_k)
 
     def _work_ahead(self, job: _Job, now: float) -> str:
         """Why `job` cannot be answered by its deadline behind the requests due before it ("" if it can).
@@ -410,8 +401,8 @@ class BatchSolver:
         if not ahead:
             return ""
         slices = max(1, self.max_rows // job.top_k)
-        wait = max(0, len(ahead) - slices + 1) * self._solve_time / slices
-        needed = wait + self._solve_time + self._final_reserve(job, job.top_k)
+        solve = self.costs.solve.needed_s
+        needed = max(0, len(ahead) - slices + 1) * solve / slices + solve + self._final_reserve(job, job.top_k)
         left = job.deadline - now
         if needed <= left:
             return ""
@@ -622,8 +613,7 @@ class BatchSolver:
                 continue
             result = job.result or job.conclude(robot.dof, robot.device)
             if not math.isnan(job.solve_s):
-                self._solve_dev = 0.9 * self._solve_dev + 0.1 * abs(job.solve_s - self._solve_mean)
-                self._solve_mean = 0.9 * self._solve_mean + 0.1 * job.solve_s
+                self.costs.solve.observe(job.solve_s)
                 job.solve_s = math.nan
             if on_done is not None:
                 on_done(result)

@@ -273,7 +273,7 @@ def _serve(conn, spec: EngineSpec) -> None:
             solver.admit(SolveRequest(home[:3, 3], time.monotonic() + 0.3, rotation=rotation))
             while solver.active:
                 solver.step()
-        solver.costs = StageCosts.defaults()  # the first calls' one-off costs are not what a stage costs
+        solver.costs = StageCosts.defaults()  # the first calls' one-off costs are not what a stage, or a solve, costs
     except Exception as error:
         conn.send_bytes(pickle.dumps(("failed", f"{type(error).__name__}: {error}")))
         return
