@@ -356,7 +356,6 @@ class BatchSolver:
     def step(self) -> None:
         """One refinement iteration over every open request; answer each that is done or out of time."""
         now = time.monotonic()
-        robot = self.world.robot
         next_step = self.costs.iterate(sum(g.rows for g in self._groups.values()))
         for group in list(self._groups.values()):
             for job, live in zip(list(group.jobs), group.live()):
@@ -532,31 +531,24 @@ class BatchSolver:
             everyone = torch.ones(int(rows.sum()), dtype=torch.bool, device=rows.device)
             p = probe(robot, group.q[rows], group.task(rows), group.options, scene.spheres if group.aware else None,
                       scene.field if group.aware else None, everyone if group.aware else None)
-            within = torch.zeros_like(rows)
-            within[rows] = p.converged
-            residual = torch.zeros(group.rows, p.residual.shape[1], dtype=p.residual.dtype, device=rows.device)
-            residual[rows] = p.residual
-            contact = torch.zeros(group.rows, dtype=p.contact.dtype, device=rows.device)
-            contact[rows] = p.contact
-            self._check_rows(group, rows, residual, within, contact, q=group.q)
+            self._check(job, group, group.q[rows], p.residual, p.converged, p.contact, group.raw[rows], group.seed[rows])
         job.conclude(robot.dof, robot.device)
 
     def _check_rows(self, group: _Group, done: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
                     contact: torch.Tensor, q: torch.Tensor) -> None:
         """Exact checks of the `done` rows, split by request; `converged` rows are the candidates."""
-        error = residual[:, :3].norm(dim=1)
-        angle = residual[:, 3:].norm(dim=1) / group.options.rotation_scale if group.pose else torch.zeros_like(error)
         for index in torch.unique(group.slot[done]).tolist():
             rows = done & (group.slot == index)
-            job = group.jobs[index]
-            self._check(job, q[rows], error[rows], angle[rows], converged[rows], contact[rows], group.raw[rows], group.seed[rows],
-                        group.scene, group.avoid)
+            self._check(group.jobs[index], group, q[rows], residual[rows], converged[rows], contact[rows], group.raw[rows], group.seed[rows])
 
-    def _check(self, job: _Job, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor, converged: torch.Tensor,
-               contact: torch.Tensor, raw: torch.Tensor, seed: torch.Tensor, scene: Scene, avoid: bool) -> None:
-        """Exact checks for one request's finished candidates: its seed's, its raw draws all (they measure
-        the model), the others lazily, best-ranked first, in chunks that read the clock, until it has its answers."""
-        distinct = self.options.distinct_threshold
+    def _check(self, job: _Job, group: _Group, q: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
+               contact: torch.Tensor, raw: torch.Tensor, seed: torch.Tensor) -> None:
+        """Exact checks for one request's finished candidates (`residual`: the task's, at `q`): its seed's,
+        its raw draws all (they measure the model), the others lazily, best-ranked first, in chunks that
+        read the clock, until it has its answers."""
+        distinct, scene, avoid = self.options.distinct_threshold, group.scene, group.avoid
+        error = residual[:, :3].norm(dim=1)
+        angle = residual[:, 3:].norm(dim=1) / group.options.rotation_scale if group.pose else torch.zeros_like(error)
         if seed.any():
             job.seed_pending = False
             picked = seed & converged
