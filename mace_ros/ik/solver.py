@@ -206,10 +206,9 @@ class _Job:
                            f"stopped: deadline; scene {version})", "deadline", dof, device)
 
 
-def check_request(robot_dof: int, target: torch.Tensor, n_solutions: int, budget_s: float, seed_q: torch.Tensor | None) -> None:
-    """The library edge's checks (`solve`), for callers that do not come through the ROS edge."""
-    if target.shape != (3,) or not torch.isfinite(target).all():
-        raise InvalidInputError(f"target must be 3 finite coordinates, got {target.tolist()}")
+def check_request(robot_dof: int, n_solutions: int, budget_s: float, seed_q: torch.Tensor | None) -> None:
+    """The library edge's checks (`solve`, after `RobotModel.as_point` checked the target), for callers
+    that do not come through the ROS edge."""
     if n_solutions < 1:
         raise InvalidInputError(f"n_solutions must be positive, got {n_solutions}")
     if not budget_s > 0 or not math.isfinite(budget_s):
@@ -663,7 +662,7 @@ def solve(
     robot = world.robot
     target = robot.as_point(target)
     seed = robot.as_batch(seed_q)[0] if seed_q is not None else None
-    check_request(robot.dof, target, n_solutions, budget_s, seed)
+    check_request(robot.dof, n_solutions, budget_s, seed)
     rotation = None if orientation is None else as_rotation_matrix(orientation, dtype=target.dtype, device=target.device)
     if isinstance(model, AutoregressiveGMM):
         prior, posterior = model, None

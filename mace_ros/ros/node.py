@@ -54,6 +54,7 @@ from mace_ros.service.ik_service import (
     TuneJob,
     UnreachableTargetError,
 )
+from mace_ros.service.query import InvalidQueryError
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, pin_threads, split_cpus
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
@@ -109,6 +110,15 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "mace.default_time_budget": (3.0, ""),
     "mace.default_target_success_rate": (0.95, ""),
     "mace.score": ("refined", ""),
+}
+
+
+# What the edge answers for each part of a request that cannot be served (see `make_query`).
+QUERY_ERROR_CODES = {
+    "target": MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS,
+    "rotation": MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS,
+    "tolerance": MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS,
+    "seed": MoveItErrorCodes.INVALID_ROBOT_STATE,
 }
 
 
@@ -395,9 +405,8 @@ class IKServerNode(Node):
         its deadline."""
         try:
             query = self.service.query(target, n, timeout_s, received=received, **fields)
-        except InvalidInputError as error:
-            raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS if "target" in str(error) else MoveItErrorCodes.FAILURE,
-                               str(error)) from None
+        except InvalidQueryError as error:
+            raise RequestError(QUERY_ERROR_CODES.get(error.part, MoveItErrorCodes.FAILURE), str(error)) from None
         return self.service.submit_query(query).wait(query.budget.timeout_s + 10.0)
 
     # ---- services ----------------------------------------------------------------------------

@@ -287,10 +287,8 @@ class IKService:
     def query(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, received: float | None = None,
               **fields) -> IKQuery:
         """A typed request under this server's settings (a zero timeout: `default_timeout_s`);
-        InvalidInputError says what is wrong with one that cannot be served. `fields`: see `IKQuery`."""
+        InvalidQueryError says what is wrong with one that cannot be served. `fields`: see `IKQuery`."""
         config = self.config
-        if not math.isfinite(timeout_s) or timeout_s < 0:
-            raise InvalidInputError(f"timeout must be a non-negative number of seconds, got {timeout_s}")
         return make_query(self.robot, target, n_solutions, timeout_s or config.default_timeout_s, max_solutions=config.max_solutions,
                           received=received, reply_reserve_s=config.reply_reserve_s, **fields)
 

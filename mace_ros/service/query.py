@@ -9,8 +9,17 @@ from dataclasses import dataclass
 import torch
 
 from mace_ros.errors import InvalidInputError
-from mace_ros.ik.budget import TimeBudget
+from mace_ros.ik.budget import REPLY_RESERVE_S, TimeBudget
 from mace_ros.world.robot import RobotModel
+
+
+class InvalidQueryError(InvalidInputError):
+    """A request that cannot be served; `part` names what is wrong with it ("target", "rotation",
+    "tolerance", "seed", "num_solutions" or "timeout"), so that an edge can answer with its own code."""
+
+    def __init__(self, part: str, message: str):
+        super().__init__(message)
+        self.part = part
 
 
 @dataclass(frozen=True)
@@ -35,7 +44,7 @@ def make_query(
     *,
     max_solutions: int,
     received: float | None = None,
-    reply_reserve_s: float | None = None,
+    reply_reserve_s: float = REPLY_RESERVE_S,
     rotation: torch.Tensor | None = None,
     seed_q: torch.Tensor | None = None,
     avoid_collisions: bool = True,
@@ -44,28 +53,29 @@ def make_query(
     position_tolerance: float | None = None,
     orientation_tolerance: float | None = None,
 ) -> IKQuery:
-    """The typed request, or InvalidInputError saying what is wrong with it.
+    """The typed request, or InvalidQueryError saying which part is wrong and how.
 
     `timeout_s` > 0 (the caller puts its default in for a zero timeout); the budget counts from
-    `received` (`time.monotonic()`, default now) and keeps `reply_reserve_s` (default
-    `budget.REPLY_RESERVE_S`, at most a fifth of the timeout) for the answer's trip back.
+    `received` (`time.monotonic()`, default now) and keeps `reply_reserve_s` (at most a fifth of the
+    timeout) for the answer's trip back.
     """
-    target = robot.as_point(target)
-    if target.shape != (3,) or not torch.isfinite(target).all():
-        raise InvalidInputError(f"target position must be 3 finite coordinates, got {target.tolist()}")
+    try:
+        target = robot.as_point(target)
+    except InvalidInputError as error:
+        raise InvalidQueryError("target", str(error)) from None
     if not 1 <= n_solutions <= max_solutions:
-        raise InvalidInputError(f"num_solutions must be in [1, {max_solutions}] (max_solutions), got {n_solutions}")
+        raise InvalidQueryError("num_solutions", f"num_solutions must be in [1, {max_solutions}] (max_solutions), got {n_solutions}")
     if not math.isfinite(timeout_s) or timeout_s <= 0:
-        raise InvalidInputError(f"timeout must be a positive number of seconds, got {timeout_s}")
+        raise InvalidQueryError("timeout", f"timeout must be a positive number of seconds, got {timeout_s}")
     if seed_q is not None:
         seed_q = robot.as_batch(seed_q)[0]
         if seed_q.shape != (robot.dof,) or not torch.isfinite(seed_q).all():
-            raise InvalidInputError(f"seed must be {robot.dof} finite joint positions, got {seed_q.tolist()}")
+            raise InvalidQueryError("seed", f"seed must be {robot.dof} finite joint positions, got {seed_q.tolist()}")
     if rotation is not None and (rotation.shape != (3, 3) or not torch.isfinite(rotation).all()):
-        raise InvalidInputError(f"rotation must be a finite 3x3 matrix, got shape {tuple(rotation.shape)}")
+        raise InvalidQueryError("rotation", f"rotation must be a finite 3x3 matrix, got shape {tuple(rotation.shape)}")
     for name, value in (("position_tolerance", position_tolerance), ("orientation_tolerance", orientation_tolerance)):
         if value is not None and not (math.isfinite(value) and value > 0):
-            raise InvalidInputError(f"{name} must be a positive number, got {value}")
-    budget = TimeBudget.starting(timeout_s, received) if reply_reserve_s is None else TimeBudget.starting(timeout_s, received, reply_reserve_s)
+            raise InvalidQueryError("tolerance", f"{name} must be a positive number, got {value}")
+    budget = TimeBudget.starting(timeout_s, received, reply_reserve_s)
     return IKQuery(target, budget, n_solutions, rotation, seed_q, avoid_collisions, use_tuned, raw_check,
                    position_tolerance, orientation_tolerance)
