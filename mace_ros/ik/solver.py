@@ -417,22 +417,24 @@ class BatchSolver:
                          key=lambda entry: entry[0].deadline)
         needy: list[tuple[_Group, _Job, int]] = []  # (group, job, rows to refine)
         robot = self.world.robot
+        unanswered = sum(1 for other, _ in self._jobs if other.result is None and other.needs_answers)
         for job, group, live in waiting:
             if not (job.open and job.needs_answers and live <= job.top_k // 4):
                 continue
             picks = min(job.top_k, room)
             if not job.stats["rounds"]:  # the first round starts when there are rows for it and time to use them (alone: always)
-                alone = not any(other is not job and other.result is None and other.needs_answers for other, _ in self._jobs)
-                viable = alone or self._viable(job, now)
+                viable = unanswered <= 1 or self._viable(job, now)  # alone, a request always starts
                 if picks < min(job.top_k, MIN_ROWS) or not viable:
                     if not viable:
                         job.finish(Status.OVERLOADED, f"overloaded: waited {(now - job.start) * 1000:.0f} ms for candidate rows "
                                    f"({self.active} requests in the solver); too little time left to solve", "overloaded",
                                    robot.dof, robot.device)
+                        unanswered -= 1
                     continue
             elif picks < 1 or job.deadline - now - self._final_reserve(job, picks) < self._round_time(job, in_use + picks):
                 if live == 0 and not len(job.reserve):  # nothing left to refine and no time for more: answer now
                     job.conclude(robot.dof, robot.device)
+                    unanswered -= 1
                 continue
             room -= picks
             in_use += picks
@@ -463,7 +465,7 @@ class BatchSolver:
                 n_backup = round(sizes[id(job)] * self.options.fallback_fraction)
                 q = job.sampler.sample(sizes[id(job)] - n_backup, generator=self.generator)
                 drawn[id(job)] = torch.cat([q, job.backup.sample(n_backup, generator=self.generator)]) if n_backup else q
-        robot, scale = self.world.robot, self.options.refine.rotation_scale
+        scale = self.options.refine.rotation_scale
         # Screen every request's draws by one forward pass: the tip pose (full-pose requests) or position.
         everything = torch.cat([drawn[id(job)] for _, job, _ in needy])
         tips = robot.tip_pose(everything) if any(g.pose for g, _, _ in needy) else None
