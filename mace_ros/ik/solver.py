@@ -447,16 +447,22 @@ class BatchSolver:
                 needy.append((group, job, picks))
         if not needy:
             return
-        # Sized to the time left: the first round always starts, with a batch the time allows.
-        sizes = {id(j): self.costs.draw_size(DRAW_SHARE * (j.deadline - now), picks, j.batch) for _, j, picks in needy}
+        # One sampling pass draws for every needy request, so the pass is what must fit: a share of the
+        # soonest deadline's time left, split in proportion to the requests' batches. The first round
+        # always starts, with a batch the time allows (at least its rows).
+        soonest = min(j.deadline for _, j, _ in needy) - now
+        batches = sum(j.batch for _, j, _ in needy)
+        total = self.costs.draw_size(DRAW_SHARE * soonest, sum(picks for _, _, picks in needy), batches)
+        sizes = {id(j): max(picks, total * j.batch // batches) for _, j, picks in needy}
         drawn: dict[int, torch.Tensor] = {}
         by_prior: dict[int, list[_Job]] = {}
         for _, job, _ in needy:
             if job.sampler is None:
                 by_prior.setdefault(id(job.prior), []).append(job)
-        started = time.monotonic()
+        started, sampled = time.monotonic(), 0
         for plain in by_prior.values():  # a prior batches over targets: one pass for every request it serves
             batch = max(sizes[id(j)] for j in plain)
+            sampled += batch * len(plain)
             samples = plain[0].prior.sample(torch.stack([j.condition for j in plain]), batch, generator=self.generator)
             for job, q in zip(plain, samples):
                 drawn[id(job)] = q[: sizes[id(job)]]
@@ -464,13 +470,14 @@ class BatchSolver:
             if job.sampler is not None:
                 n_backup = round(sizes[id(job)] * self.options.fallback_fraction)
                 q = job.sampler.sample(sizes[id(job)] - n_backup, generator=self.generator)
+                sampled += sizes[id(job)]
                 drawn[id(job)] = torch.cat([q, job.backup.sample(n_backup, generator=self.generator)]) if n_backup else q
         scale = self.options.refine.rotation_scale
         # Screen every request's draws by one forward pass: the tip pose (full-pose requests) or position.
         everything = torch.cat([drawn[id(job)] for _, job, _ in needy])
         tips = robot.tip_pose(everything) if any(g.pose for g, _, _ in needy) else None
         positions = tips[:, :3, 3] if tips is not None else robot.tip_position(everything)
-        self.costs.sample.observe(len(everything), time.monotonic() - started)
+        self.costs.sample.observe(sampled, time.monotonic() - started)
         offset = 0
         for group, job, picks in needy:
             candidates = drawn[id(job)]
