@@ -145,9 +145,10 @@ def test_tune_action_feedback_cancel_and_tuned_sampling(client):
     assert result.error_code.val == MoveItErrorCodes.SUCCESS or result.iterations == 7, result.error_code.message
     assert [f.iteration for f in feedback] == list(range(1, len(feedback) + 1))
     def valid_rate(use_tuned):
-        """Share of the model's raw draws that refine into valid answers, as sample_ik reports it, over a few calls."""
+        """Share of the model's raw draws that refine into valid answers, as sample_ik reports it, over
+        eight calls (about 128 draws: four calls' 64 left the comparison within its noise)."""
         checked = free = 0
-        for _ in range(4):
+        for _ in range(8):
             r = client.sample_ik(target, num_solutions=8, timeout=0.5, use_tuned=use_tuned)
             assert r.error_code.val == MoveItErrorCodes.SUCCESS
             assert ("tuned posterior" if use_tuned else "from the prior") in r.error_code.message
