@@ -427,7 +427,9 @@ class BatchSolver:
                 if picks < min(job.top_k, MIN_ROWS) or not viable:
                     if not viable:
                         job.finish(Status.OVERLOADED, f"overloaded: waited {(now - job.start) * 1000:.0f} ms for candidate rows "
-                                   f"({self.active} requests in the solver); too little time left to solve", "overloaded",
+                                   f"({self.active} requests in the solver); a solve takes about "
+                                   f"{(self.costs.solve.needed_s + self._final_reserve(job, job.top_k)) * 1000:.0f} ms of the "
+                                   f"{(job.deadline - now) * 1000:.0f} ms left", "overloaded",
                                    robot.dof, robot.device)
                         unanswered -= 1
                     continue

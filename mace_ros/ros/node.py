@@ -40,6 +40,7 @@ from mace_ros.ik.solver import SolveOptions, Status
 from mace_ros.mace import Progress, TunerConfig
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR, portable
 from mace_ros.prior.checkpoint import load_prior
+from mace_ros.ros.arrival import ArrivalExecutor, request_arrival
 from mace_ros.ros.conversions import (
     duration_to_seconds,
     joint_state,
@@ -411,7 +412,7 @@ class IKServerNode(Node):
 
     # ---- services ----------------------------------------------------------------------------
     def _compute_ik(self, request: GetPositionIK.Request, response: GetPositionIK.Response) -> GetPositionIK.Response:
-        received = time.monotonic()
+        received = request_arrival()
         ik = request.ik_request
         try:
             if ik.group_name not in ("", self.group_name):
@@ -446,7 +447,7 @@ class IKServerNode(Node):
         return response
 
     def _sample_ik(self, request: SampleIK.Request, response: SampleIK.Response) -> SampleIK.Response:
-        received = time.monotonic()
+        received = request_arrival()
         try:
             n = request.num_solutions
             target = self._target(request.target.header.frame_id, request.target.point)
@@ -767,7 +768,7 @@ def main(args: list[str] | None = None) -> int:
     sys.setswitchinterval(0.001)
     # IK requests wait for their answers in threads of their own executor; everything else (scene
     # edits, parameters, tune goals, one thread blocked while a tune runs) shares a small one.
-    requests = MultiThreadedExecutor(num_threads=node.get_parameter("executor_threads").value)
+    requests = ArrivalExecutor(num_threads=node.get_parameter("executor_threads").value)
     requests.add_node(node.requests_node)
     executor = MultiThreadedExecutor(num_threads=OTHER_THREADS)
     executor.add_node(node)
