@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
+from mace_ros.ik import kernel
 from mace_ros.world.robot import RobotModel
 from mace_ros.world.rotation import rotation_error
 from mace_ros.world.spheres import ObstacleField, RobotSpheres
@@ -40,6 +41,7 @@ class RefineOptions:
     polish: int = 6  # final iterations on the task alone (no collision term)
     orientation_tolerance: float = 0.01  # rad: refine_pose's convergence on the rotation
     rotation_scale: float = 0.1  # m per rad: weight of the rotation error against the position error (refine_pose)
+    compiled: bool = True  # on the CPU, each iteration is one compiled kernel call (False: the torch path, the reference)
 
 
 @dataclass
@@ -81,35 +83,52 @@ def _contact_and_gradient(
     return cost, gradient
 
 
-# A task maps one forward pass (tip, positional Jacobian, link poses, joint axes) to its residual
-# (B, m), Jacobian (B, m, dof) and which candidates have converged (B,).
-Task = Callable[[torch.Tensor, torch.Tensor, dict[str, torch.Tensor], torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+@dataclass(frozen=True)
+class PositionTask:
+    """The tip at `target` ((B, 3) or (3,)); converged at half the tolerance, so the check has slack.
+
+    A task maps one forward pass (tip, positional Jacobian, link poses, joint axes) to its residual
+    (B, m), Jacobian (B, m, dof) and which candidates have converged (B,); the compiled kernel reads
+    its fields instead."""
+
+    target: torch.Tensor
+    options: RefineOptions
+    rotation: None = None
+
+    def __call__(self, tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        residual = self.target - tip
+        return residual, jac, residual.norm(dim=1) <= self.options.position_tolerance * 0.5
 
 
-def position_task(target: torch.Tensor, options: RefineOptions) -> Task:
-    """The tip at `target` ((B, 3) or (3,)); converged at half the tolerance, so the check has slack."""
-
-    def task(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        residual = target - tip
-        return residual, jac, residual.norm(dim=1) <= options.position_tolerance * 0.5
-
-    return task
-
-
-def pose_task(tip_link: str, target: torch.Tensor, rotation: torch.Tensor, options: RefineOptions) -> Task:
+@dataclass(frozen=True)
+class PoseTask:
     """The tip at `target` with `rotation` ((B, 3, 3) or (3, 3)): the position error over `rotation_scale` x
     the rotation error (log map), and the geometric Jacobian (angular rows: the joint axes)."""
-    scale = options.rotation_scale
 
-    def task(tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        position_error = target - tip
-        angular_error = rotation_error(rotation, links[tip_link][:, :3, :3])
+    tip_link: str
+    target: torch.Tensor
+    rotation: torch.Tensor
+    options: RefineOptions
+
+    def __call__(self, tip: torch.Tensor, jac: torch.Tensor, links: dict, axes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        options, scale = self.options, self.options.rotation_scale
+        position_error = self.target - tip
+        angular_error = rotation_error(self.rotation, links[self.tip_link][:, :3, :3])
         converged = (position_error.norm(dim=1) <= options.position_tolerance * 0.5) & (
             angular_error.norm(dim=1) <= options.orientation_tolerance * 0.5)
         residual = torch.cat([position_error, scale * angular_error], dim=1)
         return residual, torch.cat([jac, scale * axes.transpose(1, 2)], dim=1), converged
 
-    return task
+
+Task = PositionTask | PoseTask
+
+
+def position_task(target: torch.Tensor, options: RefineOptions) -> PositionTask:
+    return PositionTask(target, options)
+
+
+def pose_task(tip_link: str, target: torch.Tensor, rotation: torch.Tensor, options: RefineOptions) -> PoseTask:
+    return PoseTask(tip_link, target, rotation, options)
 
 
 @dataclass
@@ -129,7 +148,10 @@ def probe(
     """One refinement iteration's arithmetic for a batch; the caller decides which candidates move.
 
     `aware` (B,) selects the rows that also descend the contact cost (None: none do, and the contact
-    cost is not computed: a task-only step)."""
+    cost is not computed: a task-only step). On the CPU with `options.compiled`, the kernel does it
+    in one call (`kernel.py`); this torch path is the reference and runs on other devices."""
+    if options.compiled and q.device.type == "cpu":
+        return _compiled_probe(robot, q, task, options, spheres, field, aware)
     tip, jac, links, origins, axes = robot.kinematics(q)
     residual, jac, converged = task(tip, jac, links, axes)
     pinv, step = _task_step(jac, residual, options)
@@ -141,6 +163,23 @@ def probe(
     null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
     null = null * (options.max_null_step / null.norm(dim=1, keepdim=True).clamp(min=1e-12)).clamp(max=1.0)
     return Probe(residual, converged, contact, robot.clamp(q + step + null * aware.unsqueeze(1).to(q.dtype)))
+
+
+def _compiled_probe(
+    robot: RobotModel, q: torch.Tensor, task: Task, options: RefineOptions, spheres: RobotSpheres | None,
+    field: ObstacleField | None, aware: torch.Tensor | None,
+) -> Probe:
+    rows = len(q)
+    contact_on = aware is not None and spheres is not None and field is not None and not field.empty
+    target = task.target.expand(rows, 3)
+    rotation = None if task.rotation is None else kernel.as_f64(task.rotation.expand(rows, 3, 3))
+    residual, converged, contact, stepped = kernel.probe_rows(
+        kernel.chain_of(robot), kernel.as_f64(q), kernel.as_f64(target), rotation, kernel.settings_of(options),
+        kernel.spheres_of(spheres) if contact_on else None, kernel.field_of(field) if contact_on else None,
+        aware.numpy() if contact_on else None)
+    like = dict(dtype=q.dtype)
+    return Probe(torch.from_numpy(residual).to(**like), torch.from_numpy(converged), torch.from_numpy(contact).to(**like),
+                 torch.from_numpy(stepped).to(**like))
 
 
 @dataclass
