@@ -36,6 +36,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
 from mace_ros.errors import InvalidInputError, MaceError, UnknownFrameError
+from mace_ros.ik.refine import RefineOptions
 from mace_ros.ik.solver import SolveOptions, Status
 from mace_ros.mace import Progress, TunerConfig
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR, portable
@@ -91,6 +92,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "executor_threads": (16, "the executor is made at launch"),
     "solver_process": (True, "the solver is started at launch"),
     "solver_cpus": ("auto", "the solver process is pinned at launch"),
+    "compiled_kernels": (True, "the solver's refinement is chosen at launch"),
     "torch_threads": (2, ""),
     "position_tolerance": (0.001, ""),
     "orientation_tolerance": (0.01, ""),
@@ -171,7 +173,8 @@ def settings_from(p: dict[str, Any], base_link: str) -> Settings:
         default_timeout_s=p["default_timeout"],
         max_solutions=p["max_solutions"],
         cache_size=p["cache_size"],
-        solve=SolveOptions(position_tolerance=p["position_tolerance"], orientation_tolerance=p["orientation_tolerance"]),
+        solve=SolveOptions(position_tolerance=p["position_tolerance"], orientation_tolerance=p["orientation_tolerance"],
+                           refine=RefineOptions(compiled=p["compiled_kernels"])),
         goal_solutions=p["goal_solutions"],
         tune_queue_size=p["tune_queue_size"],
         max_batch=p["max_batch"],
