@@ -103,6 +103,10 @@ def _bench(args: argparse.Namespace) -> int:
 
         given = {"goals": args.goals, "duration_s": args.duration, "scenes": tuple(args.scenes) or None}
         contention_bench.run(args.report_dir, contention_bench.ContentionSettings(**{k: v for k, v in given.items() if v is not None}))
+    if "speed" in suites:
+        from mace_ros.bench import speed_bench
+
+        speed_bench.run(args.report_dir, scenes=tuple(args.scenes) or speed_bench.SCENE_NAMES, goals=args.goals or speed_bench.GOALS)
     return 0
 
 
@@ -193,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
-    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak", "contention"])
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak", "contention", "speed"])
     be.add_argument("--duration", type=float, default=None,
                     help="seconds of load: the load suite's (default 60); contention: per closed-loop client count (default 15)")
     be.add_argument("--clients", type=int, default=8, help="client threads for the load suite")
@@ -206,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--goals", type=int, default=None,
                     help="certified goals per scene for the scenes and pose suites (default: all) and, per condition, contention (default: 30)")
     be.add_argument("--scenes", nargs="+", default=[], metavar="SCENE",
-                    help="scenes for the scenes and contention suites (default: all) and the pose suite (default: free table shelf shelf3 side_box)")
+                    help="scenes for the scenes, contention and speed suites (default: all) and the pose suite (default: free table shelf shelf3 side_box)")
     be.add_argument("--no-node", action="store_true", help="pose suite: the peers only, no ik_server")
     be.add_argument("--model-card", metavar="TRAIN_COMMAND", default="",
                     help="also write <prior>.md from the checkpoint's metadata, this run and the training command given")

@@ -1,0 +1,145 @@
+"""`mace-ros bench speed`: what each solver stage costs per row, compiled kernel beside the torch path,
+and what that makes of a solve, in one run on one machine.
+
+Stages: one refinement iteration (`refine.probe`: FK, Jacobian, sphere centres, signed distances,
+damped least squares and the null-space step) with the kernel and with torch, at 16, 64 and 128 rows,
+in free space and in every scene; a sampling pass of the position prior (torch) at 16 and 128 rows.
+Solves: `solve()` in process (no ROS) on each scene's certified goals with a 0.1 s budget, the kernel
+on and off, every answer judged by the independent oracle. Node round trips come from `bench scenes`.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from mace_ros.bench import write_report
+from mace_ros.bench.oracle import Oracle
+from mace_ros.bench.scenes import SCENE_NAMES, load_scene
+from mace_ros.ik.refine import RefineOptions, position_task, probe
+from mace_ros.ik.solver import SolveOptions, solve
+from mace_ros.prior.checkpoint import load_prior
+from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.robot import RobotModel
+
+ROWS = (16, 64, 128)
+SAMPLE_ROWS = (16, 128)
+REPEATS = 30
+GOALS = 20
+BUDGET_S = 0.1
+
+
+def _per_call_s(fn, repeats: int = REPEATS) -> float:
+    """Median seconds of `fn()` over `repeats` calls, after three to warm up."""
+    for _ in range(3):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def iteration_costs(robot: RobotModel, world: CollisionWorld) -> dict[int, dict[str, float]]:
+    """µs per row of one refinement iteration, kernel and torch, for the world's scene."""
+    scene = world.scene
+    out = {}
+    g = torch.Generator().manual_seed(0)
+    for rows in ROWS:
+        q = robot.uniform(rows, generator=g)
+        target = robot.tip_position(q) + 0.05
+        aware = torch.ones(rows, dtype=torch.bool)
+        out[rows] = {}
+        for label, compiled in (("kernel", True), ("torch", False)):
+            options = RefineOptions(compiled=compiled)
+            task = position_task(target, options)
+            seconds = _per_call_s(lambda: probe(robot, q, task, options, scene.spheres, scene.field, aware))
+            out[rows][label] = seconds / rows * 1e6
+    return out
+
+
+def sampling_costs(prior) -> dict[int, float]:
+    """µs per row of one sampling pass of the prior (torch)."""
+    condition = prior.condition(torch.tensor([0.4, 0.1, 0.5]))[0]
+    return {rows: _per_call_s(lambda: prior.sample(condition, rows)) / rows * 1e6 for rows in SAMPLE_ROWS}
+
+
+def solve_times(robot: RobotModel, world: CollisionWorld, prior, scene, goals: int) -> dict[str, dict]:
+    """Median in-process solve time and oracle-judged success, kernel on and off, on the scene's goals."""
+    oracle = Oracle(scene.obstacles)
+    out = {}
+    for label, compiled in (("kernel", True), ("torch", False)):
+        options = SolveOptions()
+        options = replace(options, refine=replace(options.refine, compiled=compiled))
+        g = torch.Generator().manual_seed(0)
+        for target in scene.targets[:3]:  # warm-up: the cost model learns this machine
+            solve(target, world, prior, budget_s=BUDGET_S, options=options, generator=g)
+        times, valid = [], 0
+        for target in scene.targets[:goals]:
+            start = time.perf_counter()
+            result = solve(target, world, prior, budget_s=BUDGET_S, options=options, generator=g)
+            elapsed = time.perf_counter() - start
+            ok = result.status.value == "success" and bool(oracle.valid(result.solutions[0].double().numpy(), target.double().numpy()))
+            valid += ok
+            if ok:
+                times.append(elapsed)
+        out[label] = {"goals": min(goals, len(scene.targets)), "valid": valid,
+                      "median_ms": statistics.median(times) * 1e3 if times else float("nan")}
+    return out
+
+
+def run(report_dir: str = "bench/reports", scenes: tuple[str, ...] = SCENE_NAMES, goals: int = GOALS) -> dict:
+    torch.set_num_threads(1)  # as the solver process runs
+    started = time.perf_counter()
+    robot = RobotModel.from_config()
+    prior = load_prior(robot=robot.spec)
+    world = CollisionWorld(robot)
+    results: dict = {"machine": f"{platform.machine()}, {torch.get_num_threads()} torch thread, torch {torch.__version__}",
+                     "sampling_us_per_row": sampling_costs(prior), "scenes": {}}
+    try:
+        for name in scenes:
+            scene = load_scene(name)
+            scene.install(world)
+            results["scenes"][name] = {"iteration_us_per_row": iteration_costs(robot, world),
+                                       "solve": solve_times(robot, world, prior, scene, goals)}
+            row = results["scenes"][name]
+            print(f"{name}: iteration at 64 rows {row['iteration_us_per_row'][64]['kernel']:.1f} vs "
+                  f"{row['iteration_us_per_row'][64]['torch']:.1f} us/row; solve {row['solve']['kernel']['median_ms']:.1f} vs "
+                  f"{row['solve']['torch']['median_ms']:.1f} ms", flush=True)
+    finally:
+        world.close()
+    results["elapsed_s"] = time.perf_counter() - started
+    markdown = tables(results)
+    print(markdown)
+    write_report(report_dir, "speed", results, markdown)
+    return results
+
+
+def tables(results: dict) -> str:
+    lines = [
+        "# Speed: each stage per row, compiled kernel beside the torch path",
+        "",
+        f"`mace-ros bench speed` on {results['machine']}; {results['elapsed_s']:.0f} s. One process, no ROS; the",
+        "solver process runs one torch thread, so does this. Iteration: one `refine.probe` (FK, Jacobian, sphere centres,",
+        "signed distances, DLS and null-space steps) over random rows with targets 5 cm off, median of 30 calls.",
+        f"Solve: `solve()` on the scene's first {GOALS} certified goals, {BUDGET_S:.1f} s budget, one answer; success is the",
+        "independent oracle's verdict (Pinocchio + Coal, zero padding); the median is over valid answers.",
+        "",
+        "| scene | iteration µs/row, 16 rows: kernel / torch | 64 rows | 128 rows | solve median ms: kernel / torch | valid: kernel / torch |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, row in results["scenes"].items():
+        it, sv = row["iteration_us_per_row"], row["solve"]
+        cells = [f"{it[r]['kernel']:.1f} / {it[r]['torch']:.1f}" for r in ROWS]
+        lines.append(f"| {name} | {' | '.join(cells)} | {sv['kernel']['median_ms']:.1f} / {sv['torch']['median_ms']:.1f} | "
+                     f"{sv['kernel']['valid']}/{sv['kernel']['goals']} / {sv['torch']['valid']}/{sv['torch']['goals']} |")
+    sampling = results["sampling_us_per_row"]
+    lines += ["", "Sampling pass of the position prior (torch, not compiled yet): "
+              + ", ".join(f"{rows} rows {us:.0f} µs/row ({us * rows / 1e3:.1f} ms)" for rows, us in sampling.items()), ""]
+    return "\n".join(lines)
