@@ -15,7 +15,6 @@ import statistics
 import time
 from dataclasses import replace
 
-import numpy as np
 import torch
 
 from mace_ros.bench import write_report
