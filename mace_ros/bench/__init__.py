@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -13,3 +16,15 @@ def write_report(report_dir: str | os.PathLike, name: str, data: dict, markdown:
     (out / f"{name}.json").write_text(json.dumps(data, indent=2))
     (out / f"{name}.md").write_text(markdown)
     return out
+
+
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+    """Median milliseconds of `fn()` over `repeats` calls, after `warmup` calls."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1e3

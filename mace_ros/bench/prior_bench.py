@@ -11,14 +11,12 @@ from __future__ import annotations
 import math
 import os
 import platform
-import statistics
-import time
 from pathlib import Path
 
 import torch
 from scipy.spatial.transform import Rotation
 
-from mace_ros.bench import write_report
+from mace_ros.bench import median_ms, write_report
 from mace_ros.paths import DEFAULT_PRIOR, portable
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.prior.dataset import generate
@@ -48,16 +46,6 @@ def _rotation_distance(rotation: torch.Tensor, target: torch.Tensor) -> torch.Te
     """(N, 3, 3) x (N, 3, 3) → (N,) radians, by scipy (independent of the pipeline's rotation code)."""
     a, b = (Rotation.from_matrix(m.detach().double().numpy()) for m in (rotation, target))
     return torch.from_numpy((a * b.inv()).magnitude()).float()
-
-
-def _median_ms(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1e3
 
 
 def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000, seed: int = 987_654, threads: int = 2) -> dict:
@@ -109,7 +97,7 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
     timings = {}
     for precision in ("float32", "bfloat16"):
         model = prior.copy().set_precision(precision)
-        timings[f"sample_1024_ms_{precision}"] = _median_ms(lambda: model.sample(targets[0], 1024), 30)
+        timings[f"sample_1024_ms_{precision}"] = median_ms(lambda: model.sample(targets[0], 1024), 30)
         tuned = model.train()
         optimizer = torch.optim.Adam(tuned.parameters(), lr=1e-5, fused=True)
         batch = single[:64]
@@ -119,7 +107,7 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
             (-tuned.log_prob(batch, targets[:64]).mean()).backward()
             optimizer.step()
 
-        timings[f"adam_step_64_ms_{precision}"] = _median_ms(adam_step, 30)
+        timings[f"adam_step_64_ms_{precision}"] = median_ms(adam_step, 30)
         with torch.no_grad():
             k = min(200, len(targets))
             q = model.sample(targets[:k], 256, generator=torch.Generator().manual_seed(seed))

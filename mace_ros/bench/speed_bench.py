@@ -17,7 +17,7 @@ from dataclasses import replace
 
 import torch
 
-from mace_ros.bench import write_report
+from mace_ros.bench import median_ms, write_report
 from mace_ros.bench.oracle import Oracle
 from mace_ros.bench.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.refine import RefineOptions, position_task, probe
@@ -33,16 +33,9 @@ GOALS = 20
 BUDGET_S = 0.1
 
 
-def _per_call_s(fn, repeats: int = REPEATS) -> float:
-    """Median seconds of `fn()` over `repeats` calls, after three to warm up."""
-    for _ in range(3):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+def _per_call_s(fn) -> float:
+    """Median seconds of `fn()` over REPEATS calls, after three to warm up."""
+    return median_ms(fn, REPEATS, warmup=3) / 1e3
 
 
 def iteration_costs(robot: RobotModel, world: CollisionWorld) -> dict[int, dict[str, float]]:
