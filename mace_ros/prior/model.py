@@ -23,6 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from mace_ros.errors import InvalidInputError
+from mace_ros.prior import kernel
 from mace_ros.world.rotation import six_d
 
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -108,6 +109,12 @@ class AutoregressiveGMM(nn.Module):
             with torch.no_grad():
                 self.b_out[..., 2 * k :] = 2.0
         self.compute_dtype = torch.float32
+        self.compiled = True  # sample a frozen float32 model on the CPU with the compiled pass (`kernel.py`)
+
+    def set_compiled(self, compiled: bool) -> "AutoregressiveGMM":
+        """Whether sampling may take the compiled pass (False: always the torch path, the reference)."""
+        self.compiled = bool(compiled)
+        return self
 
     def set_precision(self, precision: str) -> "AutoregressiveGMM":
         """'float32', 'bfloat16' for the hidden layers (mixture heads stay float32), or 'auto'.
@@ -219,12 +226,14 @@ class AutoregressiveGMM(nn.Module):
 
     def load_state_dict(self, *args, **kwargs):
         self.__dict__.pop("_cast", None)  # same storage, new values
+        self.__dict__.pop("_kernel_arrays", None)
         return super().load_state_dict(*args, **kwargs)
 
     def __getstate__(self) -> dict:
         """Copies and pickles (to the solver process) leave the cast weights behind: they are remade."""
         state = dict(super().__getstate__())
         state.pop("_cast", None)
+        state.pop("_kernel_arrays", None)
         return state
 
     def _layers(self, x: torch.Tensor, joint: slice, layers: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
@@ -268,6 +277,10 @@ class AutoregressiveGMM(nn.Module):
         t, c, device, dtype = target.shape[0], self.condition_dim, self.lower.device, self.compute_dtype
         x = torch.zeros(t * n, c + self.dof - 1, device=device, dtype=dtype)
         x[:, :c] = self._normalise_condition(target).repeat_interleave(n, dim=0)
+        if self._compiled_pass():
+            uniforms = torch.stack([torch.rand(t * n, 2, generator=generator, dtype=torch.float64) for _ in range(self.dof)])
+            q = torch.from_numpy(kernel.sample_rows(self._net_arrays(), x.numpy(), uniforms.numpy())).view(t, n, self.dof)
+            return q[0] if single else q
         layers = self._weights(dtype)  # cast once, not once per matmul as autocast would
         q = torch.empty(t * n, self.dof, device=device)
         activation, slope = F.leaky_relu_, self.config.leaky_slope
@@ -284,6 +297,21 @@ class AutoregressiveGMM(nn.Module):
                 x[:, c + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
         q = q.view(t, n, self.dof)
         return q[0] if single else q
+
+    def _compiled_pass(self) -> bool:
+        """The compiled pass serves float32 sampling on the CPU of a frozen model (one being tuned changes
+        its weights every step: its arrays would be stale)."""
+        if any(p.requires_grad for p in self.parameters()):
+            self.__dict__.pop("_kernel_arrays", None)  # an optimiser may change the weights in place without notice
+            return False
+        return self.compiled and self.lower.device.type == "cpu" and self.compute_dtype is torch.float32
+
+    def _net_arrays(self) -> kernel.NetArrays:
+        key = tuple((p.data_ptr(), p._version) for p in self.parameters())
+        cached = self.__dict__.get("_kernel_arrays")
+        if cached is None or cached[0] != key:
+            self.__dict__["_kernel_arrays"] = cached = (key, kernel.net_arrays(self))
+        return cached[1]
 
     def _sample_joint(self, out: torch.Tensor, i: int, generator: torch.Generator | None) -> torch.Tensor:
         """Draw joint i from its truncated mixture, by inverse CDF of the chosen component."""
@@ -304,4 +332,5 @@ class AutoregressiveGMM(nn.Module):
         clone = AutoregressiveGMM(self.lower, self.upper, self.position_mean, self.position_std, self.config)
         clone.load_state_dict(self.state_dict())
         clone.compute_dtype = self.compute_dtype
+        clone.compiled = self.compiled
         return clone.to(self.lower.device)

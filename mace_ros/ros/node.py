@@ -212,9 +212,11 @@ class IKServerNode(Node):
         solver_cpus, node_cpus = split_cpus(p["solver_cpus"], os.sched_getaffinity(0))
         robot_config = p["robot_config"] or str(DEFAULT_ROBOT_CONFIG)
         self.robot = RobotModel.from_config(robot_config, device=p["device"], base_link=p["base_link"], tip_link=p["tip_link"])
-        prior = load_prior(p["prior_checkpoint"] or DEFAULT_PRIOR, self.robot.spec, device=p["device"]).set_precision(p["prior_precision"])
+        prior = (load_prior(p["prior_checkpoint"] or DEFAULT_PRIOR, self.robot.spec, device=p["device"])
+                 .set_precision(p["prior_precision"]).set_compiled(p["compiled_kernels"]))
         pose_prior_path = p["pose_prior_checkpoint"] or DEFAULT_POSE_PRIOR
-        pose_prior = load_prior(pose_prior_path, self.robot.spec, device=p["device"]).set_precision(p["prior_precision"])
+        pose_prior = (load_prior(pose_prior_path, self.robot.spec, device=p["device"])
+                      .set_precision(p["prior_precision"]).set_compiled(p["compiled_kernels"]))
         world = CollisionWorld(self.robot, padding=settings.collision_padding)
         solver = None
         if p["solver_process"]:

@@ -264,8 +264,10 @@ def _serve(conn, spec: EngineSpec) -> None:
 
         torch.set_num_threads(spec.torch_threads)
         robot = RobotModel.from_config(spec.robot_config, device=spec.device, base_link=spec.base_link, tip_link=spec.tip_link)
-        prior = load_prior(spec.prior, robot.spec, device=spec.device).set_precision(spec.precision)
-        pose_prior = load_prior(spec.pose_prior, robot.spec, device=spec.device).set_precision(spec.precision) if spec.pose_prior else None
+        compiled = spec.options.refine.compiled  # the node's compiled_kernels: the sampling pass's too
+        prior = load_prior(spec.prior, robot.spec, device=spec.device).set_precision(spec.precision).set_compiled(compiled)
+        pose_prior = (load_prior(spec.pose_prior, robot.spec, device=spec.device).set_precision(spec.precision).set_compiled(compiled)
+                      if spec.pose_prior else None)
         world = CollisionWorld(robot, padding=spec.padding)
         solver = BatchSolver(world, prior, spec.options, pose_prior=pose_prior)
         home = robot.tip_pose(torch.tensor([[0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]]))[0]

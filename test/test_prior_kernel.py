@@ -1,0 +1,80 @@
+"""The compiled sampling pass against the prior's torch path: each joint's net and mixture choice to float32 rounding (2e-5)
+on random inputs, and whole samples from the same seed, for the position and the pose prior."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR
+from mace_ros.prior import kernel
+from mace_ros.prior.checkpoint import load_prior
+
+
+@pytest.fixture(scope="module", params=["position", "pose"])
+def prior(request, robot):
+    path = DEFAULT_PRIOR if request.param == "position" else DEFAULT_POSE_PRIOR
+    return load_prior(path, robot.spec).set_precision("float32")
+
+
+def _conditions(prior, robot, n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    tips = robot.tip_pose(robot.uniform(n, generator=g))
+    return prior.condition(tips[:, :3, 3], tips[:, :3, :3])
+
+
+def test_each_joint_net_and_component_match_torch(prior):
+    rows, d = 96, prior.dof
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([torch.randn(rows, prior.condition_dim, generator=g), torch.rand(rows, d - 1, generator=g) * 2 - 1], dim=1)
+    u = torch.rand(rows, generator=g, dtype=torch.float64)
+    u[:8] = torch.tensor([0.0, 1.0, 0.5, 1e-12, 1 - 1e-12, 0.25, 0.75, 0.999])  # degenerate draws
+    net = kernel.net_arrays(prior)
+    with torch.no_grad():
+        for i in range(d):
+            h = x
+            layers = prior._weights(torch.float32)
+            for k, (w, b) in enumerate(layers):
+                h = torch.addmm(b[i, 0], h, w[i])
+                if k < len(layers) - 1:
+                    h = torch.nn.functional.leaky_relu(h, prior.config.leaky_slope)
+            log_w, mean, std = (v[0] for v in prior._mixture(h.unsqueeze(0), slice(i, i + 1)))
+            component = (u[:, None] > log_w.exp().cumsum(-1)[:, :-1].double()).sum(-1, keepdim=True)
+            want_mean, want_std = mean.gather(-1, component)[:, 0].double(), std.gather(-1, component)[:, 0].double()
+            got_mean, got_std = kernel._component(x.numpy().copy(), u.numpy(), i, net.w_in, net.b_in, net.w_hidden, net.b_hidden,
+                                                  net.w_out, net.b_out, net.centre, net.half, net.components, net.mean_range,
+                                                  net.min_std, net.slope)
+            np.testing.assert_allclose(got_mean, want_mean.numpy(), atol=2e-5, rtol=1e-5)
+            np.testing.assert_allclose(got_std, want_std.numpy(), atol=2e-5, rtol=1e-5)
+
+
+def test_samples_from_one_seed_match_the_torch_path(prior, robot):
+    conditions = _conditions(prior, robot, 3, seed=1)
+    torch_path = prior.set_compiled(False).sample(conditions, 64, generator=torch.Generator().manual_seed(5))
+    compiled = prior.set_compiled(True).sample(conditions, 64, generator=torch.Generator().manual_seed(5))
+    assert compiled.shape == torch_path.shape == (3, 64, prior.dof) and compiled.dtype == torch.float32
+    difference = (compiled - torch_path).abs()
+    # Float32 nets summed by two BLAS libraries: equal to rounding, which the autoregression carries on.
+    assert difference.median() < 1e-5 and difference.max() < 1e-2
+    assert bool(((compiled >= prior.lower) & (compiled <= prior.upper)).all())
+    single = prior.sample(conditions[0], 16, generator=torch.Generator().manual_seed(5))
+    assert single.shape == (16, prior.dof)
+
+
+def test_a_model_being_trained_samples_on_the_torch_path_and_never_from_stale_weights(prior, robot):
+    tuned = prior.copy()  # a posterior before tuning: its parameters require grad
+    assert tuned.compiled and not tuned._compiled_pass()
+    tuned.requires_grad_(False)
+    conditions = _conditions(prior, robot, 1, seed=2)
+    before = tuned.sample(conditions, 32, generator=torch.Generator().manual_seed(9))  # compiled: its arrays are kept
+    with torch.no_grad():
+        tuned.b_out[..., prior.config.components : 2 * prior.config.components] += 0.5  # the means move, in place, as an optimiser step moves them
+    compiled = tuned.sample(conditions, 32, generator=torch.Generator().manual_seed(9))
+    reference = tuned.set_compiled(False).sample(conditions, 32, generator=torch.Generator().manual_seed(9))
+    assert (compiled - reference).abs().median() < 1e-5
+    assert (compiled - before).abs().max() > 1e-3  # the new weights, not the kept copy
+
+
+def test_set_compiled_false_keeps_the_torch_path(prior):
+    assert not prior.copy().set_compiled(False)._compiled_pass()
