@@ -10,7 +10,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 100 + 1 )))
 export PYTHONDONTWRITEBYTECODE := 1
 
-PACKAGE_FILES := $(shell find mace_ros config scenes scripts -type f -not -name '*.pyc' 2>/dev/null) setup.py setup.cfg package.xml resource/mace_ros
+PACKAGE_FILES := $(shell find mace_ros config scenes scripts -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null) setup.py setup.cfg package.xml resource/mace_ros
 INTERFACE_FILES := $(shell find srv_defs -type f)
 MOVEIT_MSGS_FILES := $(shell find moveit_msgs_subset -type f)
 
@@ -34,6 +34,9 @@ $(STAMP).interfaces: $(STAMP).moveit_msgs $(INTERFACE_FILES) tools/build_interfa
 $(STAMP).package: $(STAMP).interfaces $(PACKAGE_FILES)
 	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation --force-reinstall .
 	rm -rf build/lib build/bdist* *.egg-info
+	# Compile the numba kernels once (cached on disk beside them): the installed copy and this checkout's.
+	cd / && $(CURDIR)/$(VENV)/bin/python -c "import mace_ros.ik.kernel, mace_ros.prior.kernel"
+	$(VENV)/bin/python -c "import mace_ros.ik.kernel, mace_ros.prior.kernel"
 	touch $@
 
 test: $(STAMP).package

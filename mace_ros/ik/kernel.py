@@ -176,7 +176,7 @@ def probe_rows(chain: ChainArrays, q: np.ndarray, target: np.ndarray, rotation: 
            rotation if pose else np.zeros((rows, 3, 3)), pose, settings.rotation_scale, settings.position_tolerance,
            settings.orientation_tolerance, settings.damping, settings.max_step,
            *(_spheres(spheres if contact_on else NO_SPHERES)), *(_field(field if contact_on else EMPTY_FIELD)),
-           aware if contact_on else np.zeros(rows, dtype=np.bool_), contact_on, settings.clearance, settings.max_null_step,
+           np.ascontiguousarray(aware) if contact_on else np.zeros(rows, dtype=np.bool_), contact_on, settings.clearance, settings.max_null_step,
            residual, converged, contact, stepped)
     return residual, converged, contact, stepped
 
@@ -460,3 +460,18 @@ def _probe(q, offsets, axes, joint, lower, upper, target, rotation, pose, scale,
                 step[c] += null[c] * cap if aware[b] else 0.0
         for c in range(dof):
             stepped[b, c] = min(max(q[b, c] + step[c], lower[c]), upper[c])
+
+
+def _compile() -> None:
+    """Compile (or load from the on-disk cache) every variant the solver calls, at import: a first
+    compile takes seconds, and inside a request's budget it would spend all of it."""
+    chain = ChainArrays(np.eye(4)[None].repeat(2, axis=0), np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]), np.array([0, -1]),
+                        np.array([-1.0]), np.array([1.0]))
+    q, target, settings = np.zeros((1, 1)), np.zeros((1, 3)), StepSettings(1e-3, 1e-2, 0.02, 0.5, 0.005, 0.5, 0.1)
+    spheres = SphereArrays(np.array([1]), np.zeros((1, 3)), np.array([0.05]), np.array([1]))
+    for rotation in (None, np.eye(3)[None]):
+        probe_rows(chain, q, target, rotation, settings, None, None, None)
+        probe_rows(chain, q, target, rotation, settings, spheres, EMPTY_FIELD, np.ones(1, dtype=np.bool_))
+
+
+_compile()
