@@ -58,12 +58,18 @@ def test_a_slower_machine_measured_makes_the_costs_follow():
     assert costs.draw_size(0.0, 8, 256) == 8 and costs.draw_size(10.0, 8, 256) == 256
 
 
-def test_the_solve_time_follows_what_requests_take_with_a_margin_for_their_spread():
+def test_the_solve_time_follows_what_requests_take_and_sheds_on_a_quick_solve():
+    """Shedding is for what cannot be served: a request is turned away only when even a quick solve
+    (the mean less the spread, at least a quarter of the mean) would not fit."""
     solve = SolveTime()
     for seconds in [0.05, 0.07] * 60:
         solve.observe(seconds)
     assert solve.mean_s == pytest.approx(0.06, abs=0.005) and solve.deviation_s == pytest.approx(0.01, abs=0.003)
-    assert solve.needed_s > solve.mean_s
+    assert solve.needed_s == pytest.approx(0.05, abs=0.005)
+    wild = SolveTime()
+    for seconds in [0.001, 0.2] * 60:
+        wild.observe(seconds)
+    assert wild.needed_s == pytest.approx(0.25 * wild.mean_s)
 
 
 def test_a_seed_one_small_step_from_an_answer_yields_that_answer_along_a_path(world, robot, prior):
@@ -101,21 +107,25 @@ def test_many_answers_in_a_short_time_answers_with_what_it_found(world, prior):
     assert world.verify(result.solutions).all()
 
 
-def test_overload_is_shed_at_once_and_the_admitted_are_served(world, robot, prior):
-    """Eight requests due in 60 ms, rows for four at a time and a fresh solver's estimate of 40 ms per
-    request: the first always starts; those that the work ahead of them leaves no time are answered
-    OVERLOADED at admission, never started."""
+def test_overload_is_shed_before_its_work_runs_and_the_admitted_are_served(world, robot, prior):
+    """Eight requests due in 60 ms and rows for four at a time: the first four start; each of the
+    others waits until its time left no longer holds a measured solve, then is answered OVERLOADED
+    without a candidate drawn for it. A request due too soon to solve is shed at admission."""
     world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
-    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0))
+    costs = StageCosts.defaults()
+    costs.solve = SolveTime(mean_s=0.03, deviation_s=0.01)
+    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), costs=costs)
     deadline = time.monotonic() + 0.06
     targets = [torch.tensor([0.55, -0.15 + 0.05 * k, 0.38]) for k in range(8)]
     jobs = [solver.admit(SolveRequest(t, deadline)) for t in targets]
-    shed = [j for j in jobs if j.result is not None]
-    assert jobs[0].result is None, "a request alone always starts"
-    assert shed and all(j.result.status is Status.OVERLOADED and "overloaded" in j.result.message for j in shed)
-    assert all(len(j.result.solutions) == 0 and j.result.stats["sampled"] == 0 for j in shed), "shed work never ran"
+    assert all(j.result is None for j in jobs), "each could still be served: none is turned away on a forecast"
+    hopeless = solver.admit(SolveRequest(targets[0], time.monotonic() + 0.01))
+    assert hopeless.result.status is Status.OVERLOADED and "ms left" in hopeless.result.message
     while solver.active:
         solver.step()
+    shed = [j for j in jobs if j.result.status is Status.OVERLOADED]
+    assert shed and all(len(j.result.solutions) == 0 and j.result.stats["sampled"] == 0 for j in shed), "shed work never ran"
+    assert any(j.result.ok for j in jobs)
     for job in jobs:
         assert job.result.status in (Status.SUCCESS, Status.TIMED_OUT, Status.OVERLOADED)
         if job.result.ok:

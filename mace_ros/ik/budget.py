@@ -70,7 +70,8 @@ class LinearCost:
 
 class SolveTime:
     """How long a request takes from its first candidate rows to its first verified answer: a running
-    mean and mean deviation over answered requests. Their sum is what admission counts on."""
+    mean and mean deviation over answered requests. A request is shed only when even a quick solve,
+    the mean less the deviation, would not fit its time left: that much is certain."""
 
     def __init__(self, mean_s: float = 0.03, deviation_s: float = 0.01, rate: float = 0.1):
         self.mean_s, self.deviation_s, self.rate = mean_s, deviation_s, rate
@@ -81,7 +82,8 @@ class SolveTime:
 
     @property
     def needed_s(self) -> float:
-        return self.mean_s + self.deviation_s
+        """A quick solve: what a request's time left must hold for it to be worth starting."""
+        return max(self.mean_s - self.deviation_s, 0.25 * self.mean_s)
 
 
 @dataclass

@@ -294,8 +294,9 @@ class BatchSolver:
     need candidates get them (one sampling pass for all the targets a prior serves), every candidate
     takes one refinement step, and those that finished (converged and clear, or out of steps) get
     their exact check, split back per request. Rows go to requests in deadline order, each a full
-    slice (`refine_top_k`), up to `max_rows`; a request admitted when the work ahead of it cannot
-    leave it time is answered OVERLOADED at once. A request whose deadline is nearer than the next
+    slice (`refine_top_k`), up to `max_rows`; a request that could not finish even if it started now
+    is answered OVERLOADED at admission, one waiting for rows as soon as its time left no longer holds
+    a solve. A request whose deadline is nearer than the next
     step and its final checks is finished now: its candidates within tolerance are checked exactly,
     in small chunks that read the clock, and it is answered with what it has. Each request reads the
     scene published when it joined.
@@ -337,9 +338,9 @@ class BatchSolver:
         elif inside is not None:
             job.finish(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", "target in obstacle", robot.dof, robot.device)
         else:
-            ahead = self._work_ahead(job, now)
-            if ahead:
-                job.finish(Status.OVERLOADED, ahead, "overloaded", robot.dof, robot.device)
+            hopeless = self._hopeless(job, now)
+            if hopeless:
+                job.finish(Status.OVERLOADED, hopeless, "overloaded", robot.dof, robot.device)
         self._jobs.append((job, on_done))
         if job.result is not None:
             self._retire()
@@ -388,24 +389,21 @@ class BatchSolver:
         """Whether `job`, given rows now, could still be answered by its deadline."""
         return job.deadline - now >= self.costs.solve.needed_s + self._final_reserve(job, job.top_k)
 
-    def _work_ahead(self, job: _Job, now: float) -> str:
-        """Why `job` cannot be answered by its deadline behind the requests due before it ("" if it can).
+    def _hopeless(self, job: _Job, now: float) -> str:
+        """Why `job` could not be answered by its deadline even if it started now ("" if it could).
 
-        Rows go to requests in deadline order, a slice each: `max_rows // top_k` requests are refined
-        at once, and each holds its rows for about the measured solve time. A request with more due
-        before it than there are slices waits for that many to finish first. Alone, a request always starts.
+        Only that is certain at admission. A request that could finish but must wait for rows waits,
+        in deadline order, and is shed by `_draw` once the time left no longer holds a solve: shedding
+        on a forecast of the queue answered requests that would have been served, and closed-loop
+        clients sent them again at once (8 clients: 31 verified answers/s shedding on the forecast,
+        59/s holding them).
         """
-        ahead = [j for j, _ in self._jobs if j.result is None and j.needs_answers and j.deadline <= job.deadline]
-        if not ahead:
+        alone = not any(j.result is None and j.needs_answers for j, _ in self._jobs)
+        if alone or self._viable(job, now):
             return ""
-        slices = max(1, self.max_rows // job.top_k)
-        solve = self.costs.solve.needed_s
-        needed = max(0, len(ahead) - slices + 1) * solve / slices + solve + self._final_reserve(job, job.top_k)
-        left = job.deadline - now
-        if needed <= left:
-            return ""
-        return (f"overloaded: {len(ahead)} requests due before this one; an answer would take about {needed * 1000:.0f} ms "
-                f"of the {left * 1000:.0f} ms left")
+        return (f"overloaded: {self.active} requests in the solver; a solve takes about "
+                f"{(self.costs.solve.needed_s + self._final_reserve(job, job.top_k)) * 1000:.0f} ms of the "
+                f"{(job.deadline - now) * 1000:.0f} ms left")
 
     # ---- the stages ----------------------------------------------------------------------------
     def _draw(self, now: float) -> None:
