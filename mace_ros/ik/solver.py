@@ -133,9 +133,10 @@ class _Job:
         self.prior = pose_prior if self.rotation is not None and pose_prior is not None else prior
         self.condition = self.prior.condition(self.target, self.rotation)[0]
         self.backup = TargetConditioned(self.prior, self.target, self.rotation) if request.model is not None else None
-        # One answer wanted: half batches, so the first round (and the first answer) comes sooner.
+        # One answer wanted: a quarter of the draws and half the rows, so the first round (and the first
+        # answer) comes sooner; in-process, 30 goals a scene: as many solved, medians 1-4 ms lower than half the draws.
         self.batch, self.top_k = (options.batch_size, options.refine_top_k) if self.n > 1 else (
-            max(1, options.batch_size // 2), max(1, options.refine_top_k // 2))
+            max(1, options.batch_size // 4), max(1, options.refine_top_k // 2))
         self.found: list[torch.Tensor] = []
         self.errors: list[float] = []
         self.angles: list[float] = []
