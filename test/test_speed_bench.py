@@ -15,6 +15,8 @@ def test_the_speed_bench_reports_kernel_and_torch_for_a_scene(tmp_path, monkeypa
     row = results["scenes"]["wall"]
     for rows in speed_bench.ROWS:
         assert row["iteration_us_per_row"][rows]["kernel"] > 0 and row["iteration_us_per_row"][rows]["torch"] > 0
+    for rows in speed_bench.SAMPLE_ROWS:
+        assert results["sampling_us_per_row"][rows]["kernel"] > 0 and results["sampling_us_per_row"][rows]["torch"] > 0
     for path in ("kernel", "torch"):
         assert row["solve"][path]["goals"] == 3 and 0 <= row["solve"][path]["valid"] <= 3
     assert json.loads((tmp_path / "speed.json").read_text())["scenes"]["wall"]

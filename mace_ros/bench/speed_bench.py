@@ -3,9 +3,9 @@ and what that makes of a solve, in one run on one machine.
 
 Stages: one refinement iteration (`refine.probe`: FK, Jacobian, sphere centres, signed distances,
 damped least squares and the null-space step) with the kernel and with torch, at 16, 64 and 128 rows,
-in free space and in every scene; a sampling pass of the position prior (torch) at 16 and 128 rows.
-Solves: `solve()` in process (no ROS) on each scene's certified goals with a 0.1 s budget, the kernel
-on and off, every answer judged by the independent oracle. Node round trips come from `bench scenes`.
+in free space and in every scene; a sampling pass of the position prior, both ways, at 16 and 128 rows.
+Solves: `solve()` in process (no ROS) on each scene's certified goals with a 0.1 s budget, the kernels
+on and off (sampling and refinement), every answer judged by the independent oracle. Node round trips come from `bench scenes`.
 """
 
 from __future__ import annotations
@@ -56,19 +56,28 @@ def iteration_costs(robot: RobotModel, world: CollisionWorld) -> dict[int, dict[
     return out
 
 
-def sampling_costs(prior) -> dict[int, float]:
-    """µs per row of one sampling pass of the prior (torch)."""
+def sampling_costs(prior) -> dict[int, dict[str, float]]:
+    """µs per row of one sampling pass of the prior, compiled and torch."""
     condition = prior.condition(torch.tensor([0.4, 0.1, 0.5]))[0]
-    return {rows: _per_call_s(lambda: prior.sample(condition, rows)) / rows * 1e6 for rows in SAMPLE_ROWS}
+    out = {}
+    for rows in SAMPLE_ROWS:
+        out[rows] = {}
+        for label, compiled in (("kernel", True), ("torch", False)):
+            prior.set_compiled(compiled)
+            out[rows][label] = _per_call_s(lambda: prior.sample(condition, rows)) / rows * 1e6
+    prior.set_compiled(True)
+    return out
 
 
 def solve_times(robot: RobotModel, world: CollisionWorld, prior, scene, goals: int) -> dict[str, dict]:
-    """Median in-process solve time and oracle-judged success, kernel on and off, on the scene's goals."""
+    """Median in-process solve time and oracle-judged success, kernels on and off (sampling and
+    refinement), on the scene's goals."""
     oracle = Oracle(scene.obstacles)
     out = {}
     for label, compiled in (("kernel", True), ("torch", False)):
         options = SolveOptions()
         options = replace(options, refine=replace(options.refine, compiled=compiled))
+        prior.set_compiled(compiled)
         g = torch.Generator().manual_seed(0)
         for target in scene.targets[:3]:  # warm-up: the cost model learns this machine
             solve(target, world, prior, budget_s=BUDGET_S, options=options, generator=g)
@@ -83,6 +92,7 @@ def solve_times(robot: RobotModel, world: CollisionWorld, prior, scene, goals: i
                 times.append(elapsed)
         out[label] = {"goals": min(goals, len(scene.targets)), "valid": valid,
                       "median_ms": statistics.median(times) * 1e3 if times else float("nan")}
+    prior.set_compiled(True)
     return out
 
 
@@ -123,7 +133,7 @@ def tables(results: dict) -> str:
         f"Solve: `solve()` on the scene's first {GOALS} certified goals, {BUDGET_S:.1f} s budget, one answer; success is the",
         "independent oracle's verdict (Pinocchio + Coal, zero padding); the median is over valid answers.",
         "",
-        "| scene | iteration µs/row, 16 rows: kernel / torch | 64 rows | 128 rows | solve median ms: kernel / torch | valid: kernel / torch |",
+        "| scene | iteration µs/row, 16 rows: kernel / torch | 64 rows | 128 rows | solve median ms: kernels / torch | valid: kernels / torch |",
         "|---|---|---|---|---|---|",
     ]
     for name, row in results["scenes"].items():
@@ -132,6 +142,7 @@ def tables(results: dict) -> str:
         lines.append(f"| {name} | {' | '.join(cells)} | {sv['kernel']['median_ms']:.1f} / {sv['torch']['median_ms']:.1f} | "
                      f"{sv['kernel']['valid']}/{sv['kernel']['goals']} / {sv['torch']['valid']}/{sv['torch']['goals']} |")
     sampling = results["sampling_us_per_row"]
-    lines += ["", "Sampling pass of the position prior (torch, not compiled yet): "
-              + ", ".join(f"{rows} rows {us:.0f} µs/row ({us * rows / 1e3:.1f} ms)" for rows, us in sampling.items()), ""]
+    lines += ["", "Sampling pass of the position prior, kernel / torch: "
+              + ", ".join(f"{rows} rows {us['kernel'] * rows / 1e3:.1f} / {us['torch'] * rows / 1e3:.1f} ms "
+                          f"({us['kernel']:.0f} / {us['torch']:.0f} µs/row)" for rows, us in sampling.items()), ""]
     return "\n".join(lines)
