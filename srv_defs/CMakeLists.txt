@@ -13,6 +13,7 @@ find_package(moveit_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/IKSolutions.msg"
   "srv/ApplyCollisionObjects.srv"
+  "srv/GetPositionIKBatch.srv"
   "srv/SampleIK.srv"
   "action/Tune.action"
   DEPENDENCIES builtin_interfaces geometry_msgs moveit_msgs sensor_msgs shape_msgs std_msgs

@@ -31,8 +31,8 @@ from visualization_msgs.msg import MarkerArray
 from mace_ros.paths import executable
 from mace_ros_interfaces.action import Tune
 from mace_ros_interfaces.msg import IKSolutions
-from mace_ros_interfaces.srv import ApplyCollisionObjects, SampleIK
-from moveit_msgs.msg import CollisionObject, PlanningScene, PlanningSceneComponents
+from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIKBatch, SampleIK
+from moveit_msgs.msg import CollisionObject, PlanningScene, PlanningSceneComponents, PositionIKRequest
 from moveit_msgs.srv import ApplyPlanningScene, GetPlanningScene, GetPositionIK
 
 
@@ -128,6 +128,7 @@ class IKClient(SpinningNode):
         prefix = f"/{server}"
         self.compute_ik_client = self.node.create_client(GetPositionIK, "/compute_ik")
         self.sample_ik_client = self.node.create_client(SampleIK, f"{prefix}/sample_ik")
+        self.batch_client = self.node.create_client(GetPositionIKBatch, f"{prefix}/compute_ik_batch")
         self.apply_client = self.node.create_client(ApplyCollisionObjects, f"{prefix}/apply_collision_objects")
         self.clear_client = self.node.create_client(Trigger, f"{prefix}/clear_scene")
         self.tune_client = LockedActionClient(self.node, Tune, f"{prefix}/tune")
@@ -143,7 +144,7 @@ class IKClient(SpinningNode):
 
     def wait_ready(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
-        for client in (self.compute_ik_client, self.sample_ik_client, self.apply_client, self.clear_client):
+        for client in (self.compute_ik_client, self.sample_ik_client, self.batch_client, self.apply_client, self.clear_client):
             if not client.wait_for_service(timeout_sec=max(0.1, deadline - time.monotonic())):
                 raise TimeoutError(f"service {client.srv_name} not available after {timeout} s")
         if not self.tune_client.wait_for_server(timeout_sec=max(0.1, deadline - time.monotonic())):
@@ -168,6 +169,20 @@ class IKClient(SpinningNode):
             ik.robot_state.joint_state.name, ik.robot_state.joint_state.position = list(seed[0]), [float(v) for v in seed[1]]
         assert not fields, f"unknown fields {fields}"
         return self.call(self.compute_ik_client, request)
+
+    def compute_ik_batch(self, positions: Sequence[Sequence[float]], timeout: float = 0.0, frame_id: str = "panda_link0",
+                         orientations: Sequence[Sequence[float]] | None = None, avoid_collisions: bool = True,
+                         call_timeout: float = 60.0) -> GetPositionIKBatch.Response:
+        """`~/compute_ik_batch`: one PositionIKRequest per position (with its quaternion x, y, z, w from
+        `orientations`; identity without), one budget for all."""
+        request = GetPositionIKBatch.Request(timeout=duration(timeout))
+        for k, position in enumerate(positions):
+            ik = PositionIKRequest(group_name="panda_arm", avoid_collisions=avoid_collisions)
+            ik.pose_stamped.header.frame_id = frame_id
+            ik.pose_stamped.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+            ik.pose_stamped.pose.orientation = _quaternion(orientations[k] if orientations is not None else (0.0, 0.0, 0.0, 1.0))
+            request.ik_requests.append(ik)
+        return self.call(self.batch_client, request, timeout=call_timeout)
 
     def sample_ik(self, position: Sequence[float], num_solutions: int = 8, timeout: float = 0.0, use_tuned: bool = True,
                   avoid_collisions: bool = True, frame_id: str = "panda_link0",

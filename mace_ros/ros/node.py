@@ -70,13 +70,14 @@ from mace_ros.ros.planning_scene import (
     world_diff,
 )
 from mace_ros_interfaces.msg import IKSolutions
-from mace_ros_interfaces.srv import ApplyCollisionObjects, SampleIK
-from moveit_msgs.msg import AttachedCollisionObject, CollisionObject, MoveItErrorCodes, PlanningScene, PlanningSceneComponents
+from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIKBatch, SampleIK
+from moveit_msgs.msg import AttachedCollisionObject, CollisionObject, MoveItErrorCodes, PlanningScene, PlanningSceneComponents, RobotState
 from moveit_msgs.srv import ApplyPlanningScene, GetPlanningScene, GetPositionIK
 from sensor_msgs.msg import JointState
 
 SOURCE = "mace_ik_server"
 OTHER_THREADS = 4  # the executor of everything but the IK services (see `main`)
+MAX_BATCH_GOALS = 4096  # goals in one compute_ik_batch call; more are refused (FAILURE), not queued
 
 # name: (default, why it cannot change while the node runs; "" = it can, and is applied at once)
 PARAMETERS: dict[str, tuple[Any, str]] = {
@@ -275,6 +276,8 @@ class IKServerNode(Node):
         self.requests_node.create_service(GetPositionIK, "compute_ik", self._compute_ik, callback_group=requests)
         self.requests_node.create_service(SampleIK, f"{self.get_fully_qualified_name()}/sample_ik", self._sample_ik,
                                           callback_group=requests)
+        self.requests_node.create_service(GetPositionIKBatch, f"{self.get_fully_qualified_name()}/compute_ik_batch",
+                                          self._compute_ik_batch, callback_group=requests)
         self.create_service(ApplyCollisionObjects, "~/apply_collision_objects", self._apply_objects, callback_group=scene_group)
         self.create_service(Trigger, "~/clear_scene", self._clear, callback_group=scene_group)
         self._action = ActionServer(
@@ -416,32 +419,36 @@ class IKServerNode(Node):
         return self.service.submit_query(query).wait(query.budget.timeout_s + 10.0)
 
     # ---- services ----------------------------------------------------------------------------
+    def _position_ik(self, ik) -> dict[str, Any]:
+        """A PositionIKRequest as the query's fields (target, rotation, seed, avoid_collisions), or a RequestError."""
+        if ik.group_name not in ("", self.group_name):
+            raise RequestError(MoveItErrorCodes.INVALID_GROUP_NAME, f"unknown group {ik.group_name!r}; this server solves {self.group_name!r}")
+        tip = self.robot.spec.tip_link
+        links = [ik.ik_link_name] + list(ik.ik_link_names)
+        bad = [name for name in links if name not in ("", tip)]
+        if bad:
+            raise RequestError(MoveItErrorCodes.INVALID_LINK_NAME, f"unknown IK link {bad[0]!r}; this server solves for {tip!r}")
+        if len(ik.pose_stamped_vector) > 1 or len(ik.ik_link_names) > 1:
+            raise RequestError(MoveItErrorCodes.INVALID_LINK_NAME, "only one IK link (the tip) is supported")
+        pose = ik.pose_stamped_vector[0] if ik.pose_stamped_vector else ik.pose_stamped
+        target = self._target(pose.header.frame_id, pose.pose.position)
+        rotation = None if self.position_only_ik else self._rotation(pose.pose.orientation)
+        c = ik.constraints
+        if c.joint_constraints or c.position_constraints or c.orientation_constraints or c.visibility_constraints:
+            raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, "ik_request.constraints are not supported: this server "
+                               "solves the pose within position_tolerance and orientation_tolerance (leave constraints empty)")
+        if ik.robot_state.attached_collision_objects:
+            raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, "robot_state.attached_collision_objects are not taken per "
+                               "request: attach objects through planning_scene, attached_collision_object or apply_planning_scene")
+        return {"target": target, "rotation": rotation, "seed_q": self._seed(ik.robot_state.joint_state),
+                "avoid_collisions": ik.avoid_collisions, "use_tuned": True}
+
     def _compute_ik(self, request: GetPositionIK.Request, response: GetPositionIK.Response) -> GetPositionIK.Response:
         received = request_arrival()
         ik = request.ik_request
         try:
-            if ik.group_name not in ("", self.group_name):
-                raise RequestError(MoveItErrorCodes.INVALID_GROUP_NAME, f"unknown group {ik.group_name!r}; this server solves {self.group_name!r}")
-            tip = self.robot.spec.tip_link
-            links = [ik.ik_link_name] + list(ik.ik_link_names)
-            bad = [name for name in links if name not in ("", tip)]
-            if bad:
-                raise RequestError(MoveItErrorCodes.INVALID_LINK_NAME, f"unknown IK link {bad[0]!r}; this server solves for {tip!r}")
-            if len(ik.pose_stamped_vector) > 1 or len(ik.ik_link_names) > 1:
-                raise RequestError(MoveItErrorCodes.INVALID_LINK_NAME, "only one IK link (the tip) is supported")
-            pose = ik.pose_stamped_vector[0] if ik.pose_stamped_vector else ik.pose_stamped
-            target = self._target(pose.header.frame_id, pose.pose.position)
-            rotation = None if self.position_only_ik else self._rotation(pose.pose.orientation)
-            c = ik.constraints
-            if c.joint_constraints or c.position_constraints or c.orientation_constraints or c.visibility_constraints:
-                raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, "ik_request.constraints are not supported: this server "
-                                   "solves the pose within position_tolerance and orientation_tolerance (leave constraints empty)")
-            if ik.robot_state.attached_collision_objects:
-                raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, "robot_state.attached_collision_objects are not taken per "
-                                   "request: attach objects through planning_scene, attached_collision_object or apply_planning_scene")
-            seed = self._seed(ik.robot_state.joint_state)
-            answer = self._solve(target, 1, self._timeout(ik.timeout), received,
-                                 avoid_collisions=ik.avoid_collisions, use_tuned=True, seed_q=seed, rotation=rotation)
+            fields = self._position_ik(ik)
+            answer = self._solve(fields.pop("target"), 1, self._timeout(ik.timeout), received, **fields)
             response.error_code = self._answer_code(answer)
             if answer.ok:
                 response.solution.joint_state = joint_state(self.robot.spec.joint_names, answer.result.solutions[0], self.get_clock().now().to_msg())
@@ -449,6 +456,50 @@ class IKServerNode(Node):
             response.error_code = error_code(error.code, str(error))
         except MaceError as error:
             response.error_code = error_code(MoveItErrorCodes.FAILURE, str(error))
+        return response
+
+    def _compute_ik_batch(self, request: GetPositionIKBatch.Request, response: GetPositionIKBatch.Response) -> GetPositionIKBatch.Response:
+        """Every goal as compute_ik takes it, queued together under one budget (the solver shares its
+        sampling and refinement passes among them); each gets its own answer or error code."""
+        received = request_arrival()
+        goals = request.ik_requests
+        codes: list[MoveItErrorCodes | None] = [None] * len(goals)
+        waiting: list[tuple[int, Any, Any]] = []  # (goal, query, ticket)
+        try:
+            timeout = self._timeout(request.timeout)
+            if len(goals) > MAX_BATCH_GOALS:
+                raise RequestError(MoveItErrorCodes.FAILURE, f"{len(goals)} goals in one batch; at most {MAX_BATCH_GOALS}")
+        except RequestError as error:
+            codes = [error_code(error.code, str(error))] * len(goals)
+        else:
+            for i, ik in enumerate(goals):
+                try:
+                    fields = self._position_ik(ik)
+                    query = self.service.query(fields.pop("target"), 1, timeout, received=received, **fields)
+                    waiting.append((i, query, self.service.submit_query(query)))
+                except RequestError as error:
+                    codes[i] = error_code(error.code, str(error))
+                except InvalidQueryError as error:
+                    codes[i] = error_code(QUERY_ERROR_CODES.get(error.part, MoveItErrorCodes.FAILURE), str(error))
+                except MaceError as error:
+                    codes[i] = error_code(MoveItErrorCodes.FAILURE, str(error))
+        solutions = [RobotState() for _ in goals]
+        position_errors, orientation_errors = [math.nan] * len(goals), [math.nan] * len(goals)
+        stamp, names = self.get_clock().now().to_msg(), self.robot.spec.joint_names
+        versions = []
+        for i, query, ticket in waiting:
+            answer = ticket.wait(query.budget.timeout_s + 10.0)
+            codes[i] = self._answer_code(answer)
+            if answer.ok:
+                result = answer.result
+                solutions[i].joint_state = joint_state(names, result.solutions[0], stamp)
+                position_errors[i] = float(result.errors[0])
+                if result.orientation_errors is not None:
+                    orientation_errors[i] = float(result.orientation_errors[0])
+                versions.append(answer.scene_version)
+        response.solutions, response.error_codes = solutions, codes
+        response.position_errors, response.orientation_errors = position_errors, orientation_errors
+        response.scene_version = max(versions, default=self.service.scene_version)
         return response
 
     def _sample_ik(self, request: SampleIK.Request, response: SampleIK.Response) -> SampleIK.Response:
