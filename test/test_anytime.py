@@ -76,13 +76,15 @@ def test_a_seed_one_small_step_from_an_answer_yields_that_answer_along_a_path(wo
     """Continuity: each target a centimetre along a line, seeded with the previous answer, gets the
     answer next to it (MoveIt's solvers start from the seed; random draws would jump between branches)."""
     gen = torch.Generator().manual_seed(3)
-    start = solve(FREE_TARGET, world, prior, budget_s=2.0, generator=gen)
+    # Budgets far beyond need (a solve stops once it has its answer): the first solve of a process pays
+    # its cold start, seconds on a loaded machine.
+    start = solve(FREE_TARGET, world, prior, budget_s=10.0, generator=gen)
     assert start.ok
     q, path = start.solutions[0], []
     oracle = Oracle([])
     for k in range(1, 6):
         target = FREE_TARGET + torch.tensor([0.0, 0.01 * k, 0.0])
-        step = solve(target, world, prior, budget_s=2.0, seed_q=q, generator=gen)
+        step = solve(target, world, prior, budget_s=10.0, seed_q=q, generator=gen)
         assert step.ok, step.message
         assert oracle.valid(step.solutions[0].double().numpy(), target.tolist())
         path.append(float((step.solutions[0] - q).norm()))

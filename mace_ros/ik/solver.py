@@ -111,6 +111,7 @@ class SolveRequest:
     rotation: torch.Tensor | None = None  # (3, 3) target orientation: a full-pose request
     position_tolerance: float | None = None  # m; None: the solver's options
     orientation_tolerance: float | None = None  # rad; None: the solver's options
+    rows: int | None = None  # candidate rows refined at once, drawing twice that: many goals of one batch share the rows; None: the rule below
 
 
 class _Job:
@@ -137,6 +138,8 @@ class _Job:
         # answer) comes sooner; in-process, 30 goals a scene: as many solved, medians 1-4 ms lower than half the draws.
         self.batch, self.top_k = (options.batch_size, options.refine_top_k) if self.n > 1 else (
             max(1, options.batch_size // 4), max(1, options.refine_top_k // 2))
+        if request.rows is not None:
+            self.batch, self.top_k = 2 * request.rows, request.rows
         self.found: list[torch.Tensor] = []
         self.errors: list[float] = []
         self.angles: list[float] = []
@@ -528,8 +531,12 @@ class BatchSolver:
 
     def _finalise(self, job: _Job) -> None:
         """A request at its end: one probe of its rows, exact checks of those within tolerance (by
-        the clock), and its answer with what it has."""
+        the clock), and its answer with what it has. One that never got rows was overloaded."""
         robot = self.world.robot
+        if not job.stats["rounds"]:
+            job.finish(Status.OVERLOADED, f"overloaded: waited {(time.monotonic() - job.start) * 1000:.0f} ms for candidate rows "
+                       f"({self.active} requests in the solver) until its deadline", "overloaded", robot.dof, robot.device)
+            return
         for group in self._groups.values():
             if job not in group.jobs or not group.rows:
                 continue

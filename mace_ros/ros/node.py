@@ -78,6 +78,7 @@ from sensor_msgs.msg import JointState
 SOURCE = "mace_ik_server"
 OTHER_THREADS = 4  # the executor of everything but the IK services (see `main`)
 MAX_BATCH_GOALS = 4096  # goals in one compute_ik_batch call; more are refused (FAILURE), not queued
+BATCH_GOAL_ROWS = 8  # candidate rows per goal of a batch: sixteen goals share the solver's rows at once
 
 # name: (default, why it cannot change while the node runs; "" = it can, and is applied at once)
 PARAMETERS: dict[str, tuple[Any, str]] = {
@@ -475,7 +476,7 @@ class IKServerNode(Node):
             for i, ik in enumerate(goals):
                 try:
                     fields = self._position_ik(ik)
-                    query = self.service.query(fields.pop("target"), 1, timeout, received=received, **fields)
+                    query = self.service.query(fields.pop("target"), 1, timeout, received=received, rows=BATCH_GOAL_ROWS, **fields)
                     waiting.append((i, query, self.service.submit_query(query)))
                 except RequestError as error:
                     codes[i] = error_code(error.code, str(error))

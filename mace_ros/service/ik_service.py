@@ -317,7 +317,7 @@ class IKService:
             post = self.posterior_for(q.target, rotation=q.rotation) if q.use_tuned and q.avoid_collisions else None
             source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
             request = SolveRequest(q.target, q.budget.deadline, q.n_solutions, q.seed_q, post.model if post is not None else None,
-                                   q.avoid_collisions, q.raw_check, q.rotation, q.position_tolerance, q.orientation_tolerance)
+                                   q.avoid_collisions, q.raw_check, q.rotation, q.position_tolerance, q.orientation_tolerance, q.rows)
             try:
                 self._solver.admit(request, on_done=lambda result, t=ticket, src=source: t.finish(Answer(result, src, result.scene_version)))
             except Exception as error:  # a bug must cost this answer, not the worker

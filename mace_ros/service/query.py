@@ -15,7 +15,7 @@ from mace_ros.world.robot import RobotModel
 
 class InvalidQueryError(InvalidInputError):
     """A request that cannot be served; `part` names what is wrong with it ("target", "rotation",
-    "tolerance", "seed", "num_solutions" or "timeout"), so that an edge can answer with its own code."""
+    "tolerance", "seed", "num_solutions", "timeout" or "rows"), so that an edge can answer with its own code."""
 
     def __init__(self, part: str, message: str):
         super().__init__(message)
@@ -34,6 +34,7 @@ class IKQuery:
     raw_check: int = 0  # unscreened first draws followed through refinement (sample_ik reports the model's own rate)
     position_tolerance: float | None = None  # m; None: the server's
     orientation_tolerance: float | None = None  # rad; None: the server's
+    rows: int | None = None  # candidate rows refined at once (draws: twice that); None: the solver's rule
 
 
 def make_query(
@@ -52,6 +53,7 @@ def make_query(
     raw_check: int = 0,
     position_tolerance: float | None = None,
     orientation_tolerance: float | None = None,
+    rows: int | None = None,
 ) -> IKQuery:
     """The typed request, or InvalidQueryError saying which part is wrong and how.
 
@@ -76,6 +78,8 @@ def make_query(
     for name, value in (("position_tolerance", position_tolerance), ("orientation_tolerance", orientation_tolerance)):
         if value is not None and not (math.isfinite(value) and value > 0):
             raise InvalidQueryError("tolerance", f"{name} must be a positive number, got {value}")
+    if rows is not None and rows < 1:
+        raise InvalidQueryError("rows", f"rows must be positive, got {rows}")
     budget = TimeBudget.starting(timeout_s, received, reply_reserve_s)
     return IKQuery(target, budget, n_solutions, rotation, seed_q, avoid_collisions, use_tuned, raw_check,
-                   position_tolerance, orientation_tolerance)
+                   position_tolerance, orientation_tolerance, rows)
