@@ -103,6 +103,10 @@ def _bench(args: argparse.Namespace) -> int:
 
         given = {"goals": args.goals, "duration_s": args.duration, "scenes": tuple(args.scenes) or None}
         contention_bench.run(args.report_dir, contention_bench.ContentionSettings(**{k: v for k, v in given.items() if v is not None}))
+    if "batch" in suites:
+        from mace_ros.bench import batch_bench
+
+        batch_bench.run(args.report_dir)
     if "speed" in suites:
         from mace_ros.bench import speed_bench
 
@@ -197,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
-    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak", "contention", "speed"])
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak", "contention", "speed", "batch"])
     be.add_argument("--duration", type=float, default=None,
                     help="seconds of load: the load suite's (default 60); contention: per closed-loop client count (default 15)")
     be.add_argument("--clients", type=int, default=8, help="client threads for the load suite")

@@ -330,6 +330,13 @@ def test_readme_ros2_install_lines(server):
                 assert all(Oracle().valid_pose_one(list(js.position), [0.5, 0.1, 0.4], [1.0, 0.0, 0.0, 0.0]) for js in r.solutions)
             else:
                 assert not r.orientation_errors
+        elif kind == ("service", "call") and name.endswith("/compute_ik_batch"):
+            request, r = cli.service_call(argv[3:])
+            assert len(request.ik_requests) == 2 and request.timeout.sec == 1
+            assert [c.val for c in r.error_codes] == [MoveItErrorCodes.SUCCESS] * 2, [c.message for c in r.error_codes]
+            for ik, state in zip(request.ik_requests, r.solutions):
+                p = ik.pose_stamped.pose.position
+                assert Oracle().valid_pose_one(list(state.joint_state.position), [p.x, p.y, p.z], [1.0, 0.0, 0.0, 0.0])
         elif kind == ("topic", "pub") and name == "/collision_object":
             v0 = client.scene_version()
             msg = cli.topic_pub(argv[3:])
