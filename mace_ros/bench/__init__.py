@@ -10,6 +10,15 @@ from collections.abc import Callable
 from pathlib import Path
 
 
+def publish(report_dir: str | os.PathLike, name: str, results: dict, started: float, tables: Callable[[dict], str]) -> dict:
+    """Stamp `results` with the seconds since `started` (perf_counter), print its tables and write the report."""
+    results["elapsed_s"] = time.perf_counter() - started
+    markdown = tables(results)
+    print(markdown)
+    write_report(report_dir, name, results, markdown)
+    return results
+
+
 def write_report(report_dir: str | os.PathLike, name: str, data: dict, markdown: str) -> Path:
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)

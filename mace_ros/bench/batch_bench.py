@@ -13,7 +13,7 @@ import time
 
 import torch
 
-from mace_ros.bench import write_report
+from mace_ros.bench import publish
 from mace_ros.bench.oracle import Oracle, arm_config
 from mace_ros.bench.peers import DLSPeer
 from mace_ros.bench.scenes import load_scene
@@ -91,11 +91,7 @@ def run(report_dir: str = "bench/reports") -> dict:
             client.close()
     finally:
         server.stop()
-    results["elapsed_s"] = time.perf_counter() - started
-    markdown = tables(results)
-    print(markdown)
-    write_report(report_dir, "batch", results, markdown)
-    return results
+    return publish(report_dir, "batch", results, started, tables)
 
 
 def tables(results: dict) -> str:

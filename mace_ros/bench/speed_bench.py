@@ -17,7 +17,7 @@ from dataclasses import replace
 
 import torch
 
-from mace_ros.bench import median_ms, write_report
+from mace_ros.bench import median_ms, publish
 from mace_ros.bench.oracle import Oracle
 from mace_ros.bench.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.refine import RefineOptions, position_task, probe
@@ -116,11 +116,7 @@ def run(report_dir: str = "bench/reports", scenes: tuple[str, ...] = SCENE_NAMES
                   f"{row['solve']['torch']['median_ms']:.1f} ms", flush=True)
     finally:
         world.close()
-    results["elapsed_s"] = time.perf_counter() - started
-    markdown = tables(results)
-    print(markdown)
-    write_report(report_dir, "speed", results, markdown)
-    return results
+    return publish(report_dir, "speed", results, started, tables)
 
 
 def tables(results: dict) -> str:
