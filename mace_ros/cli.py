@@ -125,6 +125,18 @@ def _call(args: argparse.Namespace) -> int:
             print(r.error_code.val, r.error_code.message)
             print(dict(zip(r.solution.joint_state.name, r.solution.joint_state.position)))
             ok = r.error_code.val == 1
+        elif args.what == "compute_ik_batch":
+            if not args.values or len(args.values) % 3:
+                print("compute_ik_batch takes X Y Z for each goal", file=sys.stderr)
+                return 2
+            goals = [args.values[k:k + 3] for k in range(0, len(args.values), 3)]
+            orientations = [args.orientation] * len(goals) if args.orientation else None
+            r = client.compute_ik_batch(goals, timeout=args.timeout, orientations=orientations)
+            for goal, code, state in zip(goals, r.error_codes, r.solutions):
+                print(goal, code.val, code.message)
+                if code.val == 1:
+                    print("  ", [round(v, 4) for v in state.joint_state.position])
+            ok = all(code.val == 1 for code in r.error_codes)
         elif args.what == "sample_ik":
             r = client.sample_ik(args.values[:3], num_solutions=args.n, timeout=args.timeout, use_tuned=True, orientation=args.orientation)
             print(r.error_code.val, r.error_code.message)
@@ -222,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ca = sub.add_parser("call", help="call a running ik_server (compute_ik/sample_ik/tune X Y Z [--orientation QX QY QZ QW], "
                                      "add_box SX SY SZ X Y Z, clear)")
-    ca.add_argument("what", choices=["compute_ik", "sample_ik", "tune", "add_box", "clear"])
+    ca.add_argument("what", choices=["compute_ik", "compute_ik_batch", "sample_ik", "tune", "add_box", "clear"])
     ca.add_argument("values", nargs="*", type=float)
     ca.add_argument("--n", type=int, default=8, help="solutions for sample_ik")
     ca.add_argument("--orientation", nargs=4, type=float, metavar=("QX", "QY", "QZ", "QW"), default=None,

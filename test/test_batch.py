@@ -74,3 +74,23 @@ def test_a_short_budget_answers_what_it_could_and_times_out_the_rest(server):
     for k, goal in enumerate(goals):
         if codes[k] == MoveItErrorCodes.SUCCESS:
             assert oracle.valid(arm_config(response.solutions[k].joint_state), goal)
+
+
+def test_the_bare_machine_command_calls_the_batch(server):
+    import ast
+    import os
+    import subprocess
+    import sys
+
+    from mace_ros.paths import executable
+
+    exe = executable("mace-ros")
+    command = [str(exe)] if exe is not None else [sys.executable, "-m", "mace_ros.cli"]
+    goals = [(0.5, 0.1, 0.4), (0.4, -0.2, 0.5)]
+    out = subprocess.run(command + ["call", "compute_ik_batch", *(str(v) for g in goals for v in g), "--timeout", "1.0"],
+                         capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    assert out.returncode == 0, out.stdout + out.stderr
+    solutions = [ast.literal_eval(line.strip()) for line in out.stdout.splitlines() if line.startswith("   [")]
+    assert len(solutions) == 2 and all(Oracle([]).valid(np.array(q), g) for q, g in zip(solutions, goals))
+    odd = subprocess.run(command + ["call", "compute_ik_batch", "0.5", "0.1"], capture_output=True, text=True, timeout=120, env=dict(os.environ))
+    assert odd.returncode == 2 and "X Y Z" in odd.stderr
