@@ -28,6 +28,7 @@ from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -812,6 +813,19 @@ class IKServerNode(Node):
         super().destroy_node()
 
 
+def _spin_until_shutdown(executor: MultiThreadedExecutor) -> None:
+    """Spin until the context shuts down (SIGINT). A shutdown that lands while the executor builds its
+    wait set surfaces as RCLError ("the given context is not valid") instead of
+    ExternalShutdownException: that is the same end, not a failure (it printed a traceback on stop)."""
+    try:
+        executor.spin()
+    except ExternalShutdownException:
+        pass
+    except _rclpy.RCLError:
+        if executor.context.ok():
+            raise
+
+
 def main(args: list[str] | None = None) -> int:
     rclpy.init(args=args)
     try:
@@ -829,11 +843,11 @@ def main(args: list[str] | None = None) -> int:
     requests.add_node(node.requests_node)
     executor = MultiThreadedExecutor(num_threads=OTHER_THREADS)
     executor.add_node(node)
-    serving = threading.Thread(target=requests.spin, name="mace-ik-requests", daemon=True)
+    serving = threading.Thread(target=_spin_until_shutdown, args=(requests,), name="mace-ik-requests", daemon=True)
     serving.start()
     try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        _spin_until_shutdown(executor)
+    except KeyboardInterrupt:
         pass
     finally:
         requests.shutdown()
