@@ -342,9 +342,10 @@ class BatchSolver:
         elif inside is not None:
             job.finish(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", "target in obstacle", robot.dof, robot.device)
         else:
-            hopeless = self._hopeless(job, now)
-            if hopeless:
-                job.finish(Status.OVERLOADED, hopeless, "overloaded", robot.dof, robot.device)
+            alone = not any(j.result is None and j.needs_answers for j, _ in self._jobs)  # alone, a request always starts
+            late = "" if alone else self._too_late(job, now)
+            if late:
+                job.finish(Status.OVERLOADED, f"overloaded: {self.active} requests in the solver; {late}", "overloaded", robot.dof, robot.device)
         self._jobs.append((job, on_done))
         if job.result is not None:
             self._retire()
@@ -389,25 +390,17 @@ class BatchSolver:
         """The least time a new round of `job`'s candidates needs: a sampling pass and MIN_STEPS steps."""
         return self.costs.sample(job.top_k) + MIN_STEPS * self.costs.iterate(rows)
 
-    def _viable(self, job: _Job, now: float) -> bool:
-        """Whether `job`, given rows now, could still be answered by its deadline."""
-        return job.deadline - now >= self.costs.solve.needed_s + self._final_reserve(job, job.top_k)
+    def _too_late(self, job: _Job, now: float) -> str:
+        """Why a solve started now could not answer `job` by its deadline ("" if it could): the time left
+        against a quick solve and the final checks.
 
-    def _hopeless(self, job: _Job, now: float) -> str:
-        """Why `job` could not be answered by its deadline even if it started now ("" if it could).
-
-        Only that is certain at admission. A request that could finish but must wait for rows waits,
-        in deadline order, and is shed by `_draw` once the time left no longer holds a solve: shedding
-        on a forecast of the queue answered requests that would have been served, and closed-loop
-        clients sent them again at once (8 clients: 31 verified answers/s shedding on the forecast,
-        59/s holding them).
+        Only that is certain. A request that could finish but must wait for rows waits, in deadline
+        order, and is shed once this says so: shedding on a forecast of the queue answered requests that
+        would have been served, and closed-loop clients sent them again at once (8 clients: 31 verified
+        answers/s shedding on the forecast, 59/s holding them).
         """
-        alone = not any(j.result is None and j.needs_answers for j, _ in self._jobs)
-        if alone or self._viable(job, now):
-            return ""
-        return (f"overloaded: {self.active} requests in the solver; a solve takes about "
-                f"{(self.costs.solve.needed_s + self._final_reserve(job, job.top_k)) * 1000:.0f} ms of the "
-                f"{(job.deadline - now) * 1000:.0f} ms left")
+        needed, left = self.costs.solve.needed_s + self._final_reserve(job, job.top_k), job.deadline - now
+        return "" if left >= needed else f"a solve takes about {needed * 1000:.0f} ms of the {left * 1000:.0f} ms left"
 
     # ---- the stages ----------------------------------------------------------------------------
     def _draw(self, now: float) -> None:
@@ -425,14 +418,11 @@ class BatchSolver:
                 continue
             picks = min(job.top_k, room)
             if not job.stats["rounds"]:  # the first round starts when there are rows for it and time to use them (alone: always)
-                viable = unanswered <= 1 or self._viable(job, now)  # alone, a request always starts
-                if picks < min(job.top_k, MIN_ROWS) or not viable:
-                    if not viable:
+                late = "" if unanswered <= 1 else self._too_late(job, now)  # alone, a request always starts
+                if picks < min(job.top_k, MIN_ROWS) or late:
+                    if late:
                         job.finish(Status.OVERLOADED, f"overloaded: waited {(now - job.start) * 1000:.0f} ms for candidate rows "
-                                   f"({self.active} requests in the solver); a solve takes about "
-                                   f"{(self.costs.solve.needed_s + self._final_reserve(job, job.top_k)) * 1000:.0f} ms of the "
-                                   f"{(job.deadline - now) * 1000:.0f} ms left", "overloaded",
-                                   robot.dof, robot.device)
+                                   f"({self.active} requests in the solver); {late}", "overloaded", robot.dof, robot.device)
                         unanswered -= 1
                     continue
             elif picks < 1 or job.deadline - now - self._final_reserve(job, picks) < self._round_time(job, in_use + picks):
