@@ -81,7 +81,6 @@ def as_f64(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
 
 
-_f64 = as_f64
 _built: dict[int, tuple[weakref.ref, object]] = {}
 
 
@@ -116,11 +115,11 @@ def settings_of(options) -> StepSettings:
 
 def chain_arrays(robot) -> ChainArrays:
     """`RobotModel`'s frames as the kernel reads them."""
-    frames = robot._frames
-    offsets = np.stack([_f64(offset) for offset, _, _ in frames])
-    axes = np.stack([_f64(axis) if axis is not None else np.zeros(3) for _, axis, _ in frames])
-    joint = np.array([j if axis is not None else -1 for _, axis, j in frames], dtype=np.int64)
-    return ChainArrays(offsets, axes, joint, _f64(robot.lower), _f64(robot.upper))
+    frames = robot.frames
+    offsets = np.stack([as_f64(offset) for offset, _, _ in frames])
+    axes = np.stack([as_f64(axis) if axis is not None else np.zeros(3) for _, axis, _ in frames])
+    joint = np.array([j for _, _, j in frames], dtype=np.int64)  # -1 for a fixed joint
+    return ChainArrays(offsets, axes, joint, as_f64(robot.lower), as_f64(robot.upper))
 
 
 def sphere_arrays(spheres) -> SphereArrays:
@@ -130,7 +129,7 @@ def sphere_arrays(spheres) -> SphereArrays:
     moving = robot.joints_moving
     frame, centre, radius, joints = [], [], [], []
     for parent, offset, balls in spheres.groups:
-        offset, balls = _f64(offset), _f64(balls)
+        offset, balls = as_f64(offset), as_f64(balls)
         for x, y, z, r in balls:
             frame.append(index[parent])
             centre.append(offset[:3, :3] @ np.array([x, y, z]) + offset[:3, 3])
@@ -147,9 +146,9 @@ def _bounds(inverse: np.ndarray, radius: np.ndarray) -> np.ndarray:
 
 
 def field_arrays(field) -> FieldArrays:
-    box_inv, box_half = _f64(field.box_inv).reshape(-1, 4, 4), _f64(field.box_half).reshape(-1, 3)
-    cyl_inv, cyl_size = _f64(field.cyl_inv).reshape(-1, 4, 4), _f64(field.cyl_size).reshape(-1, 2)
-    return FieldArrays(box_inv, box_half, _f64(field.sphere).reshape(-1, 4), cyl_inv, cyl_size,
+    box_inv, box_half = as_f64(field.box_inv).reshape(-1, 4, 4), as_f64(field.box_half).reshape(-1, 3)
+    cyl_inv, cyl_size = as_f64(field.cyl_inv).reshape(-1, 4, 4), as_f64(field.cyl_size).reshape(-1, 2)
+    return FieldArrays(box_inv, box_half, as_f64(field.sphere).reshape(-1, 4), cyl_inv, cyl_size,
                        _bounds(box_inv, np.linalg.norm(box_half, axis=1)), _bounds(cyl_inv, np.linalg.norm(cyl_size, axis=1)))
 
 

@@ -177,9 +177,8 @@ def _compiled_probe(
         kernel.chain_of(robot), kernel.as_f64(q), kernel.as_f64(target), rotation, kernel.settings_of(options),
         kernel.spheres_of(spheres) if contact_on else None, kernel.field_of(field) if contact_on else None,
         aware.numpy() if contact_on else None)
-    like = dict(dtype=q.dtype)
-    return Probe(torch.from_numpy(residual).to(**like), torch.from_numpy(converged), torch.from_numpy(contact).to(**like),
-                 torch.from_numpy(stepped).to(**like))
+    return Probe(torch.from_numpy(residual).to(q.dtype), torch.from_numpy(converged), torch.from_numpy(contact).to(q.dtype),
+                 torch.from_numpy(stepped).to(q.dtype))
 
 
 @dataclass

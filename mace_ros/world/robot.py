@@ -227,6 +227,11 @@ class RobotModel:
                 anchors[link] = (ancestor, offset.numpy())
         return anchors
 
+    @property
+    def frames(self) -> list[tuple[torch.Tensor, torch.Tensor | None, int]]:
+        """(static offset, unit joint axis or None if fixed, joint index or -1) per frame base→tip, as FK walks them."""
+        return self._frames
+
     def anchor(self, link: str) -> tuple[str, np.ndarray]:
         """(chain link, (4, 4) offset) of any link that moves with the arm; InvalidInputError for others."""
         if link not in self._anchors:
