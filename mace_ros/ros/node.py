@@ -57,7 +57,7 @@ from mace_ros.service.ik_service import (
     TuneJob,
     UnreachableTargetError,
 )
-from mace_ros.service.query import InvalidQueryError
+from mace_ros.service.query import IKQuery, InvalidQueryError
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, pin_threads, split_cpus
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
@@ -414,11 +414,15 @@ class IKServerNode(Node):
         coroutine again on each executor wake, which under load cost the solver as much interpreter
         time as it used itself; a blocked thread costs nothing. The scheduler answers every ticket by
         its deadline."""
+        query = self._query(target, n, timeout_s, received, **fields)
+        return self.service.submit_query(query).wait(query.budget.timeout_s + 10.0)
+
+    def _query(self, target: torch.Tensor, n: int, timeout_s: float, received: float, **fields) -> IKQuery:
+        """The typed request, the one validation; a bad one is a RequestError with the part's MoveIt code."""
         try:
-            query = self.service.query(target, n, timeout_s, received=received, **fields)
+            return self.service.query(target, n, timeout_s, received=received, **fields)
         except InvalidQueryError as error:
             raise RequestError(QUERY_ERROR_CODES.get(error.part, MoveItErrorCodes.FAILURE), str(error)) from None
-        return self.service.submit_query(query).wait(query.budget.timeout_s + 10.0)
 
     # ---- services ----------------------------------------------------------------------------
     def _position_ik(self, ik) -> dict[str, Any]:
@@ -466,7 +470,7 @@ class IKServerNode(Node):
         received = request_arrival()
         goals = request.ik_requests
         codes: list[MoveItErrorCodes | None] = [None] * len(goals)
-        waiting: list[tuple[int, Any, Any]] = []  # (goal, query, ticket)
+        waiting: list[tuple[int, IKQuery, Any]] = []  # (goal, query, its ticket)
         try:
             timeout = self._timeout(request.timeout)
             if len(goals) > MAX_BATCH_GOALS:
@@ -477,12 +481,10 @@ class IKServerNode(Node):
             for i, ik in enumerate(goals):
                 try:
                     fields = self._position_ik(ik)
-                    query = self.service.query(fields.pop("target"), 1, timeout, received=received, rows=BATCH_GOAL_ROWS, **fields)
+                    query = self._query(fields.pop("target"), 1, timeout, received, rows=BATCH_GOAL_ROWS, **fields)
                     waiting.append((i, query, self.service.submit_query(query)))
                 except RequestError as error:
                     codes[i] = error_code(error.code, str(error))
-                except InvalidQueryError as error:
-                    codes[i] = error_code(QUERY_ERROR_CODES.get(error.part, MoveItErrorCodes.FAILURE), str(error))
                 except MaceError as error:
                     codes[i] = error_code(MoveItErrorCodes.FAILURE, str(error))
         solutions = [RobotState() for _ in goals]
