@@ -33,28 +33,25 @@ def _goals(scene, n: int) -> list[list[float]]:
     return [targets[k % len(targets)] for k in range(n)]
 
 
-def _peer_time(scene, goals: list[list[float]]) -> tuple[float, int]:
-    """Seconds the DLS peer takes to its first valid answer, summed over the goals, and how many it solved."""
-    torch.set_num_threads(1)
-    world = CollisionWorld(RobotModel.from_config())
-    try:
-        scene.install(world)
-        peer, oracle, g = DLSPeer(world), Oracle(scene.obstacles), torch.Generator().manual_seed(0)
-        total, solved = 0.0, 0
-        for goal in goals:
-            run = peer.solve(torch.tensor(goal), CALL_TIMEOUT_S, g, first_only=True)
-            if run.solutions and oracle.valid(run.solutions[0], goal):
-                solved += 1
-                total += run.first_s
-            else:
-                total += run.elapsed_s
-        return total, solved
-    finally:
-        world.close()
+def _peer_time(world: CollisionWorld, scene, goals: list[list[float]]) -> tuple[float, int]:
+    """Seconds the DLS peer takes to its first valid answer, summed over the goals, and how many it solved
+    (`world` holds the scene)."""
+    peer, oracle, g = DLSPeer(world), Oracle(scene.obstacles), torch.Generator().manual_seed(0)
+    total, solved = 0.0, 0
+    for goal in goals:
+        run = peer.solve(torch.tensor(goal), CALL_TIMEOUT_S, g, first_only=True)
+        if run.solutions and oracle.valid(run.solutions[0], goal):
+            solved += 1
+            total += run.first_s
+        else:
+            total += run.elapsed_s
+    return total, solved
 
 
 def run(report_dir: str = "bench/reports") -> dict:
     started = time.perf_counter()
+    torch.set_num_threads(1)  # the peer, in this process, as the solver process runs
+    world = CollisionWorld(RobotModel.from_config())  # the peer's
     server = ServerProcess(list(POSITION_ONLY))
     results: dict = {"machine": f"{platform.machine()}, {torch.__version__}", "rows": []}
     try:
@@ -62,6 +59,7 @@ def run(report_dir: str = "bench/reports") -> dict:
         try:
             for name in SCENES:
                 scene = load_scene(name)
+                scene.install(world)
                 client.clear()
                 client.apply(scene_objects(scene.obstacles))
                 oracle = Oracle(scene.obstacles)
@@ -80,7 +78,7 @@ def run(report_dir: str = "bench/reports") -> dict:
                         answer = client.compute_ik(goal, timeout=CALL_TIMEOUT_S)
                         single_valid += answer.error_code.val == 1 and bool(oracle.valid(arm_config(answer.solution.joint_state), goal))
                     single_s = (time.perf_counter() - start) * n / len(timed)
-                    peer_s, peer_valid = _peer_time(scene, timed)
+                    peer_s, peer_valid = _peer_time(world, scene, timed)
                     row = {"scene": name, "goals": n, "batch_s": batch_s, "batch_valid": batch_valid, "single_s": single_s,
                            "single_valid_share": single_valid / len(timed), "peer_s": peer_s * n / len(timed),
                            "peer_valid_share": peer_valid / len(timed)}
@@ -91,6 +89,7 @@ def run(report_dir: str = "bench/reports") -> dict:
             client.close()
     finally:
         server.stop()
+        world.close()
     return publish(report_dir, "batch", results, started, tables)
 
 
