@@ -44,3 +44,22 @@ def test_exact_checker_sees_self_collision_and_obstacles(world, robot, home):
     assert world.collides(folded).item() == bool(exact.collides(folded)[0])
     exact.set_obstacles(ObstacleSet.build(1, {"b": box("b", (0.1, 0.1, 0.1), (0.307, 0.0, 0.59))}))
     assert exact.collides(home)[0]
+
+
+def test_link_poses_equal_the_whole_trees_kinematics(robot):
+    """The meshes are placed by the chain's compiled kinematics and each link's fixed offset (the fingers
+    ride on the hand): the same poses as pytorch-kinematics' FK of the whole tree, fingers at their
+    configured opening, at random configurations and at the joint limits."""
+    import pytorch_kinematics as pk
+
+    checker = ExactChecker(robot)
+    q = torch.cat([robot.uniform(32, generator=torch.Generator().manual_seed(5)), torch.stack([robot.lower, robot.upper])]).double()
+    tree = pk.build_chain_from_urdf(robot.spec.urdf_path.read_bytes()).to(dtype=torch.float64)
+    names = tree.get_joint_parameter_names()
+    values = [q[:, robot.spec.joint_names.index(n)] if n in robot.spec.joint_names else
+              torch.full((len(q),), robot.spec.fixed_joints.get(n, 0.0), dtype=torch.float64) for n in names]
+    reference = tree.forward_kinematics(torch.stack(values, dim=1))
+    poses = checker.link_poses(q.numpy())
+    assert set(poses) == set(checker._links)
+    for name, pose in poses.items():
+        np.testing.assert_allclose(pose, reference[name].get_matrix().numpy(), atol=1e-5)  # a float32 chain's rounding

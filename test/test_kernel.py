@@ -130,3 +130,29 @@ def test_a_float32_robot_gets_float32_answers_close_to_its_reference():
     compiled = probe(robot, q, position_task(target, COMPILED), COMPILED, None, None, None)
     assert compiled.stepped.dtype == torch.float32
     torch.testing.assert_close(compiled.stepped, reference.stepped, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["random", "limits", "zeros"])
+def test_forward_kinematics_kernel_matches_torch(robot64, kind):
+    """Every frame's pose by the compiled loop equals the torch chain's, at random configurations and at
+    the degenerate ones (joint limits, the zero pose); link_poses and tip_pose take it on the CPU."""
+    from mace_ros.world import fk_kernel
+
+    generator = torch.Generator().manual_seed(3)
+    q = {"random": robot64.uniform(64, generator=generator), "limits": torch.stack([robot64.lower, robot64.upper]),
+         "zeros": torch.zeros(2, robot64.dof, dtype=torch.float64)}[kind]
+    reference: dict[str, torch.Tensor] = {}
+    tip, _ = robot64._forward(q, reference)
+    frames = fk_kernel.frame_poses(fk_kernel.chain_of(robot64), q.numpy())
+    for f, link in enumerate(robot64.chain_links):
+        np.testing.assert_allclose(frames[:, f], reference[link].numpy(), atol=TOL)
+    np.testing.assert_allclose(robot64.tip_pose(q).numpy(), tip.numpy(), atol=TOL)
+    for link, pose in robot64.link_poses(q).items():
+        np.testing.assert_allclose(pose.numpy(), reference[link].numpy(), atol=TOL)
+
+
+def test_forward_kinematics_keeps_gradients(robot64):
+    """A configuration that carries a gradient goes through the torch chain, so the gradient flows."""
+    q = robot64.uniform(4).requires_grad_(True)
+    robot64.tip_position(q).sum().backward()
+    assert q.grad is not None and torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0

@@ -14,28 +14,15 @@ outputs once, so the conversion is cheap, and the comparison with the reference 
 from __future__ import annotations
 
 import math
-import weakref
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numba
 import numpy as np
-import torch
+
+from mace_ros.world.fk_kernel import ChainArrays, as_f64, cached
 
 SMALL_ANGLE = 1e-4  # rotation.so3_log's regimes, repeated here as the kernel cannot call torch
 NEAR_PI = 0.1
-
-
-@dataclass(frozen=True)
-class ChainArrays:
-    """The serial chain base→tip: per frame a static offset, a unit axis (zeros when fixed) and the
-    joint it turns (-1 when fixed); and the joint limits."""
-
-    offsets: np.ndarray  # (F, 4, 4)
-    axes: np.ndarray  # (F, 3)
-    joint: np.ndarray  # (F,) int64
-    lower: np.ndarray  # (dof,)
-    upper: np.ndarray  # (dof,)
 
 
 @dataclass(frozen=True)
@@ -76,50 +63,17 @@ class StepSettings:
     rotation_scale: float
 
 
-def as_f64(t: torch.Tensor) -> np.ndarray:
-    """A CPU tensor as a contiguous float64 array (a view when it already is one)."""
-    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
-
-
-_built: dict[int, tuple[weakref.ref, object]] = {}
-
-
-def _cached(owner: object, build: Callable[[object], object]) -> object:
-    """`build(owner)`, kept while `owner` lives (robots, sphere models and fields are built once, read every step)."""
-    key = id(owner)
-    hit = _built.get(key)
-    if hit is not None and hit[0]() is owner:
-        return hit[1]
-    value = build(owner)
-    _built[key] = (weakref.ref(owner), value)
-    weakref.finalize(owner, _built.pop, key, None)
-    return value
-
-
-def chain_of(robot) -> ChainArrays:
-    return _cached(robot, chain_arrays)
-
-
 def spheres_of(spheres) -> SphereArrays:
-    return _cached(spheres, sphere_arrays)
+    return cached(spheres, sphere_arrays)
 
 
 def field_of(field) -> FieldArrays:
-    return _cached(field, field_arrays)
+    return cached(field, field_arrays)
 
 
 def settings_of(options) -> StepSettings:
     return StepSettings(options.position_tolerance, options.orientation_tolerance, options.damping, options.max_step,
                         options.clearance, options.max_null_step, options.rotation_scale)
-
-
-def chain_arrays(robot) -> ChainArrays:
-    """`RobotModel`'s frames as the kernel reads them."""
-    frames = robot.frames
-    offsets = np.stack([as_f64(offset) for offset, _, _ in frames])
-    axes = np.stack([as_f64(axis) if axis is not None else np.zeros(3) for _, axis, _ in frames])
-    joint = np.array([j for _, _, j in frames], dtype=np.int64)  # -1 for a fixed joint
-    return ChainArrays(offsets, axes, joint, as_f64(robot.lower), as_f64(robot.upper))
 
 
 def sphere_arrays(spheres) -> SphereArrays:

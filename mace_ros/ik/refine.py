@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 
 from mace_ros.ik import kernel
+from mace_ros.world.fk_kernel import as_f64, chain_of
 from mace_ros.world.robot import RobotModel
 from mace_ros.world.rotation import rotation_error
 from mace_ros.world.spheres import ObstacleField, RobotSpheres
@@ -172,9 +173,9 @@ def _compiled_probe(
     rows = len(q)
     contact_on = aware is not None and spheres is not None and field is not None and not field.empty
     target = task.target.expand(rows, 3)
-    rotation = None if task.rotation is None else kernel.as_f64(task.rotation.expand(rows, 3, 3))
+    rotation = None if task.rotation is None else as_f64(task.rotation.expand(rows, 3, 3))
     residual, converged, contact, stepped = kernel.probe_rows(
-        kernel.chain_of(robot), kernel.as_f64(q), kernel.as_f64(target), rotation, kernel.settings_of(options),
+        chain_of(robot), as_f64(q), as_f64(target), rotation, kernel.settings_of(options),
         kernel.spheres_of(spheres) if contact_on else None, kernel.field_of(field) if contact_on else None,
         aware.numpy() if contact_on else None)
     return Probe(torch.from_numpy(residual).to(q.dtype), torch.from_numpy(converged), torch.from_numpy(contact).to(q.dtype),

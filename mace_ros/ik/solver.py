@@ -279,6 +279,11 @@ class _Group:
             self.jobs = [job for job in self.jobs if job.result is None]
             return
         alive = [job.result is None for job in self.jobs]
+        if all(alive):  # the common case: only rows go, the slots stay
+            if not bool(rows.all()):
+                for name in ("q", "target", "iterations", "polished", "raw", "seed", "slot") + (("rotation",) if self.pose else ()):
+                    setattr(self, name, getattr(self, name)[rows])
+            return
         remap = torch.tensor([-1] * len(self.jobs), dtype=torch.long, device=rows.device)
         kept = [i for i, ok in enumerate(alive) if ok]
         if kept:

@@ -141,6 +141,7 @@ class ExactChecker:
         urdf_path = robot.spec.urdf_path
         self._chain = pk.build_chain_from_urdf(urdf_path.read_bytes()).to(dtype=torch.float64)
         self._chain_joints = self._chain.get_joint_parameter_names()
+        self._anchored = {link for link in robot.link_names if robot.has_anchor(link)}
         self._links: dict[str, list[_Part]] = {}
         for link in robot.urdf.robot.links:
             parts = []
@@ -170,15 +171,23 @@ class ExactChecker:
     def link_poses(self, configs: np.ndarray, extra: set[str] | frozenset[str] = frozenset()) -> dict[str, np.ndarray]:
         """(B, dof) → link name → (B, 4, 4) in the base frame, fixed joints at their configured values:
         every link with geometry, and the `extra` ones (links that hold an object but have no geometry)."""
-        values = dict(self.robot.spec.fixed_joints)
-        th = np.zeros((len(configs), len(self._chain_joints)))
-        for k, name in enumerate(self._chain_joints):
-            if name in self.robot.spec.joint_names:
-                th[:, k] = configs[:, self.robot.spec.joint_names.index(name)]
-            else:
-                th[:, k] = values.get(name, 0.0)
-        poses = self._chain.forward_kinematics(torch.from_numpy(th))
-        return {name: poses[name].get_matrix().numpy() for name in {*self._links, *extra}}
+        wanted = {*self._links, *extra}
+        chain = {link: pose.cpu().numpy() for link, pose in self.robot.link_poses(torch.from_numpy(configs).to(self.robot.device)).items()}
+        poses = {}
+        for name in wanted & self._anchored:  # the arm's links and those riding on them: the chain's poses, offset
+            link, offset = self.robot.anchor(name)
+            poses[name] = chain[link] @ offset
+        if wanted - self._anchored:  # links the arm does not move (above its base): the whole tree's FK
+            values = dict(self.robot.spec.fixed_joints)
+            th = np.zeros((len(configs), len(self._chain_joints)))
+            for k, name in enumerate(self._chain_joints):
+                if name in self.robot.spec.joint_names:
+                    th[:, k] = configs[:, self.robot.spec.joint_names.index(name)]
+                else:
+                    th[:, k] = values.get(name, 0.0)
+            tree = self._chain.forward_kinematics(torch.from_numpy(th))
+            poses.update({name: tree[name].get_matrix().numpy() for name in wanted - self._anchored})
+        return poses
 
     @classmethod
     def _closer(cls, a: _Part, b: _Part, threshold: float) -> bool:

@@ -19,6 +19,7 @@ import yourdfpy
 from pytorch_kinematics.urdf_parser_py.xml_reflection import core as _urdf_xml
 
 from mace_ros.errors import InvalidInputError
+from mace_ros.world import fk_kernel
 from mace_ros.paths import config_path
 
 DEFAULT_ROBOT_CONFIG = config_path("panda.yaml")
@@ -232,6 +233,9 @@ class RobotModel:
         """(static offset, unit joint axis or None if fixed, joint index or -1) per frame base→tip, as FK walks them."""
         return self._frames
 
+    def has_anchor(self, link: str) -> bool:
+        return link in self._anchors
+
     def anchor(self, link: str) -> tuple[str, np.ndarray]:
         """(chain link, (4, 4) offset) of any link that moves with the arm; InvalidInputError for others."""
         if link not in self._anchors:
@@ -297,8 +301,18 @@ class RobotModel:
                 links[link] = transform
         return transform, joints
 
+    def _compiled_frames(self, q: torch.Tensor) -> torch.Tensor | None:
+        """(B, F, 4, 4) every frame's pose by the compiled loop, in q's dtype; None where the torch
+        path must run (another device, or a gradient to carry)."""
+        if q.device.type != "cpu" or (q.requires_grad and torch.is_grad_enabled()):
+            return None
+        return torch.from_numpy(fk_kernel.frame_poses(fk_kernel.chain_of(self), fk_kernel.as_f64(q))).to(q.dtype)
+
     def link_poses(self, q: torch.Tensor) -> dict[str, torch.Tensor]:
         """(B, dof) → link name → (B, 4, 4) for every link of the base→tip chain."""
+        frames = self._compiled_frames(q)
+        if frames is not None:
+            return {link: frames[:, f] for f, link in enumerate(self.chain_links)}
         links: dict[str, torch.Tensor] = {}
         self._forward(q, links)
         return links
@@ -325,11 +339,13 @@ class RobotModel:
 
     def tip_position(self, q: torch.Tensor) -> torch.Tensor:
         """(B, dof) → (B, 3) tip position in the base frame."""
-        return self._forward(self.as_batch(q))[0][:, :3, 3]
+        return self.tip_pose(q)[:, :3, 3]
 
     def tip_pose(self, q: torch.Tensor) -> torch.Tensor:
         """(B, dof) → (B, 4, 4) tip transforms in the base frame (rotation and position)."""
-        return self._forward(self.as_batch(q))[0]
+        q = self.as_batch(q)
+        frames = self._compiled_frames(q)
+        return frames[:, -1] if frames is not None else self._forward(q)[0]
 
     def position_jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, dof) → (tip positions (B, 3), positional Jacobians (B, 3, dof)): column j = z_j x (p_tip - p_j)."""
