@@ -91,10 +91,22 @@ class SolveResult:
     orientation_errors: torch.Tensor | None = None  # (k,) rad; None for a position-only request
     requested: int = 1  # solutions asked for
     stopped: str = ""  # why the search ended: "enough", "deadline", "overloaded" or the failure's cause
+    model: str = "prior"  # what drew the candidates: "prior", "tuned posterior" or a scene model's label
 
     @property
     def ok(self) -> bool:
         return self.status is Status.SUCCESS
+
+
+@dataclass(frozen=True)
+class SceneModel:
+    """A prior fine-tuned for one scene version (`mace/scene_tuner.py`): it serves requests of that
+    version only, position or full-pose ones as it was tuned."""
+
+    model: AutoregressiveGMM
+    scene_version: int
+    full_pose: bool
+    label: str  # what answers say served them
 
 
 @dataclass(frozen=True)
@@ -118,7 +130,7 @@ class _Job:
     """The solver's working state for one request of a batch."""
 
     def __init__(self, request: SolveRequest, prior: AutoregressiveGMM, pose_prior: AutoregressiveGMM | None,
-                 options: SolveOptions, start: float, scene_version: int):
+                 options: SolveOptions, start: float, scene_version: int, scene_model: "SceneModel | None" = None):
         self.request = request
         self.target = request.target
         self.rotation = request.rotation  # (3, 3) for a full-pose request
@@ -132,8 +144,14 @@ class _Job:
         self.sampler = request.model
         # The prior that draws (or backs up) this request's candidates, and its condition vector.
         self.prior = pose_prior if self.rotation is not None and pose_prior is not None else prior
-        self.condition = self.prior.condition(self.target, self.rotation)[0]
         self.backup = TargetConditioned(self.prior, self.target, self.rotation) if request.model is not None else None
+        # A scene model draws most candidates, the prior the rest (`fallback_fraction`): one batched pass each.
+        self.fallback: AutoregressiveGMM | None = None
+        self.model = "tuned posterior" if request.model is not None else "prior"
+        if request.model is None and scene_model is not None:
+            self.prior, self.fallback = scene_model.model, self.prior
+            self.model = scene_model.label
+        self.condition = self.prior.condition(self.target, self.rotation)[0]
         # One answer wanted: a quarter of the draws and half the rows, so the first round (and the first
         # answer) comes sooner; in-process, 30 goals a scene: as many solved, medians 1-4 ms lower than half the draws.
         self.batch, self.top_k = (options.batch_size, options.refine_top_k) if self.n > 1 else (
@@ -188,7 +206,7 @@ class _Job:
         angles = torch.tensor([self.angles[i] for i in order]) if self.rotation is not None else None
         self.result = SolveResult(status, message, q, torch.tensor([self.errors[i] for i in order]),
                                   time.monotonic() - self.start, self.time_to_first, self.stats, self.scene_version, angles,
-                                  self.n, stopped)
+                                  self.n, stopped, self.model)
         return self.result
 
     def conclude(self, dof: int, device: torch.device) -> SolveResult:
@@ -321,6 +339,11 @@ class BatchSolver:
         self.costs = costs or StageCosts.defaults()  # what each stage, and a request's solve, takes here: measured as it runs
         self._jobs: list[tuple[_Job, Callable[[SolveResult], None] | None]] = []
         self._groups: dict[tuple, _Group] = {}
+        self.scene_models: dict[bool, SceneModel] = {}  # by full_pose
+
+    def set_scene_model(self, scene_model: SceneModel) -> None:
+        """Serve the requests of its scene version (and kind) from it, from the next admitted on."""
+        self.scene_models[scene_model.full_pose] = scene_model
 
     @property
     def active(self) -> int:
@@ -337,7 +360,10 @@ class BatchSolver:
                           seed_q=request.seed_q.to(**to) if request.seed_q is not None else None,
                           rotation=request.rotation.to(**to) if request.rotation is not None else None)
         scene, now = self.world.scene, time.monotonic()
-        job = _Job(request, self.prior, self.pose_prior, self.options, now, scene.version)
+        scene_model = self.scene_models.get(request.rotation is not None)
+        if scene_model is not None and (scene_model.scene_version != scene.version or not request.avoid_collisions):
+            scene_model = None  # made for another scene (or a request that ignores the scene)
+        job = _Job(request, self.prior, self.pose_prior, self.options, now, scene.version, scene_model)
         spec = robot.spec
         reach = (job.target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()
         inside = scene.obstacle_containing(tuple(job.target.tolist())) if request.avoid_collisions else None
@@ -454,17 +480,25 @@ class BatchSolver:
         total = self.costs.draw_size(DRAW_SHARE * soonest, sum(picks for _, _, picks in needy), batches)
         sizes = {id(j): max(picks, total * j.batch // batches) for _, j, picks in needy}
         drawn: dict[int, torch.Tensor] = {}
-        by_prior: dict[int, list[_Job]] = {}
+        by_model: dict[int, tuple[AutoregressiveGMM, list[tuple[_Job, int]]]] = {}  # model -> (model, [(request, draws)])
+        shares: dict[int, list[AutoregressiveGMM]] = {}  # per request: the models it draws from, in order
         for _, job, _ in needy:
             if job.sampler is None:
-                by_prior.setdefault(id(job.prior), []).append(job)
+                n_fallback = round(sizes[id(job)] * self.options.fallback_fraction) if job.fallback is not None else 0
+                split = [(m, n) for m, n in ((job.prior, sizes[id(job)] - n_fallback), (job.fallback, n_fallback)) if n > 0]
+                shares[id(job)] = [m for m, _ in split]
+                for model, n in split:
+                    by_model.setdefault(id(model), (model, []))[1].append((job, n))
         started, sampled = time.monotonic(), 0
-        for plain in by_prior.values():  # a prior batches over targets: one pass for every request it serves
-            batch = max(sizes[id(j)] for j in plain)
-            sampled += batch * len(plain)
-            samples = plain[0].prior.sample(torch.stack([j.condition for j in plain]), batch, generator=self.generator)
-            for job, q in zip(plain, samples):
-                drawn[id(job)] = q[: sizes[id(job)]]
+        parts: dict[tuple[int, int], torch.Tensor] = {}
+        for key, (model, wants) in by_model.items():  # a model batches over targets: one pass for every request it serves
+            batch = max(n for _, n in wants)
+            sampled += batch * len(wants)
+            samples = model.sample(torch.stack([job.condition for job, _ in wants]), batch, generator=self.generator)
+            for (job, n), q in zip(wants, samples):
+                parts[(id(job), key)] = q[:n]
+        for job_id, models in shares.items():
+            drawn[job_id] = torch.cat([parts[(job_id, id(m))] for m in models])
         for _, job, _ in needy:
             if job.sampler is not None:
                 n_backup = round(sizes[id(job)] * self.options.fallback_fraction)

@@ -29,7 +29,9 @@ from mace_ros.ik.score import SCORES, TargetConditioned, tuning_score
 from mace_ros.ik.solver import BatchSolver, SolveOptions, SolveRequest, SolveResult
 from mace_ros.mace import MaceTuner, Progress, TunerConfig
 from mace_ros.prior.model import AutoregressiveGMM
+from mace_ros.mace.scene_tuner import Region, SceneProgress
 from mace_ros.service.query import IKQuery, make_query
+from mace_ros.service.scene_models import SceneModels, SceneTuneOutcome, SceneTuningConfig
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
 from mace_ros.service.solver_process import SolverProcess
 from mace_ros.world.collision import CollisionWorld, Edit
@@ -66,6 +68,7 @@ class ServiceConfig:
     tuning_score: str = "refined"
     # Pose-conditioned posteriors move far on a step that suits position ones: tunes for a full pose use this rate.
     pose_learning_rate: float = 1e-4
+    scene_tuning: SceneTuningConfig = SceneTuningConfig()
 
     def validate(self) -> None:
         checks = [
@@ -80,12 +83,14 @@ class ServiceConfig:
             (self.default_time_budget_s > 0, "mace.default_time_budget must be > 0"),
             (0 <= self.default_target_success_rate <= 1, "mace.default_target_success_rate must be in [0, 1]"),
             (self.pose_learning_rate > 0, "mace.pose_learning_rate must be > 0"),
+            (self.scene_tuning.budget_s >= 0 and self.scene_tuning.settle_s >= 0, "scene_tuning budget and settle time must be >= 0"),
         ]
         for ok, message in checks:
             if not ok:
                 raise InvalidInputError(message)
         self.solve.validate()
         self.tuner.validate()
+        self.scene_tuning.tuner.validate()
 
 
 @dataclass(frozen=True)
@@ -122,21 +127,32 @@ class TuneSummary:
     cached: bool  # False when cancelled or when the scene changed while tuning
 
 
+@dataclass(frozen=True)
+class SceneTuneGoal:
+    """What a ~/tune_scene job asks: its targets' region (None: the default region), the kind, the time."""
+
+    region: Region | None
+    full_pose: bool
+    time_budget_s: float
+
+
 @dataclass(eq=False)
 class TuneJob:
-    """A tuning request. `on_progress` and `on_done` are dropped once it is done, so a finished job
-    holds no closure that could hold it (or a model) in a reference cycle."""
+    """A tuning request: for one target (`target`, `config`) or, with `scene`, for the scene model.
+    `on_progress` and `on_done` are dropped once it is done, so a finished job holds no closure that
+    could hold it (or a model) in a reference cycle."""
 
-    target: torch.Tensor
-    config: TunerConfig
+    target: torch.Tensor | None
+    config: TunerConfig | None
     source: str  # "action" or "goal"
     rotation: torch.Tensor | None = None  # (3, 3): tune for the full pose
-    on_progress: Callable[[Progress], None] | None = None
+    scene: SceneTuneGoal | None = None
+    on_progress: Callable[[Progress], None] | Callable[[SceneProgress], None] | None = None
     on_done: Callable[["TuneJob"], None] | None = None
     on_start: Callable[["TuneJob"], None] | None = None  # from the tuning thread, as the job starts running
     scene_version: int = -1
     state: JobState = JobState.QUEUED
-    result: TuneSummary | None = None
+    result: TuneSummary | SceneTuneOutcome | None = None
     error: str = ""
     _tuner: MaceTuner | None = None
     _cancel: threading.Event = field(default_factory=threading.Event)
@@ -199,6 +215,9 @@ class IKService:
         self._solver = solver_process or BatchSolver(world, prior, config.solve, pose_prior=pose_prior)
         self._edit_lock = threading.Lock()  # a scene change and its forwarding to the solver process, as one
         self._tuning_checker = world.exact_checker()  # the tuner's exact checks never wait for the solver's
+        self.scene_models = SceneModels(world, prior, pose_prior, self._solver.set_scene_model, config.solve.refine_options(),
+                                        self._tuning_checker, config.scene_tuning)
+        self._background_stop = threading.Event()  # set when background scene tuning must give way
         self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
         self.scheduler = DeadlineScheduler(self._step, self._expired, max_batch=config.max_batch,
                                            on_submit=solver_process.wake if solver_process is not None else None)
@@ -235,10 +254,15 @@ class IKService:
         if not edits:
             return self.world.version
         with self._edit_lock:
+            before, held = self.world.obstacles(), set(self.world.attached())
             version = self.world.apply(edits)  # validated here: the solver process gets edits that apply
             if self._process is not None:
                 self._process.apply(edits)
-        self._scene_changed(version)
+            after = self.world.obstacles()
+            changed = {i for i in set(before) | set(after) if before.get(i) is not after.get(i)}
+            # Small: one object added or moved, nothing removed, attached or detached.
+            small = len(changed) <= 1 and set(before) <= set(after) and held == set(self.world.attached())
+        self._scene_changed(version, small)
         return version
 
     def clear(self) -> int:
@@ -246,16 +270,19 @@ class IKService:
             version = self.world.clear()
             if self._process is not None:
                 self._process.clear()
-        self._scene_changed(version)
+        self._scene_changed(version, small=False)
         return version
 
-    def _scene_changed(self, version: int) -> None:
+    def _scene_changed(self, version: int, small: bool) -> None:
+        self.scene_models.scene_changed(small)
+        self._background_stop.set()
         with self._cache_lock:
             for key in [k for k, v in self._cache.items() if v.scene_version != version]:
                 del self._cache[key]
         for listener in self.scene_listeners:
             listener(version)
         with self._jobs_cv:
+            self._jobs_cv.notify_all()  # the tuning thread re-reads when background tuning is due
             goal = self._latest_goal
             retune = goal is not None and goal.state is not JobState.QUEUED and not goal.cancel_requested
         if retune:
@@ -315,11 +342,14 @@ class IKService:
         for ticket in arrived:
             q: IKQuery = ticket.payload
             post = self.posterior_for(q.target, rotation=q.rotation) if q.use_tuned and q.avoid_collisions else None
-            source = f"tuned posterior (scene {post.scene_version})" if post is not None else "prior"
+            source = f"tuned posterior (scene {post.scene_version})" if post is not None else ""
+            if q.avoid_collisions:
+                self.scene_models.record(q.target, q.rotation)
             request = SolveRequest(q.target, q.budget.deadline, q.n_solutions, q.seed_q, post.model if post is not None else None,
                                    q.avoid_collisions, q.raw_check, q.rotation, q.position_tolerance, q.orientation_tolerance, q.rows)
             try:
-                self._solver.admit(request, on_done=lambda result, t=ticket, src=source: t.finish(Answer(result, src, result.scene_version)))
+                self._solver.admit(request, on_done=lambda result, t=ticket, src=source: t.finish(Answer(result, src or result.model,
+                                                                                                 result.scene_version)))
             except Exception as error:  # a bug must cost this answer, not the worker
                 log.exception("admitting a request failed")
                 ticket.finish(Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}"))
@@ -366,7 +396,8 @@ class IKService:
 
     def submit(self, job: TuneJob) -> TuneJob:
         """Queue a job; TuneQueueFullError when it would wait and `tune_queue_size` action jobs already do."""
-        job.target = self.check_reachable(job.target)
+        if job.scene is None:
+            job.target = self.check_reachable(job.target)
         with self._jobs_cv:
             queued = list(self._queue)
             if self._current is None and queued:
@@ -398,6 +429,7 @@ class IKService:
             raise InvalidInputError("the service is shutting down")
         job.state = JobState.QUEUED
         self._queue.append(job)
+        self._background_stop.set()
         self._jobs_cv.notify_all()
 
     def cancel(self, job: TuneJob) -> None:
@@ -442,24 +474,61 @@ class IKService:
         while True:
             with self._jobs_cv:
                 while not self._queue and not self._closed:
-                    self._jobs_cv.wait()
+                    due = self.scene_models.background_wait()
+                    if due == 0:
+                        break
+                    self._jobs_cv.wait(due)  # a scene edit may make it due: it notifies
                 if self._closed:
                     return
-                job = self._queue.popleft()
-                job.state = JobState.RUNNING
-                job.scene_version = self.world.version
-                self._current = job
+                if not self._queue:
+                    self._background_stop.clear()
+                    job = None
+                else:
+                    job = self._queue.popleft()
+                    job.state = JobState.RUNNING
+                    job.scene_version = self.world.version
+                    self._current = job
+            if job is None:
+                self._background_tuning()
+                continue
             on_start, job.on_start = job.on_start, None
             try:
                 if on_start is not None:
                     on_start(job)
-                self._tune(job)
+                self._tune_scene(job) if job.scene is not None else self._tune(job)
             except Exception as error:  # a failed job must never take the worker down
                 log.exception("tune job failed")
                 job.error = f"{type(error).__name__}: {error}"
             with self._jobs_cv:
                 self._current = None
             self._finish(job)
+
+    def _pause_for_requests(self, stop: threading.Event, ends: float) -> Callable[[], None]:
+        """Tuning yields to requests (between iterations, Adam steps and the scores' chunks), but not past
+        its end (a load that never pauses would hold its result back for ever)."""
+
+        def pause() -> None:
+            self.scheduler.wait_idle(stop, timeout=None if math.isinf(ends) else max(0.0, ends - time.monotonic()))
+
+        return pause
+
+    def _background_tuning(self) -> None:
+        """One slice of the scene model's tuning; it gives way to a queued job, a scene edit or shutdown."""
+        stop = self._background_stop
+        try:
+            self.scene_models.background(self._pause_for_requests(stop, time.monotonic() + self.config.scene_tuning.slice_s),
+                                         stop.is_set)
+        except Exception:  # background work must never take the worker down; the next slice tries again
+            log.exception("background scene tuning failed")
+            time.sleep(self.config.scene_tuning.slice_s)
+
+    def _tune_scene(self, job: TuneJob) -> None:
+        """A ~/tune_scene job: the scene model of its kind, tuned for its budget in five parts (feedback
+        and a publish after each)."""
+        goal, stop = job.scene, job._cancel
+        pause = self._pause_for_requests(stop, time.monotonic() + goal.time_budget_s)
+        job.result = self.scene_models.tune(goal.full_pose, goal.time_budget_s, goal.region, pause, stop.is_set,
+                                            job.on_progress, slices=5)
 
     def _tune(self, job: TuneJob) -> None:
         pose = job.rotation is not None
@@ -469,14 +538,8 @@ class IKService:
             if job.cancel_requested:
                 tuner.cancel()
         model = TargetConditioned(self.pose_prior if pose and self.pose_prior is not None else self.prior, job.target, job.rotation)
-        stop = job._cancel
         budget = job.config.time_budget_s
-        ends = time.monotonic() + budget if budget > 0 else math.inf
-
-        def pause() -> None:
-            """Tuning yields to requests: between iterations, Adam steps and the refined score's chunks;
-            but not past its budget (a load that never pauses would hold its result back for ever)."""
-            self.scheduler.wait_idle(stop, timeout=None if math.isinf(ends) else max(0.0, ends - time.monotonic()))
+        pause = self._pause_for_requests(job._cancel, time.monotonic() + budget if budget > 0 else math.inf)
 
         # Small chunks: between two pauses the tuner holds the interpreter for one chunk's refinement.
         # The refined score refines as the solver does (`refine.advance`), to the server's tolerances.
@@ -492,6 +555,7 @@ class IKService:
                                  result.reached_target, result.cancelled, cached)
 
     def shutdown(self) -> None:
+        self._background_stop.set()
         with self._jobs_cv:
             self._closed = True
             pending = list(self._queue)

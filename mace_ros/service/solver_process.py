@@ -29,7 +29,7 @@ import torch
 
 from mace_ros.errors import MaceError
 from mace_ros.ik.budget import StageCosts
-from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult
+from mace_ros.ik.solver import SceneModel, SolveOptions, SolveRequest, SolveResult
 
 log = logging.getLogger(__name__)
 
@@ -199,6 +199,10 @@ class SolverProcess:
     def set_padding(self, padding: float) -> None:
         self._forward("padding", padding)
 
+    def set_scene_model(self, scene_model: SceneModel) -> None:
+        """Serve its scene version's requests from it (sent once: the weights travel with it)."""
+        self._forward("scene_model", scene_model)
+
     def close(self) -> None:
         try:
             self._send("close")
@@ -320,6 +324,9 @@ def _serve(conn, spec: EngineSpec) -> None:
                     world.scene.prepare()
                 elif kind == "padding":
                     world.set_padding(args[0])
+                elif kind == "scene_model":
+                    args[0].model.set_precision(spec.precision).set_compiled(compiled)
+                    solver.set_scene_model(args[0])
                 elif kind == "options":
                     solver.options = args[0]
                 elif kind == "close":

@@ -1,0 +1,195 @@
+"""Scene models: the prior fine-tuned for the scene in force (`mace/scene_tuner.py`), kept while the
+scene stays, warm-started across a small change and published to the solver.
+
+Why here: the service knows when the scene changes and what requests ask; the tuner knows neither.
+A model is published only when it makes at least as many of its validation targets' raw samples
+into valid answers as the prior does, so a scene model never serves worse starting points than the
+prior it replaces, within the validation's noise (the solver still draws a share from the prior).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from mace_ros.ik.refine import RefineOptions
+from mace_ros.ik.solver import SceneModel
+from mace_ros.mace.scene_tuner import (NEAR_OBSTACLES, Region, SceneProgress, SceneTuneConfig, SceneTuner, SceneTuneRun,
+                                       Targets, mixed_targets, region_around, region_targets)
+from mace_ros.prior.model import AutoregressiveGMM
+from mace_ros.world.collision import CollisionWorld, Scene
+from mace_ros.world.exact import ExactChecker
+
+RECENT_KEPT = 256  # recent requests' targets the background run trains near
+
+
+@dataclass(frozen=True)
+class SceneTuningConfig:
+    enabled: bool = True  # tune each scene that stays, in the background
+    budget_s: float = 120.0  # background tuning per scene version
+    settle_s: float = 3.0  # how long a scene must stay unchanged before background tuning starts
+    slice_s: float = 2.0  # tuning between two publishes (and two looks at the tune queue)
+    # How much lower than the prior's a model's validation success may be and the model still serve;
+    # None: two standard errors of the difference (the validation set is small, its figures noisy).
+    publish_tolerance: float | None = None
+    tuner: SceneTuneConfig = SceneTuneConfig()
+
+
+@dataclass(frozen=True)
+class SceneTuneOutcome:
+    """What one call of `SceneModels.tune` did: validation success before and after, on its own targets."""
+
+    success_before: float
+    success_after: float
+    iterations: int
+    elapsed_s: float
+    scene_version: int
+    published: bool
+
+
+class SceneModels:
+    """The scene models of the scene in force, one per kind (position, full pose)."""
+
+    def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, pose_prior: AutoregressiveGMM | None,
+                 publish: Callable[[SceneModel], None], refine_options: RefineOptions, checker: ExactChecker,
+                 config: SceneTuningConfig = SceneTuningConfig()):
+        self.world, self.robot = world, world.robot
+        self._priors = {False: prior, True: pose_prior or prior}
+        self._publish, self._checker = publish, checker
+        self.config = config
+        self.tuner = SceneTuner(self.robot, refine_options, config.tuner)
+        self._lock = threading.Lock()
+        self._published = threading.Condition(self._lock)
+        self._runs: dict[bool, SceneTuneRun] = {}  # for the scene in force
+        self._warm: dict[bool, AutoregressiveGMM] = {}  # the last scene's models, to start from after a small change
+        self._warm_label: dict[bool, str] = {}
+        self._served: dict[bool, SceneModel] = {}
+        self._recent: deque[Targets] = deque(maxlen=RECENT_KEPT)
+        self._changed_at = time.monotonic()
+        self._background_s = 0.0  # spent on the scene in force
+
+    # ---- what the service tells it -----------------------------------------------------------
+    def record(self, target: torch.Tensor, rotation: torch.Tensor | None) -> None:
+        """A request's target in the scene in force (background tuning trains near it)."""
+        self._recent.append(Targets(target.reshape(1, 3).cpu(), None if rotation is None else rotation.reshape(1, 3, 3).cpu()))
+
+    def scene_changed(self, small: bool) -> None:
+        """A new scene version: after a small change (an object added or moved) the next run starts from
+        the last scene model, otherwise from the prior; the old models stop serving (the solver serves a
+        model only in its own version)."""
+        with self._lock:
+            self._warm = {kind: run.model for kind, run in self._runs.items()} if small else {}
+            self._warm_label = {kind: f"scene model (scene {run.scene.version})" for kind, run in self._runs.items()} if small else {}
+            self._runs, self._served = {}, {}
+            if not small:
+                self._recent.clear()
+            self._changed_at = time.monotonic()
+            self._background_s = 0.0
+
+    # ---- what it says ------------------------------------------------------------------------
+    def served(self, full_pose: bool) -> SceneModel | None:
+        return self._served.get(full_pose)
+
+    def wait_served(self, full_pose: bool, timeout: float) -> SceneModel | None:
+        """The scene model serving the scene in force, waiting up to `timeout` s for one."""
+        with self._published:
+            self._published.wait_for(lambda: full_pose in self._served, timeout)
+            return self._served.get(full_pose)
+
+    def starts_from(self, full_pose: bool) -> str:
+        """What the next run for the scene in force starts from: the prior or the last scene's model."""
+        with self._lock:
+            run = self._runs.get(full_pose)
+            warm = run.start_label if run is not None else self._warm_label.get(full_pose)
+        return warm or "prior"
+
+    def background_wait(self) -> float | None:
+        """Seconds until background tuning is due (0: now); None when it is not (off, spent, no obstacles)."""
+        cfg = self.config
+        if not cfg.enabled or self._background_s >= cfg.budget_s or not self.world.scene.obstacles:
+            return None
+        return max(0.0, self._changed_at + cfg.settle_s - time.monotonic())
+
+    # ---- tuning (the service's tuning thread) ------------------------------------------------
+    def background(self, pause: Callable[[], None], stop: Callable[[], bool]) -> None:
+        """One slice of background tuning on the default region, near the recent requests' targets."""
+        started = time.monotonic()
+        self.tune(False, min(self.config.slice_s, self.config.budget_s - self._background_s), None, pause, stop)
+        self._background_s += time.monotonic() - started
+
+    def tune(self, full_pose: bool, seconds: float, region: Region | None, pause: Callable[[], None], stop: Callable[[], bool],
+             on_progress: Callable[[SceneProgress], None] | None = None, slices: int = 1) -> SceneTuneOutcome:
+        """Tune the scene model of `full_pose`'s kind for `seconds` on `region`'s targets (None: the
+        default region near the obstacles, and near recent requests), in `slices` parts, publishing
+        after each part that validates. Success before and after are on validation targets of that
+        region, drawn once and never trained on."""
+        scene = self.world.scene
+        default = region is None
+        region = region or region_around(scene)
+        near = NEAR_OBSTACLES if default else None
+        if region is None:  # no obstacles: nothing in the scene to learn
+            return SceneTuneOutcome(0.0, 0.0, 0, 0.0, scene.version, False)
+        cfg = self.tuner.config
+        validation = region_targets(self.robot, scene, region, cfg.validation_targets, full_pose,
+                                    torch.Generator().manual_seed(cfg.seed + 7919 * scene.version + 1), near)
+        run = self._run(full_pose, scene)
+        base = self._priors[full_pose]
+        check = self._verify(scene)
+        seed = cfg.seed + scene.version
+
+        def success(model: AutoregressiveGMM) -> float:
+            return self.tuner.raw_success(model, validation, scene, check, pause, torch.Generator().manual_seed(seed))
+
+        served = self._served.get(full_pose)
+        before = success(served.model if served is not None else base)
+        prior_success = before if served is None else success(base)
+        draw = mixed_targets(self.robot, scene, region, near, full_pose, list(self._recent) if default else [],
+                             cfg.recent_share if default else 0.0)
+        started, iterations, after, published = time.monotonic(), 0, before, False
+        changed = lambda: stop() or self.world.version != scene.version  # noqa: E731 (read between iterations)
+        for part in range(max(1, slices)):
+            left = seconds - (time.monotonic() - started)
+            if left <= 0 or changed():
+                break
+            iterations += self.tuner.tune(run, left / (max(1, slices) - part), draw, check, pause, on_progress, changed)
+            if changed():
+                break
+            model = self.tuner.frozen(run)
+            after = success(model)
+            if after >= prior_success - self._tolerance(prior_success, after):
+                self._serve(SceneModel(model, scene.version, full_pose,
+                                       f"scene model (scene {scene.version}, {run.iterations} iterations, {run.tuned_s:.0f} s)"))
+                published = True
+        return SceneTuneOutcome(before, after, iterations, time.monotonic() - started, scene.version, published)
+
+    def _tolerance(self, a: float, b: float) -> float:
+        if self.config.publish_tolerance is not None:
+            return self.config.publish_tolerance
+        n = self.tuner.config.validation_targets * self.tuner.config.validation_samples
+        return 2.0 * math.sqrt((a * (1 - a) + b * (1 - b)) / n)
+
+    def _run(self, full_pose: bool, scene: Scene) -> SceneTuneRun:
+        with self._lock:
+            run = self._runs.get(full_pose)
+            if run is None or run.scene.version != scene.version:
+                start = self._warm.get(full_pose, self._priors[full_pose])
+                run = self._runs[full_pose] = self.tuner.start(start, self._priors[full_pose], scene, full_pose)
+                run.start_label = self._warm_label.get(full_pose, "prior")
+            return run
+
+    def _serve(self, scene_model: SceneModel) -> None:
+        with self._lock:
+            if scene_model.scene_version != self.world.version:
+                return
+            self._served[scene_model.full_pose] = scene_model
+            self._publish(scene_model)  # under the lock: a scene change cannot slip between the check and the solver's copy
+            self._published.notify_all()
+
+    def _verify(self, scene: Scene) -> Callable[[torch.Tensor], object]:
+        return lambda q: self.world.verify(q, True, scene, self._checker)

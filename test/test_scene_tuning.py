@@ -1,0 +1,113 @@
+"""Scene tuning (MACE over a scene) without ROS: the scene model raises the share of raw samples that
+refine into valid answers on targets it never trained on (judged by the independent oracle); it serves
+requests of its own scene version only; after a small change the next run starts from it, after a
+large one from the prior."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mace_ros.bench.oracle import Oracle
+from mace_ros.bench.scenes import load_scene
+from mace_ros.ik.refine import refine
+from mace_ros.ik.solver import SolveOptions
+from mace_ros.mace.scene_tuner import Region, SceneTuneConfig, SceneTuner, mixed_targets
+from mace_ros.service.ik_service import IKService, JobState, SceneTuneGoal, ServiceConfig, TuneJob
+from mace_ros.service.scene_models import SceneTuningConfig
+from mace_ros.world.collision import AddObject, MoveObject
+from mace_ros.world.shapes import Pose, box
+
+pytestmark = pytest.mark.unit
+
+ITERATIONS = 40  # work, not time: the same on any machine
+
+
+def oracle_share(model, scene_def, world, robot, k: int = 8) -> float:
+    """Share of `model`'s raw samples for the scene's certified goals that refine (as the solver does)
+    into answers the oracle accepts."""
+    oracle = Oracle(scene_def.obstacles)
+    scene = world.scene
+    targets = scene_def.targets
+    with torch.no_grad():
+        samples = model.sample(model.condition(targets), k, generator=torch.Generator().manual_seed(3)).reshape(-1, robot.dof)
+    goals = targets.repeat_interleave(k, dim=0)
+    done = refine(robot, samples, goals, SolveOptions().refine_options(), scene.spheres, scene.field)
+    valid = [bool(oracle.valid(q.double().numpy(), g.double().numpy())) for q, g in zip(done.q, goals)]
+    return float(np.mean(valid))
+
+
+def test_scene_model_raises_valid_raw_samples_on_unseen_targets(robot, world, prior):
+    """Trained on random targets of the slot's region (never the certified goals), the scene model's
+    raw samples for the certified goals refine into oracle-valid answers more often than the prior's."""
+    scene_def = load_scene("slot")
+    scene_def.install(world)
+    scene = world.scene
+    tuner = SceneTuner(robot, SolveOptions().refine_options(), SceneTuneConfig())
+    run = tuner.start(prior, prior, scene, full_pose=False)
+    checker = world.exact_checker()
+    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, False, [], 0.0)
+    tuner.tune(run, float("inf"), draw, lambda q: world.verify(q, True, scene, checker), stop=lambda: run.iterations >= ITERATIONS)
+    assert run.iterations == ITERATIONS
+    before, after = oracle_share(prior, scene_def, world, robot), oracle_share(tuner.frozen(run), scene_def, world, robot)
+    assert after > before + 0.05, (before, after)
+
+
+@pytest.fixture
+def service(world, prior):
+    # Tuned only when asked, and every model served: the test is about which version a model serves.
+    config = ServiceConfig(scene_tuning=SceneTuningConfig(enabled=False, publish_tolerance=1.0))
+    service = IKService(world, prior, config)
+    yield service
+    service.shutdown()
+
+
+def tune_scene(service: IKService, seconds: float, region: Region | None = None) -> TuneJob:
+    job = service.submit(TuneJob(None, None, "action", scene=SceneTuneGoal(region, False, seconds)))
+    assert job.wait(seconds + 60)
+    assert job.state is JobState.DONE and not job.error, job.error
+    return job
+
+
+def test_scene_model_serves_its_scene_version_only(service, robot):
+    """After a tune the requests of that scene version are served by the scene model (and the answers
+    say so); after any edit, by the prior again until the new version has a model of its own. A small
+    edit (an object moved) warm-starts the next run from the scene model; a large one (two objects
+    changed) from the prior."""
+    scene_def = load_scene("shelf")
+    version = service.apply([AddObject(o) for o in scene_def.obstacles])
+    goal = scene_def.targets[0]
+    assert service.solve(goal, timeout_s=0.5).source == "prior"
+    job = tune_scene(service, 3.0)
+    outcome = job.result
+    assert outcome.scene_version == version and outcome.iterations > 0 and outcome.published, outcome
+    answer = service.solve(goal, timeout_s=0.5)
+    assert answer.ok and answer.source.startswith(f"scene model (scene {version},"), answer.source
+    assert service.scene_models.starts_from(False) == "prior"  # the first scene's run
+
+    first = scene_def.obstacles[0]
+    moved = service.apply([MoveObject(first.id, Pose((first.pose.position[0], first.pose.position[1], first.pose.position[2] + 0.001),
+                                                     first.pose.orientation))])
+    answer = service.solve(goal, timeout_s=0.5)
+    assert answer.scene_version == moved and answer.source == "prior", answer.source
+    assert service.scene_models.starts_from(False) == f"scene model (scene {version})"  # a small change: warm start
+
+    service.apply([AddObject(box("a", (0.05, 0.05, 0.05), (-0.5, 0.5, 0.1))), AddObject(box("b", (0.05, 0.05, 0.05), (-0.5, -0.5, 0.1)))])
+    assert service.scene_models.starts_from(False) == "prior"  # a large change: from the prior
+
+
+def test_background_tuning_serves_a_scene_that_stays(world, prior):
+    """With scene tuning on, a scene that stays gets its model in the background, without being asked."""
+    config = ServiceConfig(scene_tuning=SceneTuningConfig(enabled=True, settle_s=0.2, slice_s=1.0, budget_s=3.0, publish_tolerance=1.0))
+    service = IKService(world, prior, config)
+    try:
+        scene_def = load_scene("shelf")
+        version = service.apply([AddObject(o) for o in scene_def.obstacles])
+        for goal in scene_def.targets[:4]:  # requests whose targets the background run trains near
+            service.solve(goal, timeout_s=0.5)
+        served = service.scene_models.wait_served(False, timeout=60.0)
+        assert served is not None and served.scene_version == version
+        assert service.solve(scene_def.targets[5], timeout_s=0.5).source.startswith("scene model")
+    finally:
+        service.shutdown()
