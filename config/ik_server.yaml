@@ -38,3 +38,8 @@ mace_ik_server:
       default_target_success_rate: 0.95
       score: refined            # what a tune optimises: refined (samples that refine into valid exact answers) | paper (Table 1's)
     goal_solutions: 8           # verified solutions published on ~/solutions after a goal job
+    scene_tuning: true          # tune a scene model in the background once a scene with obstacles has stayed
+    scene_model:
+      budget: 120.0             # s of background tuning per scene version
+      settle_time: 3.0          # s a scene must stay unchanged before background tuning starts
+      default_budget: 10.0      # s, for a ~/tune_scene goal with a zero budget

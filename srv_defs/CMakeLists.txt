@@ -16,6 +16,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/GetPositionIKBatch.srv"
   "srv/SampleIK.srv"
   "action/Tune.action"
+  "action/TuneScene.action"
   DEPENDENCIES builtin_interfaces geometry_msgs moveit_msgs sensor_msgs shape_msgs std_msgs
 )
 

@@ -514,3 +514,43 @@ def test_the_solver_process_has_a_cpu_of_its_own(client, server):
     for tid in os.listdir(f"/proc/{node}/task"):
         assert os.sched_getaffinity(int(tid)) == set(cpus[:-1]), f"node thread {tid}"
     assert client.compute_ik(FREE_TARGET, timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS
+
+
+def test_tune_scene_action_serves_the_scene_model(client):
+    """~/tune_scene: a bad region is refused, an empty scene has nothing to tune; over the slot's goal
+    region it reports feedback and the validation success before and after, and then serves that
+    scene's requests from the scene model (when it validated no worse than the prior), every answer
+    valid by the oracle; a running scene tune can be cancelled."""
+    accepted, status, result = client.tune_scene((0.5, 0.0, 0.5), (0.4, 0.0, 0.6), time_budget=1.0)
+    assert accepted and status == ABORTED and result.error_code.val == MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS
+    accepted, status, result = client.tune_scene(time_budget=1.0)
+    assert accepted and status == ABORTED and "no obstacles" in result.error_code.message
+
+    scene = load_scene("slot")
+    assert client.apply(scene_objects(scene.obstacles)).success
+    low, high = scene.regions[0]
+    feedback = []
+    accepted, status, result = client.tune_scene(low, high, time_budget=6.0, feedback=feedback)
+    assert accepted and status == SUCCEEDED and result.error_code.val == MoveItErrorCodes.SUCCESS, result.error_code.message
+    assert result.iterations >= 1 and result.elapsed_s > 0 and 1 <= len(feedback) <= 5
+    assert 0 <= result.success_before <= 1 and 0 <= result.success_after <= 1
+    assert feedback[-1].success_rate == pytest.approx(result.success_after)
+    serves = "serves this scene's requests" in result.error_code.message
+    target = scene.targets[0].tolist()
+    answer = client.sample_ik(target, num_solutions=4, timeout=0.5, use_tuned=True)
+    assert answer.error_code.val == MoveItErrorCodes.SUCCESS, answer.error_code.message
+    assert ("from the scene model (scene" in answer.error_code.message) == serves, (answer.error_code.message, result.error_code.message)
+    if not serves:
+        assert result.success_after < result.success_before
+    for js in answer.solutions:
+        check_valid(js.name, js.position, target, scene.obstacles)
+    plain = client.sample_ik(target, num_solutions=1, timeout=0.5, use_tuned=False)
+    assert "from the prior" in plain.error_code.message
+    for goal in scene.targets[:5].tolist():
+        response = client.compute_ik(goal, timeout=0.1)
+        if response.error_code.val == MoveItErrorCodes.SUCCESS:
+            state = response.solution.joint_state
+            check_valid(state.name, state.position, goal, scene.obstacles)
+
+    accepted, status, result = client.tune_scene(low, high, time_budget=60.0, cancel_after=1.0)
+    assert accepted and status == CANCELED and result.error_code.val == MoveItErrorCodes.PREEMPTED

@@ -124,6 +124,7 @@ class SolveRequest:
     position_tolerance: float | None = None  # m; None: the solver's options
     orientation_tolerance: float | None = None  # rad; None: the solver's options
     rows: int | None = None  # candidate rows refined at once, drawing twice that: many goals of one batch share the rows; None: the rule below
+    scene_model: bool = True  # drawn from the scene model of its scene version, when there is one
 
 
 class _Job:
@@ -361,8 +362,9 @@ class BatchSolver:
                           rotation=request.rotation.to(**to) if request.rotation is not None else None)
         scene, now = self.world.scene, time.monotonic()
         scene_model = self.scene_models.get(request.rotation is not None)
-        if scene_model is not None and (scene_model.scene_version != scene.version or not request.avoid_collisions):
-            scene_model = None  # made for another scene (or a request that ignores the scene)
+        if scene_model is not None and (scene_model.scene_version != scene.version or not request.avoid_collisions
+                                        or not request.scene_model):
+            scene_model = None  # made for another scene (or a request that ignores the scene, or asks for the prior)
         job = _Job(request, self.prior, self.pose_prior, self.options, now, scene.version, scene_model)
         spec = robot.spec
         reach = (job.target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()

@@ -29,7 +29,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from mace_ros.paths import executable
-from mace_ros_interfaces.action import Tune
+from mace_ros_interfaces.action import Tune, TuneScene
 from mace_ros_interfaces.msg import IKSolutions
 from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIKBatch, SampleIK
 from moveit_msgs.msg import CollisionObject, PlanningScene, PlanningSceneComponents, PositionIKRequest
@@ -132,6 +132,7 @@ class IKClient(SpinningNode):
         self.apply_client = self.node.create_client(ApplyCollisionObjects, f"{prefix}/apply_collision_objects")
         self.clear_client = self.node.create_client(Trigger, f"{prefix}/clear_scene")
         self.tune_client = LockedActionClient(self.node, Tune, f"{prefix}/tune")
+        self.tune_scene_client = LockedActionClient(self.node, TuneScene, f"{prefix}/tune_scene")
         self.get_scene_client = self.node.create_client(GetPlanningScene, "/get_planning_scene")
         self.apply_scene_client = self.node.create_client(ApplyPlanningScene, "/apply_planning_scene")
         self.scene_pub = self.node.create_publisher(PlanningScene, "/planning_scene", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
@@ -237,6 +238,26 @@ class IKClient(SpinningNode):
              orientation: Sequence[float] | None = None):
         """Send a tune goal and wait: returns (accepted, status, result)."""
         handle = self.send_tune(position, time_budget, max_iterations, target_success_rate, feedback, frame_id, timeout, orientation)
+        if not handle.accepted:
+            return False, None, None
+        if cancel_after is not None:
+            time.sleep(cancel_after)
+            self.wait(handle.cancel_goal_async(), timeout)
+        outcome = self.wait(handle.get_result_async(), timeout)
+        return True, outcome.status, outcome.result
+
+    def tune_scene(self, region_min: Sequence[float] = (0.0, 0.0, 0.0), region_max: Sequence[float] = (0.0, 0.0, 0.0),
+                   time_budget: float = 0.0, full_pose: bool = False, feedback: list | None = None, cancel_after: float | None = None,
+                   timeout: float = 600.0):
+        """Send a ~/tune_scene goal (min == max: the default region) and wait: returns (accepted, status, result)."""
+        goal = TuneScene.Goal(full_pose=full_pose, time_budget=duration(time_budget))
+        goal.region_min = Point(x=float(region_min[0]), y=float(region_min[1]), z=float(region_min[2]))
+        goal.region_max = Point(x=float(region_max[0]), y=float(region_max[1]), z=float(region_max[2]))
+        if not self.tune_scene_client.wait_for_server(timeout_sec=10.0):
+            raise TimeoutError("tune_scene action server not available")
+        sent = self.tune_scene_client.send_goal_async(
+            goal, feedback_callback=(lambda m: feedback.append(m.feedback)) if feedback is not None else None)
+        handle = self.wait(sent, timeout)
         if not handle.accepted:
             return False, None, None
         if cancel_after is not None:

@@ -53,16 +53,19 @@ from mace_ros.ros.conversions import (
 from mace_ros.service.ik_service import (
     Answer,
     IKService,
+    SceneTuneGoal,
     ServiceConfig,
     TuneJob,
     UnreachableTargetError,
 )
+from mace_ros.mace.scene_tuner import Region
+from mace_ros.service.scene_models import SceneTuningConfig
 from mace_ros.service.query import IKQuery, InvalidQueryError
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, pin_threads, split_cpus
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
 from mace_ros.world.shapes import Obstacle, Primitive
-from mace_ros_interfaces.action import Tune
+from mace_ros_interfaces.action import Tune, TuneScene
 from mace_ros.ros.planning_scene import (
     ALL_COMPONENTS,
     edits_from_attached_collision_object,
@@ -116,8 +119,14 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "mace.default_time_budget": (3.0, ""),
     "mace.default_target_success_rate": (0.95, ""),
     "mace.score": ("refined", ""),
+    "scene_tuning": (True, ""),
+    "scene_model.budget": (120.0, ""),
+    "scene_model.settle_time": (3.0, ""),
+    "scene_model.default_budget": (10.0, ""),
 }
 
+
+MAX_SCENE_TUNE_S = 3600.0  # a ~/tune_scene goal's budget, at most
 
 # What the edge answers for each part of a request that cannot be served (see `make_query`).
 QUERY_ERROR_CODES = {
@@ -150,6 +159,7 @@ class Settings:
     torch_threads: int
     collision_padding: float
     position_only_ik: bool  # MoveIt's name: compute_ik ignores the orientation of its pose
+    scene_tune_default_s: float  # a ~/tune_scene goal's budget when it gives none
 
 
 def settings_from(p: dict[str, Any], base_link: str) -> Settings:
@@ -183,10 +193,14 @@ def settings_from(p: dict[str, Any], base_link: str) -> Settings:
         max_batch=p["max_batch"],
         tuning_score=p["mace.score"],
         pose_learning_rate=p["mace.pose_learning_rate"],
+        scene_tuning=SceneTuningConfig(enabled=p["scene_tuning"], budget_s=p["scene_model.budget"],
+                                       settle_s=p["scene_model.settle_time"]),
     )
+    if not 0 < p["scene_model.default_budget"] <= MAX_SCENE_TUNE_S:
+        raise InvalidInputError(f"scene_model.default_budget must be in (0, {MAX_SCENE_TUNE_S:.0f}] s")
     service.validate()
     return Settings(service, parse_frames(p["static_frames"], base_link), p["group_name"], p["torch_threads"], p["collision_padding"],
-                    p["position_only_ik"])
+                    p["position_only_ik"], p["scene_model.default_budget"])
 
 
 def parse_frames(entries: list[str], base_link: str) -> dict[str, tuple[float, float, float]]:
@@ -286,6 +300,10 @@ class IKServerNode(Node):
             self, Tune, "~/tune", execute_callback=self._execute_tune, cancel_callback=self._cancel_tune,
             handle_accepted_callback=self._queue_tune, callback_group=ReentrantCallbackGroup(),
         )
+        self._scene_action = ActionServer(
+            self, TuneScene, "~/tune_scene", execute_callback=self._execute_tune_scene, cancel_callback=self._cancel_tune,
+            handle_accepted_callback=self._queue_tune_scene, callback_group=ReentrantCallbackGroup(),
+        )
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(lambda _: self._apply(settings_from(self._values(), self.robot.spec.base_link)))
         self.service.scene_listeners.append(lambda version: self._publish_markers())
@@ -335,6 +353,7 @@ class IKServerNode(Node):
         self.static_frames = settings.static_frames
         self.group_name = settings.group_name
         self.position_only_ik = settings.position_only_ik
+        self.scene_tune_default_s = settings.scene_tune_default_s
         if settings.collision_padding != self.service.world.padding:
             self.service.set_padding(settings.collision_padding)
         self.service.reconfigure(settings.service)
@@ -686,6 +705,20 @@ class IKServerNode(Node):
         return CancelResponse.ACCEPT
 
     def _queue_tune(self, goal_handle) -> None:
+        def make(on_start) -> TuneJob:
+            target, rotation, config = self._tune_request(goal_handle.request)
+            return TuneJob(target, config, "action", rotation=rotation, on_progress=self._feedback(goal_handle), on_start=on_start)
+
+        self._queue_job(goal_handle, make)
+
+    def _queue_tune_scene(self, goal_handle) -> None:
+        def make(on_start) -> TuneJob:
+            return TuneJob(None, None, "action", scene=self._scene_tune_request(goal_handle.request),
+                           on_progress=self._scene_feedback(goal_handle), on_start=on_start)
+
+        self._queue_job(goal_handle, make)
+
+    def _queue_job(self, goal_handle, make_job) -> None:
         """An accepted goal waits in the service's tune queue holding no executor thread: it starts
         executing (EXECUTING, one thread while its job runs) when the tuning thread starts its job, or
         once the job is over if it never ran (cancelled while queued). A refused goal executes at once.
@@ -701,8 +734,7 @@ class IKServerNode(Node):
                 goal_handle.execute()
 
         try:
-            target, rotation, config = self._tune_request(goal_handle.request)
-            job = TuneJob(target, config, "action", rotation=rotation, on_progress=self._feedback(goal_handle), on_start=execute_once)
+            job = make_job(execute_once)
             with self._jobs_lock:
                 self._action_jobs[key] = job
             self.service.submit(job)
@@ -716,8 +748,13 @@ class IKServerNode(Node):
         job.add_done_callback(execute_once)
 
     def _execute_tune(self, goal_handle) -> Tune.Result:
+        return self._execute_job(goal_handle, Tune.Result(), self._tune_result)
+
+    def _execute_tune_scene(self, goal_handle) -> TuneScene.Result:
+        return self._execute_job(goal_handle, TuneScene.Result(), self._scene_tune_result)
+
+    def _execute_job(self, goal_handle, result, finish):
         """Every goal ends with a result that says what happened (a refusal included)."""
-        result = Tune.Result()
         key = bytes(goal_handle.goal_id.uuid)
         with self._jobs_lock:
             job = self._action_jobs[key]
@@ -736,7 +773,7 @@ class IKServerNode(Node):
         finally:
             with self._jobs_lock:
                 self._action_jobs.pop(key, None)
-        return self._tune_result(goal_handle, job, result)
+        return finish(goal_handle, job, result)
 
     def _tune_result(self, goal_handle, job: TuneJob, result: Tune.Result) -> Tune.Result:
         summary = job.result
@@ -748,23 +785,70 @@ class IKServerNode(Node):
             result.error_code = error_code(MoveItErrorCodes.FAILURE, f"tuning failed: {job.error}")
             return result
         if job.cancel_requested:
-            # The action server marks the goal CANCELING just after our cancel callback returns;
-            # the job may finish first. Wait for that transition (microseconds) before reporting.
-            until = time.monotonic() + 1.0
-            while not goal_handle.is_cancel_requested and time.monotonic() < until:
-                time.sleep(0.001)
-            if goal_handle.is_cancel_requested:
-                goal_handle.canceled()
-            else:
-                goal_handle.abort()
-            result.error_code = error_code(MoveItErrorCodes.PREEMPTED, "tuning cancelled")
-            return result
+            return self._cancelled(goal_handle, result)
         cached = ("posterior cached" if summary.cached else
                   "posterior not cached: the scene changed while tuning (send the goal again to tune for the new scene)")
         if summary.reached_target:
             result.error_code = error_code(MoveItErrorCodes.SUCCESS, f"target success rate reached after {summary.iterations} iterations; {cached}")
         else:
             result.error_code = error_code(MoveItErrorCodes.TIMED_OUT, f"budget spent after {summary.iterations} iterations; {cached}")
+        goal_handle.succeed()
+        return result
+
+    @staticmethod
+    def _cancelled(goal_handle, result):
+        # The action server marks the goal CANCELING just after our cancel callback returns;
+        # the job may finish first. Wait for that transition (microseconds) before reporting.
+        until = time.monotonic() + 1.0
+        while not goal_handle.is_cancel_requested and time.monotonic() < until:
+            time.sleep(0.001)
+        if goal_handle.is_cancel_requested:
+            goal_handle.canceled()
+        else:
+            goal_handle.abort()
+        result.error_code = error_code(MoveItErrorCodes.PREEMPTED, "tuning cancelled")
+        return result
+
+    def _scene_tune_request(self, goal: TuneScene.Goal) -> SceneTuneGoal:
+        low, high = (tuple(float(v) for v in (p.x, p.y, p.z)) for p in (goal.region_min, goal.region_max))
+        budget = duration_to_seconds(goal.time_budget) or self.scene_tune_default_s
+        if not 0 < budget <= MAX_SCENE_TUNE_S:
+            raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, f"time_budget must be in (0, {MAX_SCENE_TUNE_S:.0f}] s, got {budget}")
+        if goal.full_pose and self.service.pose_prior is None:
+            raise RequestError(MoveItErrorCodes.FAILURE, "full_pose: this node has no pose prior to tune")
+        try:
+            region = None if low == high else Region(low, high)
+        except InvalidInputError as error:
+            raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, str(error)) from None
+        return SceneTuneGoal(region, goal.full_pose, budget)
+
+    def _scene_feedback(self, goal_handle):
+        def publish(p) -> None:
+            goal_handle.publish_feedback(TuneScene.Feedback(iteration=p.iteration, success_rate=p.success_rate, elapsed_s=p.elapsed_s))
+
+        return publish
+
+    def _scene_tune_result(self, goal_handle, job: TuneJob, result: TuneScene.Result) -> TuneScene.Result:
+        outcome = job.result
+        if outcome is not None:
+            result.success_before, result.success_after = outcome.success_before, outcome.success_after
+            result.iterations, result.elapsed_s, result.scene_version = outcome.iterations, outcome.elapsed_s, outcome.scene_version
+        if job.error:
+            goal_handle.abort()
+            result.error_code = error_code(MoveItErrorCodes.FAILURE, f"scene tuning failed: {job.error}")
+            return result
+        if job.cancel_requested:
+            return self._cancelled(goal_handle, result)
+        if outcome.iterations == 0:
+            why = "the scene has no obstacles: nothing to tune for" if not self.service.world.scene.obstacles else \
+                "the scene changed before an iteration ended (send the goal again)"
+            goal_handle.abort()
+            result.error_code = error_code(MoveItErrorCodes.FAILURE, why)
+            return result
+        served = ("the scene model serves this scene's requests" if outcome.published else
+                  "the scene model does not serve: it validated below the prior, or the scene changed")
+        result.error_code = error_code(MoveItErrorCodes.SUCCESS, f"{outcome.iterations} iterations in {outcome.elapsed_s:.1f} s: "
+                                       f"valid raw samples {outcome.success_before:.2f} -> {outcome.success_after:.2f}; {served}")
         goal_handle.succeed()
         return result
 

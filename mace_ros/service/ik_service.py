@@ -240,6 +240,7 @@ class IKService:
         self.config = config
         self._solver.options = config.solve
         self.scheduler.max_batch = config.max_batch
+        self.scene_models.config = config.scene_tuning
         with self._cache_lock:
             while len(self._cache) > config.cache_size:
                 self._cache.popitem(last=False)
@@ -346,7 +347,8 @@ class IKService:
             if q.avoid_collisions:
                 self.scene_models.record(q.target, q.rotation)
             request = SolveRequest(q.target, q.budget.deadline, q.n_solutions, q.seed_q, post.model if post is not None else None,
-                                   q.avoid_collisions, q.raw_check, q.rotation, q.position_tolerance, q.orientation_tolerance, q.rows)
+                                   q.avoid_collisions, q.raw_check, q.rotation, q.position_tolerance, q.orientation_tolerance, q.rows,
+                                   scene_model=q.use_tuned)
             try:
                 self._solver.admit(request, on_done=lambda result, t=ticket, src=source: t.finish(Answer(result, src or result.model,
                                                                                                  result.scene_version)))

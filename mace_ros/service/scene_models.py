@@ -127,8 +127,8 @@ class SceneModels:
              on_progress: Callable[[SceneProgress], None] | None = None, slices: int = 1) -> SceneTuneOutcome:
         """Tune the scene model of `full_pose`'s kind for `seconds` on `region`'s targets (None: the
         default region near the obstacles, and near recent requests), in `slices` parts, publishing
-        after each part that validates. Success before and after are on validation targets of that
-        region, drawn once and never trained on."""
+        after each part that validates and telling `on_progress` the validation success. Success before
+        and after are on validation targets of that region, drawn once and never trained on."""
         scene = self.world.scene
         default = region is None
         region = region or region_around(scene)
@@ -157,11 +157,13 @@ class SceneModels:
             left = seconds - (time.monotonic() - started)
             if left <= 0 or changed():
                 break
-            iterations += self.tuner.tune(run, left / (max(1, slices) - part), draw, check, pause, on_progress, changed)
+            iterations += self.tuner.tune(run, left / (max(1, slices) - part), draw, check, pause, stop=changed)
             if changed():
                 break
             model = self.tuner.frozen(run)
             after = success(model)
+            if on_progress is not None:
+                on_progress(SceneProgress(run.iterations, after, time.monotonic() - started))
             if after >= prior_success - self._tolerance(prior_success, after):
                 self._serve(SceneModel(model, scene.version, full_pose,
                                        f"scene model (scene {scene.version}, {run.iterations} iterations, {run.tuned_s:.0f} s)"))
