@@ -107,6 +107,10 @@ def _bench(args: argparse.Namespace) -> int:
         from mace_ros.bench import batch_bench
 
         batch_bench.run(args.report_dir)
+    if "scene-tune" in suites:
+        from mace_ros.bench import scene_tune_bench
+
+        scene_tune_bench.run(args.report_dir, tuple(args.scenes) or scene_tune_bench.SCENES)
     if "speed" in suites:
         from mace_ros.bench import speed_bench
 
@@ -213,7 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
-    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak", "contention", "speed", "batch"])
+    be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak", "contention", "speed", "batch",
+                                                    "scene-tune"])
     be.add_argument("--duration", type=float, default=None,
                     help="seconds of load: the load suite's (default 60); contention: per closed-loop client count (default 15)")
     be.add_argument("--clients", type=int, default=8, help="client threads for the load suite")

@@ -399,6 +399,12 @@ def test_readme_ros2_install_lines(server):
             r = client.compute_ik(goal, timeout=0.5, orientation=(1.0, 0.0, 0.0, 0.0))
             assert r.error_code.val == MoveItErrorCodes.SUCCESS, r.error_code.message
             assert oracle.valid_pose_one(list(r.solution.joint_state.position), goal, [1.0, 0.0, 0.0, 0.0])
+        elif kind == ("action", "send_goal") and name.endswith("/tune_scene"):
+            assert blocked(), "the README tunes the scene while the wall stands"
+            goal, accepted, status, result, feedback = cli.action_send_goal(argv[3:])
+            assert goal.time_budget.sec == 2 and goal.region_min.x < goal.region_max.x and not goal.full_pose
+            assert accepted and status == SUCCEEDED and result.error_code.val == MoveItErrorCodes.SUCCESS, result.error_code.message
+            assert result.iterations >= 1 and 1 <= len(feedback) <= 5 and 0 <= result.success_after <= 1
         elif kind == ("action", "send_goal"):
             goal, accepted, status, result, feedback = cli.action_send_goal(argv[3:])
             assert goal.time_budget.sec == 3 and goal.target_success_rate == 0.95

@@ -238,6 +238,10 @@ class IKClient(SpinningNode):
              orientation: Sequence[float] | None = None):
         """Send a tune goal and wait: returns (accepted, status, result)."""
         handle = self.send_tune(position, time_budget, max_iterations, target_success_rate, feedback, frame_id, timeout, orientation)
+        return self._outcome(handle, cancel_after, timeout)
+
+    def _outcome(self, handle, cancel_after: float | None, timeout: float):
+        """(accepted, status, result) of a sent goal, cancelled `cancel_after` s after it was accepted."""
         if not handle.accepted:
             return False, None, None
         if cancel_after is not None:
@@ -257,14 +261,7 @@ class IKClient(SpinningNode):
             raise TimeoutError("tune_scene action server not available")
         sent = self.tune_scene_client.send_goal_async(
             goal, feedback_callback=(lambda m: feedback.append(m.feedback)) if feedback is not None else None)
-        handle = self.wait(sent, timeout)
-        if not handle.accepted:
-            return False, None, None
-        if cancel_after is not None:
-            time.sleep(cancel_after)
-            self.wait(handle.cancel_goal_async(), timeout)
-        outcome = self.wait(handle.get_result_async(), timeout)
-        return True, outcome.status, outcome.result
+        return self._outcome(self.wait(sent, timeout), cancel_after, timeout)
 
     @staticmethod
     def wait(future, timeout: float):

@@ -748,13 +748,14 @@ class IKServerNode(Node):
         job.add_done_callback(execute_once)
 
     def _execute_tune(self, goal_handle) -> Tune.Result:
-        return self._execute_job(goal_handle, Tune.Result(), self._tune_result)
+        return self._execute_job(goal_handle, Tune.Result(), self._tune_figures, self._tune_result)
 
     def _execute_tune_scene(self, goal_handle) -> TuneScene.Result:
-        return self._execute_job(goal_handle, TuneScene.Result(), self._scene_tune_result)
+        return self._execute_job(goal_handle, TuneScene.Result(), self._scene_tune_figures, self._scene_tune_result)
 
-    def _execute_job(self, goal_handle, result, finish):
-        """Every goal ends with a result that says what happened (a refusal included)."""
+    def _execute_job(self, goal_handle, result, figures, finish):
+        """Every goal ends with a result that says what happened (a refusal included): `figures(job, result)`
+        fills in what the job measured, `finish` says how a job that ran to its end ended."""
         key = bytes(goal_handle.goal_id.uuid)
         with self._jobs_lock:
             job = self._action_jobs[key]
@@ -773,19 +774,28 @@ class IKServerNode(Node):
         finally:
             with self._jobs_lock:
                 self._action_jobs.pop(key, None)
-        return finish(goal_handle, job, result)
-
-    def _tune_result(self, goal_handle, job: TuneJob, result: Tune.Result) -> Tune.Result:
-        summary = job.result
-        if summary is not None:
-            result.success_rate, result.mean_score = summary.success_rate, summary.mean_score
-            result.iterations, result.elapsed_s = summary.iterations, summary.elapsed_s
+        if job.result is not None:
+            figures(job.result, result)
         if job.error:
             goal_handle.abort()
             result.error_code = error_code(MoveItErrorCodes.FAILURE, f"tuning failed: {job.error}")
             return result
         if job.cancel_requested:
             return self._cancelled(goal_handle, result)
+        return finish(goal_handle, job, result)
+
+    @staticmethod
+    def _tune_figures(summary, result: Tune.Result) -> None:
+        result.success_rate, result.mean_score = summary.success_rate, summary.mean_score
+        result.iterations, result.elapsed_s = summary.iterations, summary.elapsed_s
+
+    @staticmethod
+    def _scene_tune_figures(outcome, result: TuneScene.Result) -> None:
+        result.success_before, result.success_after = outcome.success_before, outcome.success_after
+        result.iterations, result.elapsed_s, result.scene_version = outcome.iterations, outcome.elapsed_s, outcome.scene_version
+
+    def _tune_result(self, goal_handle, job: TuneJob, result: Tune.Result) -> Tune.Result:
+        summary = job.result
         cached = ("posterior cached" if summary.cached else
                   "posterior not cached: the scene changed while tuning (send the goal again to tune for the new scene)")
         if summary.reached_target:
@@ -830,15 +840,6 @@ class IKServerNode(Node):
 
     def _scene_tune_result(self, goal_handle, job: TuneJob, result: TuneScene.Result) -> TuneScene.Result:
         outcome = job.result
-        if outcome is not None:
-            result.success_before, result.success_after = outcome.success_before, outcome.success_after
-            result.iterations, result.elapsed_s, result.scene_version = outcome.iterations, outcome.elapsed_s, outcome.scene_version
-        if job.error:
-            goal_handle.abort()
-            result.error_code = error_code(MoveItErrorCodes.FAILURE, f"scene tuning failed: {job.error}")
-            return result
-        if job.cancel_requested:
-            return self._cancelled(goal_handle, result)
         if outcome.iterations == 0:
             why = "the scene has no obstacles: nothing to tune for" if not self.service.world.scene.obstacles else \
                 "the scene changed before an iteration ended (send the goal again)"
