@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from mace_ros.world.fk_kernel import ChainArrays, as_f64, cached
+from mace_ros.world.fk_kernel import ChainArrays, as_f64, cached, walk_chain
 
 SMALL_ANGLE = 1e-4  # rotation.so3_log's regimes, repeated here as the kernel cannot call torch
 NEAR_PI = 0.1
@@ -150,17 +150,6 @@ _inline = numba.njit(cache=True, nogil=True, inline="always")
 
 
 @_inline
-def _times(t: np.ndarray, m: np.ndarray, f: int, scratch: np.ndarray) -> None:
-    """t <- t @ m[f] for 4x4 homogeneous transforms (the last row stays 0 0 0 1)."""
-    for i in range(3):
-        for j in range(4):
-            scratch[i, j] = t[i, 0] * m[f, 0, j] + t[i, 1] * m[f, 1, j] + t[i, 2] * m[f, 2, j] + (t[i, 3] if j == 3 else 0.0)
-    for i in range(3):
-        for j in range(4):
-            t[i, j] = scratch[i, j]
-
-
-@_inline
 def _so3_log(r: np.ndarray, out: np.ndarray) -> None:
     """rotation.so3_log for one matrix."""
     trace = r[0, 0] + r[1, 1] + r[2, 2]
@@ -267,9 +256,8 @@ def _probe(q, offsets, axes, joint, lower, upper, target, rotation, pose, scale,
     a = np.empty((m, m))
     x = np.empty((m, dof))  # A^-1 J: the pseudo-inverse is its transpose
     t = np.empty((4, 4))
-    scratch = np.empty((3, 4))
-    rot3 = np.empty((1, 4, 4))
-    rot = rot3[0]
+    fk_scratch = np.empty((4, 4))
+    rot = np.empty((3, 3))
     err = np.empty((3, 3))
     log = np.empty(3)
     centre = np.empty(3)
@@ -281,37 +269,7 @@ def _probe(q, offsets, axes, joint, lower, upper, target, rotation, pose, scale,
     null = np.empty(dof)
     jg = np.empty(m)
     for b in range(rows):
-        # Forward kinematics: t = t @ offset, then the joint's rotation (Rodrigues), frame by frame.
-        for i in range(4):
-            for j in range(4):
-                t[i, j] = 1.0 if i == j else 0.0
-        for f in range(frames):
-            _times(t, offsets, f, scratch)
-            jn = joint[f]
-            if jn >= 0:
-                k0, k1, k2 = axes[f, 0], axes[f, 1], axes[f, 2]
-                for i in range(3):
-                    origins[jn, i] = t[i, 3]
-                    world_axes[jn, i] = t[i, 0] * k0 + t[i, 1] * k1 + t[i, 2] * k2
-                s, c1 = math.sin(q[b, jn]), 1.0 - math.cos(q[b, jn])
-                # R = I + s K + (1 - cos) K^2, K the axis' cross-product matrix.
-                rot[0, 0] = 1.0 + c1 * (-k2 * k2 - k1 * k1)
-                rot[0, 1] = -s * k2 + c1 * (k0 * k1)
-                rot[0, 2] = s * k1 + c1 * (k0 * k2)
-                rot[1, 0] = s * k2 + c1 * (k0 * k1)
-                rot[1, 1] = 1.0 + c1 * (-k2 * k2 - k0 * k0)
-                rot[1, 2] = -s * k0 + c1 * (k1 * k2)
-                rot[2, 0] = -s * k1 + c1 * (k0 * k2)
-                rot[2, 1] = s * k0 + c1 * (k1 * k2)
-                rot[2, 2] = 1.0 + c1 * (-k1 * k1 - k0 * k0)
-                for i in range(3):
-                    rot[i, 3] = 0.0
-                    rot[3, i] = 0.0
-                rot[3, 3] = 1.0
-                _times(t, rot3, 0, scratch)
-            for i in range(4):
-                for j in range(4):
-                    links[f, i, j] = t[i, j]
+        walk_chain(q, b, offsets, axes, joint, t, links, origins, world_axes, fk_scratch, rot)
         # The task: residual, Jacobian, converged.
         for j in range(dof):
             d0, d1, d2 = t[0, 3] - origins[j, 0], t[1, 3] - origins[j, 1], t[2, 3] - origins[j, 2]

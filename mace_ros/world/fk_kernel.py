@@ -70,46 +70,57 @@ def frame_poses(chain: ChainArrays, q: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def _frame_poses(q, offsets, axes, joint, out):
-    rows = q.shape[0]
-    frames = offsets.shape[0]
-    t = np.empty((4, 4))
-    m = np.empty((4, 4))
-    rot = np.zeros((3, 3))
-    for b in range(rows):
+# Inlined into the loops that call it (here and the refinement kernel): a call that passes arrays
+# costs a reference count per array.
+@numba.njit(cache=True, nogil=True, inline="always")
+def walk_chain(q, b, offsets, axes, joint, t, links, origins, world_axes, m, rot):
+    """Row `b` of `q` down the chain: each frame's pose into `links` (F, 4, 4), the tip's left in `t`,
+    and each moving joint's world origin and axis into `origins`, `world_axes` (dof, 3), which the
+    Jacobian's columns need. `m` (4, 4) and `rot` (3, 3) are scratch space."""
+    for i in range(4):
+        for j in range(4):
+            t[i, j] = 1.0 if i == j else 0.0
+    for f in range(offsets.shape[0]):
+        for i in range(3):  # m <- t @ offset (the last row stays 0 0 0 1)
+            for j in range(4):
+                m[i, j] = t[i, 0] * offsets[f, 0, j] + t[i, 1] * offsets[f, 1, j] + t[i, 2] * offsets[f, 2, j] + (
+                    t[i, 3] if j == 3 else 0.0)
+        jn = joint[f]
+        if jn >= 0:  # then the joint's rotation, R = I + sin K + (1 - cos) K^2 (Rodrigues), K the axis' cross matrix
+            k0, k1, k2 = axes[f, 0], axes[f, 1], axes[f, 2]
+            for i in range(3):
+                origins[jn, i] = m[i, 3]
+                world_axes[jn, i] = m[i, 0] * k0 + m[i, 1] * k1 + m[i, 2] * k2
+            s, c1 = math.sin(q[b, jn]), 1.0 - math.cos(q[b, jn])
+            rot[0, 0] = 1.0 - c1 * (k1 * k1 + k2 * k2)
+            rot[0, 1] = -s * k2 + c1 * k0 * k1
+            rot[0, 2] = s * k1 + c1 * k0 * k2
+            rot[1, 0] = s * k2 + c1 * k0 * k1
+            rot[1, 1] = 1.0 - c1 * (k0 * k0 + k2 * k2)
+            rot[1, 2] = -s * k0 + c1 * k1 * k2
+            rot[2, 0] = -s * k1 + c1 * k0 * k2
+            rot[2, 1] = s * k0 + c1 * k1 * k2
+            rot[2, 2] = 1.0 - c1 * (k0 * k0 + k1 * k1)
+            for i in range(3):
+                for j in range(3):
+                    t[i, j] = m[i, 0] * rot[0, j] + m[i, 1] * rot[1, j] + m[i, 2] * rot[2, j]
+                t[i, 3] = m[i, 3]
+        else:
+            for i in range(3):
+                for j in range(4):
+                    t[i, j] = m[i, j]
         for i in range(4):
             for j in range(4):
-                t[i, j] = 1.0 if i == j else 0.0
-        for f in range(frames):
-            for i in range(3):  # t <- t @ offset (the last row stays 0 0 0 1)
-                for j in range(4):
-                    m[i, j] = t[i, 0] * offsets[f, 0, j] + t[i, 1] * offsets[f, 1, j] + t[i, 2] * offsets[f, 2, j] + (
-                        t[i, 3] if j == 3 else 0.0)
-            jn = joint[f]
-            if jn >= 0:  # then the joint's rotation, R = I + sin K + (1 - cos) K^2 (Rodrigues), K the axis' cross matrix
-                k0, k1, k2 = axes[f, 0], axes[f, 1], axes[f, 2]
-                s, c1 = math.sin(q[b, jn]), 1.0 - math.cos(q[b, jn])
-                rot[0, 0] = 1.0 - c1 * (k1 * k1 + k2 * k2)
-                rot[0, 1] = -s * k2 + c1 * k0 * k1
-                rot[0, 2] = s * k1 + c1 * k0 * k2
-                rot[1, 0] = s * k2 + c1 * k0 * k1
-                rot[1, 1] = 1.0 - c1 * (k0 * k0 + k2 * k2)
-                rot[1, 2] = -s * k0 + c1 * k1 * k2
-                rot[2, 0] = -s * k1 + c1 * k0 * k2
-                rot[2, 1] = s * k0 + c1 * k1 * k2
-                rot[2, 2] = 1.0 - c1 * (k0 * k0 + k1 * k1)
-                for i in range(3):
-                    for j in range(3):
-                        t[i, j] = m[i, 0] * rot[0, j] + m[i, 1] * rot[1, j] + m[i, 2] * rot[2, j]
-                    t[i, 3] = m[i, 3]
-            else:
-                for i in range(3):
-                    for j in range(4):
-                        t[i, j] = m[i, j]
-            for i in range(4):
-                for j in range(4):
-                    out[b, f, i, j] = t[i, j]
+                links[f, i, j] = t[i, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _frame_poses(q, offsets, axes, joint, out):
+    dof = q.shape[1]
+    t, m, rot = np.empty((4, 4)), np.empty((4, 4)), np.empty((3, 3))
+    origins, world_axes = np.empty((dof, 3)), np.empty((dof, 3))
+    for b in range(q.shape[0]):
+        walk_chain(q, b, offsets, axes, joint, t, out[b], origins, world_axes, m, rot)
 
 
 def _compile() -> None:
