@@ -143,15 +143,15 @@ class _Job:
         self.orientation_tolerance = request.orientation_tolerance or options.orientation_tolerance
         self.rotation_scale = options.refine.rotation_scale  # m per rad, to rank full-pose answers
         self.sampler = request.model
-        # The prior that draws (or backs up) this request's candidates, and its condition vector.
+        # The model that draws this request's candidates (unless its posterior does), its condition vector,
+        # and the prior that draws `fallback_fraction` of them when a posterior or a scene model draws the rest.
         self.prior = pose_prior if self.rotation is not None and pose_prior is not None else prior
-        self.backup = TargetConditioned(self.prior, self.target, self.rotation) if request.model is not None else None
-        # A scene model draws most candidates, the prior the rest (`fallback_fraction`): one batched pass each.
         self.fallback: AutoregressiveGMM | None = None
-        self.model = "tuned posterior" if request.model is not None else "prior"
-        if request.model is None and scene_model is not None:
-            self.prior, self.fallback = scene_model.model, self.prior
-            self.model = scene_model.label
+        self.model = "prior"
+        if request.model is not None:
+            self.fallback, self.model = self.prior, "tuned posterior"
+        elif scene_model is not None:
+            self.prior, self.fallback, self.model = scene_model.model, self.prior, scene_model.label
         self.condition = self.prior.condition(self.target, self.rotation)[0]
         # One answer wanted: a quarter of the draws and half the rows, so the first round (and the first
         # answer) comes sooner; in-process, 30 goals a scene: as many solved, medians 1-4 ms lower than half the draws.
@@ -483,15 +483,20 @@ class BatchSolver:
         sizes = {id(j): max(picks, total * j.batch // batches) for _, j, picks in needy}
         drawn: dict[int, torch.Tensor] = {}
         by_model: dict[int, tuple[AutoregressiveGMM, list[tuple[_Job, int]]]] = {}  # model -> (model, [(request, draws)])
-        shares: dict[int, list[AutoregressiveGMM]] = {}  # per request: the models it draws from, in order
-        for _, job, _ in needy:
-            if job.sampler is None:
-                n_fallback = round(sizes[id(job)] * self.options.fallback_fraction) if job.fallback is not None else 0
-                split = [(m, n) for m, n in ((job.prior, sizes[id(job)] - n_fallback), (job.fallback, n_fallback)) if n > 0]
-                shares[id(job)] = [m for m, _ in split]
-                for model, n in split:
-                    by_model.setdefault(id(model), (model, []))[1].append((job, n))
+        shares: dict[int, list[AutoregressiveGMM]] = {}  # per request: the conditional models it draws from, in order
+        own: dict[int, torch.Tensor] = {}  # a tuned posterior's draws: it serves one target, so it samples alone
         started, sampled = time.monotonic(), 0
+        for _, job, _ in needy:
+            size = sizes[id(job)]
+            n_fallback = round(size * self.options.fallback_fraction) if job.fallback is not None else 0
+            if job.sampler is not None:
+                own[id(job)] = job.sampler.sample(size - n_fallback, generator=self.generator)
+                sampled += size - n_fallback
+            split = [(m, n) for m, n in ((None if job.sampler is not None else job.prior, size - n_fallback), (job.fallback, n_fallback))
+                     if m is not None and n > 0]
+            shares[id(job)] = [m for m, _ in split]
+            for model, n in split:
+                by_model.setdefault(id(model), (model, []))[1].append((job, n))
         parts: dict[tuple[int, int], torch.Tensor] = {}
         for key, (model, wants) in by_model.items():  # a model batches over targets: one pass for every request it serves
             batch = max(n for _, n in wants)
@@ -500,13 +505,7 @@ class BatchSolver:
             for (job, n), q in zip(wants, samples):
                 parts[(id(job), key)] = q[:n]
         for job_id, models in shares.items():
-            drawn[job_id] = torch.cat([parts[(job_id, id(m))] for m in models])
-        for _, job, _ in needy:
-            if job.sampler is not None:
-                n_backup = round(sizes[id(job)] * self.options.fallback_fraction)
-                q = job.sampler.sample(sizes[id(job)] - n_backup, generator=self.generator)
-                sampled += sizes[id(job)]
-                drawn[id(job)] = torch.cat([q, job.backup.sample(n_backup, generator=self.generator)]) if n_backup else q
+            drawn[job_id] = torch.cat(([own[job_id]] if job_id in own else []) + [parts[(job_id, id(m))] for m in models])
         scale = self.options.refine.rotation_scale
         # Screen every request's draws by one forward pass: the tip pose (full-pose requests) or position.
         everything = torch.cat([drawn[id(job)] for _, job, _ in needy])
