@@ -53,6 +53,21 @@ class SceneTuneOutcome:
     published: bool
 
 
+@dataclass
+class _Validation:
+    """One region's validation targets in the scene in force, and the shares of raw samples that refine into
+    valid answers there: the prior's, and the served scene model's (None: not measured for this model)."""
+
+    targets: Targets
+    prior_success: float | None = None
+    served_success: float | None = None
+
+
+def _label(warm: SceneTuneRun | None) -> str:
+    """What a run started from: the prior, or the scene model of the run it continues."""
+    return "prior" if warm is None else f"scene model (scene {warm.scene.version})"
+
+
 class SceneModels:
     """The scene models of the scene in force, one per kind (position, full pose)."""
 
@@ -67,9 +82,11 @@ class SceneModels:
         self._lock = threading.Lock()
         self._published = threading.Condition(self._lock)
         self._runs: dict[bool, SceneTuneRun] = {}  # for the scene in force
-        self._warm: dict[bool, AutoregressiveGMM] = {}  # the last scene's models, to start from after a small change
-        self._warm_label: dict[bool, str] = {}
+        self._warm: dict[bool, SceneTuneRun] = {}  # the last scene's runs, to start from after a small change
         self._served: dict[bool, SceneModel] = {}
+        # Per (scene version, kind, region; None: the default one): its validation targets and what the
+        # prior and the served model make of them, measured once, not again every slice.
+        self._validations: dict[tuple[int, bool, Region | None], _Validation] = {}
         self._recent: deque[Targets] = deque(maxlen=RECENT_KEPT)
         self._changed_at = time.monotonic()
         self._background_s = 0.0  # spent on the scene in force
@@ -84,9 +101,8 @@ class SceneModels:
         the last scene model, otherwise from the prior; the old models stop serving (the solver serves a
         model only in its own version)."""
         with self._lock:
-            self._warm = {kind: run.model for kind, run in self._runs.items()} if small else {}
-            self._warm_label = {kind: f"scene model (scene {run.scene.version})" for kind, run in self._runs.items()} if small else {}
-            self._runs, self._served = {}, {}
+            self._warm = dict(self._runs) if small else {}
+            self._runs, self._served, self._validations = {}, {}, {}
             if not small:
                 self._recent.clear()
             self._changed_at = time.monotonic()
@@ -106,8 +122,7 @@ class SceneModels:
         """What the next run for the scene in force starts from: the prior or the last scene's model."""
         with self._lock:
             run = self._runs.get(full_pose)
-            warm = run.start_label if run is not None else self._warm_label.get(full_pose)
-        return warm or "prior"
+            return run.start_label if run is not None else _label(self._warm.get(full_pose))
 
     def background_wait(self) -> float | None:
         """Seconds until background tuning is due (0: now); None when it is not (off, spent, no obstacles)."""
@@ -131,24 +146,32 @@ class SceneModels:
         and after are on validation targets of that region, drawn once and never trained on."""
         scene = self.world.scene
         default = region is None
+        key = (scene.version, full_pose, region)
         region = region or region_around(scene)
         near = NEAR_OBSTACLES if default else None
         if region is None:  # no obstacles: nothing in the scene to learn
             return SceneTuneOutcome(0.0, 0.0, 0, 0.0, scene.version, False)
         cfg = self.tuner.config
-        validation = region_targets(self.robot, scene, region, cfg.validation_targets, full_pose,
-                                    torch.Generator().manual_seed(cfg.seed + 7919 * scene.version + 1), near)
         run = self._run(full_pose, scene)
-        base = self._priors[full_pose]
         check = self._verify(scene)
-        seed = cfg.seed + scene.version
+        validation = self._validations.get(key)
+        if validation is None:
+            targets = region_targets(self.robot, scene, region, cfg.validation_targets, full_pose,
+                                     torch.Generator().manual_seed(cfg.seed + 7919 * scene.version + 1), near)
+            validation = _Validation(targets)
 
         def success(model: AutoregressiveGMM) -> float:
-            return self.tuner.raw_success(model, validation, scene, check, pause, torch.Generator().manual_seed(seed))
+            return self.tuner.raw_success(model, validation.targets, scene, check, pause,
+                                          torch.Generator().manual_seed(cfg.seed + scene.version))
 
+        if validation.prior_success is None:
+            validation.prior_success = success(self._priors[full_pose])
+        self._validations[key] = validation
         served = self._served.get(full_pose)
-        before = success(served.model if served is not None else base)
-        prior_success = before if served is None else success(base)
+        if served is not None and validation.served_success is None:
+            validation.served_success = success(served.model)
+        prior_success = validation.prior_success
+        before = prior_success if served is None else validation.served_success
         draw = mixed_targets(self.robot, scene, region, near, full_pose, list(self._recent) if default else [],
                              cfg.recent_share if default else 0.0)
         started, iterations, after, published = time.monotonic(), 0, before, False
@@ -165,9 +188,13 @@ class SceneModels:
             if on_progress is not None:
                 on_progress(SceneProgress(run.iterations, after, time.monotonic() - started))
             if after >= prior_success - self._tolerance(prior_success, after):
-                self._serve(SceneModel(model, scene.version, full_pose,
-                                       f"scene model (scene {scene.version}, {run.iterations} iterations, {run.tuned_s:.0f} s)"))
-                published = True
+                published = self._serve(SceneModel(model, scene.version, full_pose,
+                                                   f"scene model (scene {scene.version}, {run.iterations} iterations, {run.tuned_s:.0f} s)"))
+                if published:  # what the newly served model makes of each region's targets is known for this one only
+                    for other_key, other in self._validations.items():
+                        if other_key[1] == full_pose:
+                            other.served_success = None
+                    validation.served_success = after
         return SceneTuneOutcome(before, after, iterations, time.monotonic() - started, scene.version, published)
 
     def _tolerance(self, a: float, b: float) -> float:
@@ -180,18 +207,21 @@ class SceneModels:
         with self._lock:
             run = self._runs.get(full_pose)
             if run is None or run.scene.version != scene.version:
-                start = self._warm.get(full_pose, self._priors[full_pose])
+                warm = self._warm.get(full_pose)
+                start = warm.model if warm is not None else self._priors[full_pose]
                 run = self._runs[full_pose] = self.tuner.start(start, self._priors[full_pose], scene, full_pose)
-                run.start_label = self._warm_label.get(full_pose, "prior")
+                run.start_label = _label(warm)
             return run
 
-    def _serve(self, scene_model: SceneModel) -> None:
+    def _serve(self, scene_model: SceneModel) -> bool:
+        """Serve it, unless the scene changed meanwhile; whether it serves."""
         with self._lock:
             if scene_model.scene_version != self.world.version:
-                return
+                return False
             self._served[scene_model.full_pose] = scene_model
             self._publish(scene_model)  # under the lock: a scene change cannot slip between the check and the solver's copy
             self._published.notify_all()
+            return True
 
     def _verify(self, scene: Scene) -> Callable[[torch.Tensor], object]:
         return lambda q: self.world.verify(q, True, scene, self._checker)
