@@ -34,7 +34,7 @@ from mace_ros.service.query import IKQuery, make_query
 from mace_ros.service.scene_models import SceneModels, SceneTuneOutcome, SceneTuningConfig
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
 from mace_ros.service.solver_process import SolverProcess
-from mace_ros.world.collision import CollisionWorld, Edit
+from mace_ros.world.collision import CollisionWorld, Edit, changed_obstacles
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +83,7 @@ class ServiceConfig:
             (self.default_time_budget_s > 0, "mace.default_time_budget must be > 0"),
             (0 <= self.default_target_success_rate <= 1, "mace.default_target_success_rate must be in [0, 1]"),
             (self.pose_learning_rate > 0, "mace.pose_learning_rate must be > 0"),
-            (self.scene_tuning.budget_s >= 0 and self.scene_tuning.settle_s >= 0, "scene_tuning budget and settle time must be >= 0"),
+            (self.scene_tuning.budget_s >= 0 and self.scene_tuning.settle_s >= 0, "scene_model.budget and scene_model.settle_time must be >= 0"),
         ]
         for ok, message in checks:
             if not ok:
@@ -260,9 +260,8 @@ class IKService:
             if self._process is not None:
                 self._process.apply(edits)
             after = self.world.obstacles()
-            changed = {i for i in set(before) | set(after) if before.get(i) is not after.get(i)}
             # Small: one object added or moved, nothing removed, attached or detached.
-            small = len(changed) <= 1 and set(before) <= set(after) and held == set(self.world.attached())
+            small = len(changed_obstacles(before, after)) <= 1 and set(before) <= set(after) and held == set(self.world.attached())
         self._scene_changed(version, small)
         return version
 

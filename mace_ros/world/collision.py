@@ -227,6 +227,11 @@ def plan_edits(
     return after, held
 
 
+def changed_obstacles(before: dict[str, Obstacle], after: dict[str, Obstacle]) -> set[str]:
+    """The ids an edit added, removed or replaced (obstacles are never changed in place: an edit makes a new one)."""
+    return {i for i in set(before) | set(after) if before.get(i) is not after.get(i)}
+
+
 class CollisionWorld:
     """Robot + obstacles; `collides(q)` answers self- and world-collision for a batch of configurations."""
 
@@ -320,8 +325,7 @@ class CollisionWorld:
         """Apply all edits atomically (all or none) and return the new version (+1 per accepted call)."""
         with self._lock:
             after, attached = plan_edits(self._obstacles, edits, self._attached, self.robot)
-            changed = {i for i in set(after) | set(self._obstacles) if after.get(i) is not self._obstacles.get(i)}
-            for obstacle_id in changed:
+            for obstacle_id in changed_obstacles(self._obstacles, after):
                 self._drop_bodies(obstacle_id)
                 if obstacle_id in after:
                     self._create_bodies(after[obstacle_id])
