@@ -70,9 +70,11 @@ class Targets:
     def __len__(self) -> int:
         return len(self.positions)
 
-    def cat(self, other: "Targets") -> "Targets":
-        rotations = None if self.rotations is None else torch.cat([self.rotations, other.rotations])
-        return Targets(torch.cat([self.positions, other.positions]), rotations)
+    @staticmethod
+    def join(parts: Sequence["Targets"]) -> "Targets":
+        """One batch of several (all of one kind: positions only, or full poses)."""
+        rotations = None if parts[0].rotations is None else torch.cat([p.rotations for p in parts])
+        return Targets(torch.cat([p.positions for p in parts]), rotations)
 
 
 def region_targets(robot: RobotModel, scene: Scene, region: Region, n: int, full_pose: bool, generator: torch.Generator,
@@ -264,18 +266,17 @@ def mixed_targets(robot: RobotModel, scene: Scene, region: Region, near: float |
     """Each iteration's targets: `share` of them near recent requests' targets (when there are any), the
     rest from the region."""
 
+    pool = [t for t in recent if (t.rotations is not None) == full_pose]
+    every = Targets.join(pool) if pool else None
+
     def draw(n: int, generator: torch.Generator) -> Targets:
-        pool = [t for t in recent if (t.rotations is not None) == full_pose]
-        n_recent = round(n * share) if pool else 0
+        n_recent = round(n * share) if every is not None else 0
         targets = region_targets(robot, scene, region, n - n_recent, full_pose, generator, near) if n > n_recent else None
         if n_recent:
-            every = pool[0]
-            for t in pool[1:]:
-                every = every.cat(t)
             pick = torch.randint(len(every), (n_recent,), generator=generator)
             jitter = (torch.rand(n_recent, 3, generator=generator, dtype=every.positions.dtype) * 2 - 1) * RECENT_JITTER
             close = Targets(every.positions[pick] + jitter, None if every.rotations is None else every.rotations[pick])
-            targets = close if targets is None else targets.cat(close)
+            targets = close if targets is None else Targets.join([targets, close])
         return targets
 
     return draw

@@ -754,7 +754,7 @@ class IKServerNode(Node):
         return self._execute_job(goal_handle, TuneScene.Result(), self._scene_tune_figures, self._scene_tune_result)
 
     def _execute_job(self, goal_handle, result, figures, finish):
-        """Every goal ends with a result that says what happened (a refusal included): `figures(job, result)`
+        """Every goal ends with a result that says what happened (a refusal included): `figures(summary, result)`
         fills in what the job measured, `finish` says how a job that ran to its end ended."""
         key = bytes(goal_handle.goal_id.uuid)
         with self._jobs_lock:
