@@ -17,7 +17,7 @@ from mace_ros.bench import publish
 from mace_ros.bench.oracle import Oracle, arm_config
 from mace_ros.bench.peers import DLSPeer
 from mace_ros.bench.scenes import load_scene
-from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, scene_objects
+from mace_ros.ros.client import POSITION_ONLY, IKClient, running_server, scene_objects
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
 
@@ -48,47 +48,51 @@ def _peer_time(world: CollisionWorld, scene, goals: list[list[float]]) -> tuple[
     return total, solved
 
 
+def _scene_rows(client: IKClient, world: CollisionWorld, name: str) -> list[dict]:
+    """One scene, each size: the batch call, as many single calls, the peer."""
+    scene = load_scene(name)
+    scene.install(world)
+    client.clear()
+    client.apply(scene_objects(scene.obstacles))
+    oracle = Oracle(scene.obstacles)
+    for goal in _goals(scene, 5):  # warm-up: the node's cost model learns this machine
+        client.compute_ik(goal, timeout=CALL_TIMEOUT_S)
+    rows = []
+    for n in SIZES:
+        goals = _goals(scene, n)
+        start = time.perf_counter()
+        response = client.compute_ik_batch(goals, timeout=BATCH_TIMEOUT_S)
+        batch_s = time.perf_counter() - start
+        batch_valid = sum(response.error_codes[k].val == 1 and bool(oracle.valid(arm_config(response.solutions[k].joint_state), g))
+                          for k, g in enumerate(goals))
+        timed = goals[:SINGLE_CALLS]
+        start, single_valid = time.perf_counter(), 0
+        for goal in timed:
+            answer = client.compute_ik(goal, timeout=CALL_TIMEOUT_S)
+            single_valid += answer.error_code.val == 1 and bool(oracle.valid(arm_config(answer.solution.joint_state), goal))
+        single_s = (time.perf_counter() - start) * n / len(timed)
+        peer_s, peer_valid = _peer_time(world, scene, timed)
+        row = {"scene": name, "goals": n, "batch_s": batch_s, "batch_valid": batch_valid, "single_s": single_s,
+               "single_valid_share": single_valid / len(timed), "peer_s": peer_s * n / len(timed),
+               "peer_valid_share": peer_valid / len(timed)}
+        rows.append(row)
+        print(f"{name} N={n}: batch {batch_s:.2f} s ({batch_valid}/{n} valid), {n} x compute_ik {single_s:.2f} s, "
+              f"peer DLS {row['peer_s']:.2f} s", flush=True)
+    return rows
+
+
 def run(report_dir: str = "bench/reports") -> dict:
     started = time.perf_counter()
     torch.set_num_threads(1)  # the peer, in this process, as the solver process runs
     world = CollisionWorld(RobotModel.from_config())  # the peer's
-    server = ServerProcess(list(POSITION_ONLY))
     results: dict = {"machine": f"{platform.machine()}, {torch.__version__}", "rows": []}
     try:
-        client = IKClient(timeout=120)
-        try:
-            for name in SCENES:
-                scene = load_scene(name)
-                scene.install(world)
-                client.clear()
-                client.apply(scene_objects(scene.obstacles))
-                oracle = Oracle(scene.obstacles)
-                for goal in _goals(scene, 5):  # warm-up: the node's cost model learns this machine
-                    client.compute_ik(goal, timeout=CALL_TIMEOUT_S)
-                for n in SIZES:
-                    goals = _goals(scene, n)
-                    start = time.perf_counter()
-                    response = client.compute_ik_batch(goals, timeout=BATCH_TIMEOUT_S)
-                    batch_s = time.perf_counter() - start
-                    batch_valid = sum(response.error_codes[k].val == 1 and bool(oracle.valid(arm_config(response.solutions[k].joint_state), g))
-                                      for k, g in enumerate(goals))
-                    timed = goals[:SINGLE_CALLS]
-                    start, single_valid = time.perf_counter(), 0
-                    for goal in timed:
-                        answer = client.compute_ik(goal, timeout=CALL_TIMEOUT_S)
-                        single_valid += answer.error_code.val == 1 and bool(oracle.valid(arm_config(answer.solution.joint_state), goal))
-                    single_s = (time.perf_counter() - start) * n / len(timed)
-                    peer_s, peer_valid = _peer_time(world, scene, timed)
-                    row = {"scene": name, "goals": n, "batch_s": batch_s, "batch_valid": batch_valid, "single_s": single_s,
-                           "single_valid_share": single_valid / len(timed), "peer_s": peer_s * n / len(timed),
-                           "peer_valid_share": peer_valid / len(timed)}
-                    results["rows"].append(row)
-                    print(f"{name} N={n}: batch {batch_s:.2f} s ({batch_valid}/{n} valid), {n} x compute_ik {single_s:.2f} s, "
-                          f"peer DLS {row['peer_s']:.2f} s", flush=True)
-        finally:
-            client.close()
+        with running_server(list(POSITION_ONLY)) as (server, client):
+            try:
+                results["rows"] = [row for name in SCENES for row in _scene_rows(client, world, name)]
+            finally:
+                server.stop()
     finally:
-        server.stop()
         world.close()
     return publish(report_dir, "batch", results, started, tables)
 

@@ -20,7 +20,7 @@ from mace_ros.bench import publish
 from mace_ros.bench.oracle import Oracle, arm_config
 from mace_ros.bench.peers import DLSPeer, count_distinct
 from mace_ros.bench.scenes import load_scene
-from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, scene_objects
+from mace_ros.ros.client import POSITION_ONLY, IKClient, running_server, scene_objects
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
 
@@ -58,42 +58,43 @@ def _peer(world: CollisionWorld, scene, oracle: Oracle) -> float:
     return solved / len(scene.targets)
 
 
+def _scene_row(client: IKClient, world: CollisionWorld, name: str) -> dict:
+    """One scene: its goals with the prior, then after each stage's cumulative tuning; the peer beside them."""
+    scene = load_scene(name)
+    scene.install(world)
+    client.clear()
+    client.apply(scene_objects(scene.obstacles))
+    oracle = Oracle(scene.obstacles)
+    low, high = scene.regions[0]
+    for goal in scene.targets[:5].tolist():  # warm-up: the node's cost model learns this machine
+        client.compute_ik(goal, timeout=TIMEOUT_S)
+    row = {"scene": name, "goals": len(scene.targets), "peer_success": _peer(world, scene, oracle),
+           "stages": [{"tuned_s": 0.0, **_evaluate(client, scene, oracle)}]}
+    print(f"{name}: prior {row['stages'][0]}, peer DLS {row['peer_success']:.0%}", flush=True)
+    tuned = 0.0
+    for total in STAGES_S:
+        accepted, _, result = client.tune_scene(low, high, time_budget=total - tuned, timeout=total + 300)
+        assert accepted, "tune_scene refused"
+        tuned = total
+        stage = {"tuned_s": total, "iterations": result.iterations, "validation_before": result.success_before,
+                 "validation_after": result.success_after, "message": result.error_code.message, **_evaluate(client, scene, oracle)}
+        row["stages"].append(stage)
+        print(f"{name}: after {total:.0f} s {stage}", flush=True)
+    return row
+
+
 def run(report_dir: str = "bench/reports", scenes: tuple[str, ...] = SCENES) -> dict:
     started = time.perf_counter()
     torch.set_num_threads(1)
     world = CollisionWorld(RobotModel.from_config())  # the peer's
-    server = ServerProcess([*POSITION_ONLY, "-p", "scene_tuning:=false"])
     results: dict = {"machine": f"{platform.machine()}, {torch.__version__}", "rows": []}
     try:
-        client = IKClient(timeout=120)
-        try:
-            for name in scenes:
-                scene = load_scene(name)
-                scene.install(world)
-                client.clear()
-                client.apply(scene_objects(scene.obstacles))
-                oracle = Oracle(scene.obstacles)
-                low, high = scene.regions[0]
-                for goal in scene.targets[:5].tolist():  # warm-up: the node's cost model learns this machine
-                    client.compute_ik(goal, timeout=TIMEOUT_S)
-                row = {"scene": name, "goals": len(scene.targets), "peer_success": _peer(world, scene, oracle),
-                       "stages": [{"tuned_s": 0.0, **_evaluate(client, scene, oracle)}]}
-                print(f"{name}: prior {row['stages'][0]}, peer DLS {row['peer_success']:.0%}", flush=True)
-                tuned = 0.0
-                for total in STAGES_S:
-                    accepted, _, result = client.tune_scene(low, high, time_budget=total - tuned, timeout=total + 300)
-                    assert accepted, "tune_scene refused"
-                    tuned = total
-                    stage = {"tuned_s": total, "iterations": result.iterations, "validation_before": result.success_before,
-                             "validation_after": result.success_after, "message": result.error_code.message,
-                             **_evaluate(client, scene, oracle)}
-                    row["stages"].append(stage)
-                    print(f"{name}: after {total:.0f} s {stage}", flush=True)
-                results["rows"].append(row)
-        finally:
-            client.close()
+        with running_server([*POSITION_ONLY, "-p", "scene_tuning:=false"]) as (server, client):
+            try:
+                results["rows"] = [_scene_row(client, world, name) for name in scenes]
+            finally:
+                server.stop()
     finally:
-        server.stop()
         world.close()
     return publish(report_dir, "scene_tune", results, started, tables)
 
