@@ -4,8 +4,10 @@ and what that makes of a solve, in one run on one machine.
 Stages: one refinement iteration (`refine.probe`: FK, Jacobian, sphere centres, signed distances,
 damped least squares and the null-space step) with the kernel and with torch, at 16, 64 and 128 rows,
 in free space and in every scene; a sampling pass of the position prior, both ways, at 16 and 128 rows.
-Solves: `solve()` in process (no ROS) on each scene's certified goals with a 0.1 s budget, the kernels
-on and off (sampling and refinement), every answer judged by the independent oracle. Node round trips come from `bench scenes`.
+Solves: `solve()` in process (no ROS) on each scene's certified goals with a 0.1 s budget, the sampling
+and refinement kernels on and off (the compiled forward kinematics, which screens draws and places the
+meshes for the exact check, runs in both), every answer judged by the independent oracle. Node round
+trips come from `bench scenes`.
 """
 
 from __future__ import annotations
@@ -127,7 +129,8 @@ def tables(results: dict) -> str:
         "solver process runs one torch thread, so does this. Iteration: one `refine.probe` (FK, Jacobian, sphere centres,",
         "signed distances, DLS and null-space steps) over random rows with targets 5 cm off, median of 30 calls.",
         f"Solve: `solve()` on the scene's first {GOALS} certified goals, {BUDGET_S:.1f} s budget, one answer; success is the",
-        "independent oracle's verdict (Pinocchio + Coal, zero padding); the median is over valid answers.",
+        "independent oracle's verdict (Pinocchio + Coal, zero padding); the median is over valid answers. Solve \"torch\": the",
+        "sampling and refinement kernels off; the compiled forward kinematics (screening draws, placing the meshes) runs in both.",
         "",
         "| scene | iteration µs/row, 16 rows: kernel / torch | 64 rows | 128 rows | solve median ms: kernels / torch | valid: kernels / torch |",
         "|---|---|---|---|---|---|",
