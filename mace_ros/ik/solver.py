@@ -91,7 +91,7 @@ class SolveResult:
     orientation_errors: torch.Tensor | None = None  # (k,) rad; None for a position-only request
     requested: int = 1  # solutions asked for
     stopped: str = ""  # why the search ended: "enough", "deadline", "overloaded" or the failure's cause
-    model: str = "prior"  # what drew the candidates: "prior", "tuned posterior" or a scene model's label
+    served_by: str = "prior"  # what drew the candidates: "prior", "tuned posterior" or a scene model's label
 
     @property
     def ok(self) -> bool:
@@ -147,11 +147,11 @@ class _Job:
         # and the prior that draws `fallback_fraction` of them when a posterior or a scene model draws the rest.
         self.prior = pose_prior if self.rotation is not None and pose_prior is not None else prior
         self.fallback: AutoregressiveGMM | None = None
-        self.model = "prior"
+        self.served_by = "prior"
         if request.model is not None:
-            self.fallback, self.model = self.prior, "tuned posterior"
+            self.fallback, self.served_by = self.prior, "tuned posterior"
         elif scene_model is not None:
-            self.prior, self.fallback, self.model = scene_model.model, self.prior, scene_model.label
+            self.prior, self.fallback, self.served_by = scene_model.model, self.prior, scene_model.label
         self.condition = self.prior.condition(self.target, self.rotation)[0]
         # One answer wanted: a quarter of the draws and half the rows, so the first round (and the first
         # answer) comes sooner; in-process, 30 goals a scene: as many solved, medians 1-4 ms lower than half the draws.
@@ -207,7 +207,7 @@ class _Job:
         angles = torch.tensor([self.angles[i] for i in order]) if self.rotation is not None else None
         self.result = SolveResult(status, message, q, torch.tensor([self.errors[i] for i in order]),
                                   time.monotonic() - self.start, self.time_to_first, self.stats, self.scene_version, angles,
-                                  self.n, stopped, self.model)
+                                  self.n, stopped, self.served_by)
         return self.result
 
     def conclude(self, dof: int, device: torch.device) -> SolveResult:

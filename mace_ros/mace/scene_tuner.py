@@ -189,9 +189,7 @@ class SceneTuner:
             half = max(1, cfg.samples_per_target // 2)
             condition = run.model.condition(targets.positions, targets.rotations)
             with torch.no_grad():
-                run.model.eval()
                 own = run.model.sample(condition, half, generator=run.generator)
-                run.model.train()
                 prior = run.base.sample(condition, cfg.samples_per_target - half, generator=run.generator)
             samples = torch.cat([own, prior], dim=1)  # (T, K, dof)
             k = samples.shape[1]

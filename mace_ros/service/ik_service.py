@@ -349,7 +349,7 @@ class IKService:
                                    q.avoid_collisions, q.raw_check, q.rotation, q.position_tolerance, q.orientation_tolerance, q.rows,
                                    scene_model=q.use_tuned)
             try:
-                self._solver.admit(request, on_done=lambda result, t=ticket, src=source: t.finish(Answer(result, src or result.model,
+                self._solver.admit(request, on_done=lambda result, t=ticket, src=source: t.finish(Answer(result, src or result.served_by,
                                                                                                  result.scene_version)))
             except Exception as error:  # a bug must cost this answer, not the worker
                 log.exception("admitting a request failed")
