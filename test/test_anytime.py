@@ -109,29 +109,47 @@ def test_many_answers_in_a_short_time_answers_with_what_it_found(world, prior):
     assert world.verify(result.solutions).all()
 
 
-def test_overload_is_shed_before_its_work_runs_and_the_admitted_are_served(world, robot, prior):
-    """Eight requests due in 60 ms and rows for four at a time: the first four start; each of the
-    others waits until its time left no longer holds a measured solve, then is answered OVERLOADED
-    without a candidate drawn for it. A request due too soon to solve is shed at admission."""
+class ManualClock:
+    """The solver's clock, moved by the test: what happens by a deadline then depends on the steps
+    taken, not on how fast this machine runs them."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+
+def test_overload_is_shed_before_its_work_runs_and_the_admitted_are_served(world, robot, prior, monkeypatch):
+    """Eight requests due in 1 s (a quick solve measured at 0.4 s) and rows for four at a time: the
+    first four start; the others wait, and once their time left no longer holds a quick solve they are
+    answered OVERLOADED without a candidate drawn for them. A request due too soon is shed at admission."""
+    clock = ManualClock()
+    monkeypatch.setattr("mace_ros.ik.solver.time", clock)
     world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
     costs = StageCosts.defaults()
-    costs.solve = SolveTime(mean_s=0.03, deviation_s=0.01)
+    costs.solve = SolveTime(mean_s=0.5, deviation_s=0.1)
     solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), costs=costs)
-    deadline = time.monotonic() + 0.06
+    deadline = clock.now + 1.0
     targets = [torch.tensor([0.55, -0.15 + 0.05 * k, 0.38]) for k in range(8)]
     jobs = [solver.admit(SolveRequest(t, deadline)) for t in targets]
     assert all(j.result is None for j in jobs), "each could still be served: none is turned away on a forecast"
-    hopeless = solver.admit(SolveRequest(targets[0], time.monotonic() + 0.01))
+    hopeless = solver.admit(SolveRequest(targets[0], clock.now + 0.01))
     assert hopeless.result.status is Status.OVERLOADED and "ms left" in hopeless.result.message
+    solver.step()
+    started = [j for j in jobs if j.stats["rounds"]]
+    assert len(started) == 4 and all(j.result is None or j.result.ok for j in started)
+    clock.now = deadline - 0.35  # less than a quick solve left for the four still waiting
     while solver.active:
         solver.step()
+        clock.now += 0.001
     shed = [j for j in jobs if j.result.status is Status.OVERLOADED]
-    assert shed and all(len(j.result.solutions) == 0 and j.result.stats["sampled"] == 0 for j in shed), "shed work never ran"
-    assert any(j.result.ok for j in jobs)
-    for job in jobs:
-        assert job.result.status in (Status.SUCCESS, Status.TIMED_OUT, Status.OVERLOADED)
-        if job.result.ok:
-            assert world.verify(job.result.solutions).all()
+    assert shed == [j for j in jobs if j not in started], "the waiting ones are shed, the started ones are not"
+    assert all(len(j.result.solutions) == 0 and j.result.stats["sampled"] == 0 for j in shed), "shed work never ran"
+    assert "waited" in shed[0].result.message and "ms left" in shed[0].result.message
+    for job in started:
+        assert job.result.ok, job.result.message
+        assert world.verify(job.result.solutions).all()
 
 
 def test_requests_get_rows_earliest_deadline_first(world, prior):
