@@ -6,13 +6,13 @@ import pytest
 import torch
 
 from mace_ros.world.collision import CollisionWorld, DetachObject
-from mace_ros.world.robot import RobotModel
+from mace_ros.world.robot import RobotModel, RobotSpec
 
 # One thread per test process: the node under test runs in a subprocess with its own threads, and
 # two processes each spinning two OpenMP threads on two cores slow each other down by 10x.
 torch.set_num_threads(1)
 
-HOME = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+HOME = list(RobotSpec.from_yaml().ready)  # the SRDF's ready pose
 
 
 def pytest_collection_modifyitems(config, items):

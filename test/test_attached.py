@@ -9,6 +9,7 @@ import pytest
 import torch
 import trimesh
 
+from mace_ros.world.robot import RobotSpec
 from mace_ros.bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError, UnknownObjectError
 from mace_ros.ik.refine import RefineOptions, contact_cost, refine
@@ -17,7 +18,7 @@ from mace_ros.world.collision import (
 )
 from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive, TriangleMesh, box
 
-HOME = torch.tensor([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])  # hand over x = 0.31, z = 0.59, pointing down
+HOME = torch.tensor(RobotSpec.from_yaml().ready)  # the SRDF's ready pose: hand over x = 0.31, z = 0.59, pointing down
 FINGERS = ("panda_leftfinger", "panda_rightfinger")
 # Hangs 13-25 cm below the hand origin, clear of the fingertips (~11 cm).
 HELD = Obstacle("held", Pose((0.0, 0.0, 0.19)), (Primitive("box", (0.04, 0.04, 0.12)),))

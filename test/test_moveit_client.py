@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import JointState
 from shape_msgs.msg import SolidPrimitive
 
+from mace_ros.world.robot import RobotSpec
 from mace_ros.bench.oracle import Oracle
 from mace_ros.ros.client import ServerProcess, SpinningNode
 from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive
@@ -36,7 +37,7 @@ from mace_ros.world.shapes import Pose as CorePose
 
 pytestmark = [pytest.mark.node, pytest.mark.timeout(300)]
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
-HOME = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
+HOME = list(RobotSpec.from_yaml().ready)  # the SRDF's ready pose
 DOWN = (1.0, 0.0, 0.0, 0.0)  # panda_hand pointing down (x, y, z, w)
 FINGERS = ["panda_leftfinger", "panda_rightfinger"]
 TABLE = dict(id="table", size=(0.6, 0.8, 0.2), position=(0.55, 0.0, 0.1))  # top at z = 0.2

@@ -17,6 +17,7 @@ from moveit_msgs.msg import (
 from sensor_msgs.msg import JointState
 from shape_msgs.msg import Mesh, MeshTriangle, Plane, SolidPrimitive
 
+from mace_ros.world.robot import RobotSpec
 from mace_ros.errors import InvalidInputError, UnknownFrameError, UnknownObjectError
 from mace_ros.ros.conversions import pose_to_msg
 from mace_ros.ros.planning_scene import (
@@ -25,8 +26,8 @@ from mace_ros.ros.planning_scene import (
 from mace_ros.world.collision import DetachObject
 from mace_ros.world.shapes import Pose, Primitive
 
-HOME = (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
-SIDE = (1.2, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785)
+HOME = RobotSpec.from_yaml().ready  # the SRDF's ready pose
+SIDE = (1.2, *HOME[1:])
 FINGERS = ["panda_leftfinger", "panda_rightfinger"]
 JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 

@@ -50,7 +50,7 @@ def duration(seconds: float) -> Duration:
 
 
 def box_object(object_id: str, size: Sequence[float], position: Sequence[float], operation: bytes = CollisionObject.ADD,
-               frame_id: str = "panda_link0") -> CollisionObject:
+               frame_id: str = "") -> CollisionObject:
     """A CollisionObject holding one box (full sizes) at `position`."""
     msg = CollisionObject(id=object_id, operation=operation)
     msg.header.frame_id = frame_id
@@ -122,6 +122,9 @@ class SpinningNode:
 
 
 class IKClient(SpinningNode):
+    """The node's services and actions as blocking calls. A `frame_id` of "" is the robot's base
+    frame and an empty group name is the server's group, so nothing here names a robot."""
+
     def __init__(self, server: str = "mace_ik_server", timeout: float = 30.0):
         super().__init__("mace_ik_client")
         self.server = server
@@ -152,13 +155,13 @@ class IKClient(SpinningNode):
             raise TimeoutError("tune action server not available")
 
     # ---- convenience wrappers ----------------------------------------------------------------
-    def compute_ik(self, position: Sequence[float], timeout: float = 0.0, frame_id: str = "panda_link0",
+    def compute_ik(self, position: Sequence[float], timeout: float = 0.0, frame_id: str = "",
                    orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0), **fields) -> GetPositionIK.Response:
         """MoveIt's compute_ik for a pose: `orientation` is a quaternion (x, y, z, w); a server with
         `position_only_ik` ignores it."""
         request = GetPositionIK.Request()
         ik = request.ik_request
-        ik.group_name = fields.pop("group_name", "panda_arm")
+        ik.group_name = fields.pop("group_name", "")
         ik.avoid_collisions = fields.pop("avoid_collisions", True)
         ik.ik_link_name = fields.pop("ik_link_name", "")
         ik.pose_stamped.header.frame_id = frame_id
@@ -171,14 +174,14 @@ class IKClient(SpinningNode):
         assert not fields, f"unknown fields {fields}"
         return self.call(self.compute_ik_client, request)
 
-    def compute_ik_batch(self, positions: Sequence[Sequence[float]], timeout: float = 0.0, frame_id: str = "panda_link0",
+    def compute_ik_batch(self, positions: Sequence[Sequence[float]], timeout: float = 0.0, frame_id: str = "",
                          orientations: Sequence[Sequence[float]] | None = None, avoid_collisions: bool = True,
                          call_timeout: float = 60.0) -> GetPositionIKBatch.Response:
         """`~/compute_ik_batch`: one PositionIKRequest per position (with its quaternion x, y, z, w from
         `orientations`; identity without), one budget for all."""
         request = GetPositionIKBatch.Request(timeout=duration(timeout))
         for k, position in enumerate(positions):
-            ik = PositionIKRequest(group_name="panda_arm", avoid_collisions=avoid_collisions)
+            ik = PositionIKRequest(avoid_collisions=avoid_collisions)
             ik.pose_stamped.header.frame_id = frame_id
             ik.pose_stamped.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
             ik.pose_stamped.pose.orientation = _quaternion(orientations[k] if orientations is not None else (0.0, 0.0, 0.0, 1.0))
@@ -186,7 +189,7 @@ class IKClient(SpinningNode):
         return self.call(self.batch_client, request, timeout=call_timeout)
 
     def sample_ik(self, position: Sequence[float], num_solutions: int = 8, timeout: float = 0.0, use_tuned: bool = True,
-                  avoid_collisions: bool = True, frame_id: str = "panda_link0",
+                  avoid_collisions: bool = True, frame_id: str = "",
                   orientation: Sequence[float] | None = None) -> SampleIK.Response:
         """Many answers for a position or, with `orientation` (x, y, z, w), for the full pose."""
         request = SampleIK.Request(num_solutions=num_solutions, avoid_collisions=avoid_collisions, use_tuned=use_tuned,
@@ -220,7 +223,7 @@ class IKClient(SpinningNode):
         return self.apply([]).scene_version
 
     def send_tune(self, position: Sequence[float], time_budget: float = 0.0, max_iterations: int = 0, target_success_rate: float = 0.0,
-                  feedback: list | None = None, frame_id: str = "panda_link0", timeout: float = 30.0,
+                  feedback: list | None = None, frame_id: str = "", timeout: float = 30.0,
                   orientation: Sequence[float] | None = None):
         """Send a tune goal (for the full pose with `orientation`) and return its goal handle once the
         server has accepted or rejected it."""
@@ -234,7 +237,7 @@ class IKClient(SpinningNode):
         return self.wait(sent, timeout)
 
     def tune(self, position: Sequence[float], time_budget: float = 0.0, max_iterations: int = 0, target_success_rate: float = 0.0,
-             feedback: list | None = None, cancel_after: float | None = None, frame_id: str = "panda_link0", timeout: float = 120.0,
+             feedback: list | None = None, cancel_after: float | None = None, frame_id: str = "", timeout: float = 120.0,
              orientation: Sequence[float] | None = None):
         """Send a tune goal and wait: returns (accepted, status, result)."""
         handle = self.send_tune(position, time_budget, max_iterations, target_success_rate, feedback, frame_id, timeout, orientation)
@@ -278,7 +281,7 @@ def scene_objects(obstacles) -> list[CollisionObject]:
     messages = []
     for obstacle in obstacles:
         msg = CollisionObject(id=obstacle.id, operation=CollisionObject.ADD)
-        msg.header.frame_id = "panda_link0"
+        msg.header.frame_id = ""
         msg.pose = _pose(obstacle.pose)
         msg.primitives = [SolidPrimitive(type=kinds[p.kind], dimensions=list(p.dimensions)) for p in obstacle.primitives]
         msg.primitive_poses = [_pose(p.pose) for p in obstacle.primitives]

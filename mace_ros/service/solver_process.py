@@ -274,7 +274,7 @@ def _serve(conn, spec: EngineSpec) -> None:
                       if spec.pose_prior else None)
         world = CollisionWorld(robot, padding=spec.padding)
         solver = BatchSolver(world, prior, spec.options, pose_prior=pose_prior)
-        home = robot.tip_pose(torch.tensor([[0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]]))[0]
+        home = robot.tip_pose(torch.tensor([robot.spec.ready]))[0]
         for rotation in (None, home[:3, :3]):  # pay the one-off costs before the first request
             solver.admit(SolveRequest(home[:3, 3], time.monotonic() + 0.3, rotation=rotation))
             while solver.active:

@@ -8,7 +8,7 @@ import logging
 import os
 import tempfile
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +87,22 @@ def checked_pairs(urdf_path: Path, srdf_path: Path | None) -> tuple[tuple[str, s
     return tuple((a, b) for i, a in enumerate(links) for b in links[i + 1 :] if frozenset((a, b)) not in disabled)
 
 
+def group_state(srdf_path: Path | None, state: str, joint_names: tuple[str, ...], lower: tuple[float, ...],
+                upper: tuple[float, ...]) -> tuple[float, ...]:
+    """The joints of the SRDF's group state `state` (MoveIt's named poses), clamped to the limits;
+    without an SRDF or that state, the middle of the limits."""
+    middle = tuple(0.5 * (lo + hi) for lo, hi in zip(lower, upper))
+    if srdf_path is None:
+        return middle
+    for entry in ET.parse(srdf_path).getroot().iter("group_state"):
+        if entry.get("name") == state:
+            values = {j.get("name"): float(j.get("value")) for j in entry.iter("joint")}
+            if not set(joint_names) <= set(values):
+                raise InvalidInputError(f"SRDF group state {state!r} does not give every joint of {joint_names}")
+            return tuple(min(max(values[name], lo), hi) for name, lo, hi in zip(joint_names, lower, upper))
+    return middle
+
+
 @dataclass(frozen=True)
 class RobotSpec:
     """Everything the engine needs to know about an arm, read from `config/<robot>.yaml`."""
@@ -103,6 +119,8 @@ class RobotSpec:
     self_collision_pairs: tuple[tuple[str, str], ...] = ()
     reach_center: tuple[float, float, float] = (0.0, 0.0, 0.0)
     reach_radius: float = float("inf")
+    group_name: str = "arm"  # the planning group requests name (MoveIt's), base to tip
+    ready: tuple[float, ...] = ()  # a collision-free configuration clear of the limits (the SRDF's `ready_state`)
 
     @staticmethod
     def from_yaml(path: str | os.PathLike = DEFAULT_ROBOT_CONFIG, **overrides: object) -> "RobotSpec":
@@ -127,7 +145,9 @@ class RobotSpec:
             self_collision_pairs=checked_pairs(urdf_path, srdf_path),
             reach_center=tuple(float(v) for v in raw.get("reach_center", (0.0, 0.0, 0.0))),
             reach_radius=float(raw.get("reach_radius", float("inf"))),
+            group_name=str(raw.get("group_name", "arm")),
         )
+        spec = replace(spec, ready=group_state(srdf_path, str(raw.get("ready_state", "ready")), spec.joint_names, spec.lower, spec.upper))
         spec.validate()
         return spec
 
