@@ -1,4 +1,8 @@
-"""Every `ros2 ...` line of README.md, sent to a running node the way the real ros2 CLI sends it.
+"""Every `ros2 ...` line of README.md and docs/*.md, sent to a running node the way the real ros2 CLI sends it.
+
+The lines are taken from the ```bash blocks of README.md, then of docs/*.md by file name, each file top to
+bottom, and sent in that order (a later line may rely on what an earlier one did, e.g. a wall added before
+a tune that needs it). The ```python block of each of these files (one at most) runs as written.
 
 There is no ros2cli on PyPI, so each line is parsed here and its message built with the CLI's rules:
 the type imported by its name (`pkg/srv/Name`), the quoted argument read with `yaml.safe_load`,
@@ -40,7 +44,9 @@ from mace_ros_interfaces.msg import IKSolutions
 from moveit_msgs.msg import MoveItErrorCodes
 
 pytestmark = [pytest.mark.node, pytest.mark.timeout(120)]
-README = Path(__file__).resolve().parent.parent / "README.md"
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+FENCE = re.compile(r"```(\w*)\n(.*?)```", re.S)
 NODE = "/mace_ik_server"
 SUCCEEDED = 4
 # A point inside the README's wall (a 0.02 x 0.8 x 0.4 box centred at (0.4, 0, 0.2)).
@@ -49,7 +55,21 @@ IN_CRATE = (0.5, -0.4, 0.15)  # the README's planning-scene crate
 HANDLED = {("service", "call"), ("topic", "pub"), ("topic", "echo"), ("action", "send_goal"), ("param", "set"), ("run", None)}
 
 
-# ---- the README's commands, as a shell would split them ----------------------------------------
+# ---- the documents' commands, as a shell would split them ---------------------------------------
+def doc_files() -> list[Path]:
+    """README.md, then docs/*.md by name: the order in which their commands are sent."""
+    return [README, *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def fenced_blocks(path: Path, language: str | None = None) -> list[str]:
+    """The bodies of `path`'s fenced code blocks (only those tagged `language`, if given)."""
+    return [body for lang, body in FENCE.findall(path.read_text()) if language is None or lang == language]
+
+
+def python_files() -> list[Path]:
+    return [path for path in doc_files() if fenced_blocks(path, "python")]
+
+
 def _split_comment(line: str) -> tuple[str, str]:
     """Split off a trailing shell comment: an unquoted `#` at the start of a word."""
     quote = None
@@ -64,9 +84,14 @@ def _split_comment(line: str) -> tuple[str, str]:
 
 
 def readme_commands() -> list[tuple[list[str], str]]:
-    """(argv, trailing comment) of every `ros2 ...` line in the README's bash blocks."""
+    """(argv, trailing comment) of every `ros2 ...` line in the bash blocks of README.md and docs/*.md."""
+    return commands_in(*doc_files())
+
+
+def commands_in(*paths: Path) -> list[tuple[list[str], str]]:
+    """(argv, trailing comment) of every `ros2 ...` line in the bash blocks of `paths`, in order."""
     commands = []
-    for block in re.findall(r"```bash\n(.*?)```", README.read_text(), re.S):
+    for block in (block for path in paths for block in fenced_blocks(path, "bash")):
         for line in re.sub(r"\\\n", " ", block).splitlines():  # backslash continuations
             code, comment = _split_comment(line.strip())
             if code.startswith("ros2 "):
@@ -276,9 +301,18 @@ def answered_readme_call(cli: Cli, argv, set_timeout, tries: int = 3):
 
 
 def test_every_readme_ros2_line_is_covered():
+    # ros2 lines live in ```bash blocks only, where readme_commands() finds them
+    for path in doc_files():
+        for lang, body in FENCE.findall(path.read_text()):
+            stray = [line for line in body.splitlines() if re.match(r"\s*(\$\s*)?ros2\s", line)]
+            assert lang == "bash" or not stray, f"{path.name}: ros2 lines in a ```{lang} block are not checked: {stray}"
+        assert len(fenced_blocks(path, "python")) <= 1, f"{path.name}: one ```python block per file, at most"
+    assert fenced_blocks(README, "python"), "the README shows a Python client"
     commands = readme_commands()
+    assert any(verb(argv) == ("service", "call") and target(argv) == "/compute_ik"
+               for argv, _ in commands_in(README)), "the README calls compute_ik with the CLI"
     found = {verb(argv) for argv, _ in commands}
-    assert found <= HANDLED, f"README ros2 verbs not checked here: {found - HANDLED}"
+    assert found <= HANDLED, f"ros2 verbs in README.md or docs/ not checked here: {found - HANDLED}"
     assert {("service", "call"), ("topic", "pub"), ("action", "send_goal"), ("param", "set")} <= found
     # every message argument is YAML the CLI accepts, and fills its type
     for argv, _ in commands:
@@ -417,9 +451,10 @@ def test_readme_ros2_install_lines(server):
     assert proc.alive()
 
 
-def test_readme_python_client(server):
-    """The README's Python snippet (a MoveIt client's compute_ik, moveit_msgs only) runs as written."""
-    (snippet,) = re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
+@pytest.mark.parametrize("path", python_files(), ids=lambda path: path.name)
+def test_readme_python_client(server, path):
+    """A document's Python snippet (a MoveIt client's compute_ik, moveit_msgs only) runs as written."""
+    (snippet,) = fenced_blocks(path, "python")
 
     def run(code: str) -> str:
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=dict(os.environ))
