@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from mace_ros.errors import InvalidInputError
 from mace_ros.ik.refine import RefineOptions, contact_cost, refine, refine_pose
-from mace_ros.ik.score import RefinedIKScore, TargetConditioned, tuning_score
+from mace_ros.ik.score import RefinedIKScore, tuning_score
+from mace_ros.prior.conditioned import TargetConditioned
 from mace_ros.ik.solver import SolveOptions, SolveRequest, solve, solve_batch
 from mace_ros.prior.model import AutoregressiveGMM, PriorConfig
 from mace_ros.world.rotation import rotation_error

@@ -14,7 +14,8 @@ from mace_ros.bench.scenes import load_scene
 from mace_ros.ik.refine import refine
 from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace.scene_tuner import Region, SceneTuneConfig, SceneTuner, mixed_targets
-from mace_ros.service.ik_service import IKService, JobState, SceneTuneGoal, ServiceConfig, TuneJob
+from mace_ros.service.ik_service import IKService, ServiceConfig
+from mace_ros.service.tune_queue import JobState, SceneTuneGoal, TuneJob
 from mace_ros.service.scene_models import SceneTuningConfig
 from mace_ros.world.collision import AddObject, MoveObject
 from mace_ros.world.shapes import Pose, box

@@ -17,14 +17,8 @@ from mace_ros.bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError, MaceError
 from mace_ros.ik.solver import SolveOptions, Status
 from mace_ros.mace import TunerConfig
-from mace_ros.service.ik_service import (
-    IKService,
-    JobState,
-    ServiceConfig,
-    TuneJob,
-    TuneQueueFullError,
-    UnreachableTargetError,
-)
+from mace_ros.service.ik_service import IKService, ServiceConfig, UnreachableTargetError
+from mace_ros.service.tune_queue import JobState, TuneJob, TuneQueueFullError
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, split_cpus
 from mace_ros.world.collision import AddObject, CollisionWorld
@@ -225,7 +219,7 @@ def test_unreachable_targets_are_refused_before_tuning(service):
         service.submit(TuneJob(FAR, service.tuner_config(1.0), "action"))
     with pytest.raises(UnreachableTargetError, match="unreachable"):
         service.submit_goal(FAR)
-    assert not service.scheduler.busy and service._current is None and not service._queue
+    assert not service.scheduler.busy and service.tune_queue.idle
 
 
 def test_tuning_pauses_while_requests_wait(service):

@@ -25,7 +25,8 @@ import torch
 from mace_ros.bench import write_report
 from mace_ros.bench.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.refine import RefineOptions, refine
-from mace_ros.ik.score import IKScore, RefinedIKScore, TargetConditioned, tuning_score
+from mace_ros.ik.score import IKScore, RefinedIKScore, tuning_score
+from mace_ros.prior.conditioned import TargetConditioned
 from mace_ros.ik.solver import solve
 from mace_ros.mace import MaceTuner, TunerConfig
 from mace_ros.paths import DEFAULT_PRIOR

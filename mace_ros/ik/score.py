@@ -1,4 +1,4 @@
-"""Scores MACE tunes with, and the target-conditioned view of the prior it tunes.
+"""Scores MACE tunes with.
 
 `IKScore` is the paper's (collision-free, exp(-distance in metres)): nearly flat at the centimetre
 scale, so a posterior tuned on it learns "near and collision-free", which is what Table 1 measures.
@@ -14,37 +14,14 @@ from collections.abc import Callable
 from typing import Literal
 
 import torch
-from torch import nn
 
 from mace_ros.errors import InvalidInputError
 from mace_ros.ik.refine import RefineOptions, refine, refine_pose
 from mace_ros.mace.tuner import Scores
-from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.exact import ExactChecker
 from mace_ros.world.robot import RobotModel
 from mace_ros.world.rotation import rotation_error
-
-
-class TargetConditioned(nn.Module):
-    """p(q | target) as an unconditional model: what MACE samples from and fine-tunes.
-
-    `target` is the tip position (3,); a pose prior also needs the target `rotation` (3, 3), which a
-    position prior ignores.
-    """
-
-    def __init__(self, prior: AutoregressiveGMM, target: torch.Tensor, rotation: torch.Tensor | None = None):
-        super().__init__()
-        self.prior = prior
-        condition = prior.check_targets(prior.condition(target, rotation))[0]
-        self.register_buffer("target", condition[:3].clone())
-        self.register_buffer("condition", condition.clone())
-
-    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        return self.prior.sample(self.condition, n, generator=generator)
-
-    def log_prob(self, q: torch.Tensor) -> torch.Tensor:
-        return self.prior.log_prob(q, self.condition)
 
 
 class IKScore:

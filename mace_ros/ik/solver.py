@@ -31,7 +31,7 @@ import torch
 from mace_ros.errors import InvalidInputError
 from mace_ros.ik.budget import StageCosts
 from mace_ros.ik.refine import MIN_POLISH, RefineOptions, Task, advance, pose_task, position_task, probe
-from mace_ros.ik.score import TargetConditioned
+from mace_ros.prior.conditioned import TargetConditioned
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld, Scene
 from mace_ros.world.rotation import as_rotation_matrix, rotation_error

@@ -28,7 +28,8 @@ from mace_ros.ros.conversions import duration_to_seconds, joint_state, rotation_
 from mace_ros.ros.markers import SceneMarkers
 from mace_ros.ros.parameters import MAX_SCENE_TUNE_S
 from mace_ros.ros.requests import RequestError, RequestReader, error_code
-from mace_ros.service.ik_service import IKService, SceneTuneGoal, TuneJob, UnreachableTargetError
+from mace_ros.service.ik_service import IKService, UnreachableTargetError
+from mace_ros.service.tune_queue import SceneTuneGoal, TuneJob
 from mace_ros_interfaces.action import Tune, TuneScene
 from mace_ros_interfaces.msg import IKSolutions
 

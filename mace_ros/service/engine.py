@@ -72,7 +72,8 @@ def build_service(engine: EngineParameters, config: ServiceConfig, padding: floa
 
 def warm_up(service: IKService) -> None:
     """Pay one-off costs (first allocations, the tuner's imports) before the first request."""
-    from mace_ros.ik.score import TargetConditioned, tuning_score
+    from mace_ros.ik.score import tuning_score
+    from mace_ros.prior.conditioned import TargetConditioned
     from mace_ros.mace import MaceTuner, TunerConfig
 
     robot = service.robot

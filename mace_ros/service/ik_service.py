@@ -1,11 +1,13 @@
-"""The IK service without ROS: scene edits, IK requests, tuning jobs, posterior cache.
+"""The IK service without ROS: scene edits, IK requests and tuning jobs, over three parts named for what
+they hold: the scene mirror (`scene_mirror.py`), the posterior cache (`posteriors.py`) and the tune
+queue (`tune_queue.py`).
 
 The ROS node is a thin adapter over this class; everything here is testable with plain Python.
 IK requests go to one solver thread in earliest-deadline-first order (`scheduler.py`), which solves
 them together, one refinement iteration at a time (`BatchSolver`: requests join between
 iterations and are answered the moment they are done, by their deadline, never late). Tuning jobs run one at a time in a second
-thread on a copy of the prior, pause while requests wait, and their posteriors are cached per (scene version, target) in a
-bounded LRU cache. Scene edits take effect at once; every answer names the scene version its
+thread on a copy of the prior, pause while requests wait, and their posteriors are cached per (scene
+version, target). Scene edits take effect at once; every answer names the scene version its
 solutions were verified in (the solver reads one published scene per solve).
 """
 
@@ -16,25 +18,26 @@ import math
 import os
 import threading
 import time
-from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
-from enum import Enum
+from dataclasses import dataclass, replace
 
 import torch
 
 from mace_ros.errors import InvalidInputError, MaceError
 from mace_ros.ik.budget import REPLY_RESERVE_S
-from mace_ros.ik.score import SCORES, TargetConditioned, tuning_score
+from mace_ros.ik.score import SCORES, tuning_score
 from mace_ros.ik.solver import BatchSolver, SolveOptions, SolveRequest, SolveResult
-from mace_ros.mace import MaceTuner, Progress, TunerConfig
+from mace_ros.mace import MaceTuner, TunerConfig
+from mace_ros.prior.conditioned import TargetConditioned
 from mace_ros.prior.model import AutoregressiveGMM
-from mace_ros.mace.scene_tuner import Region, SceneProgress
+from mace_ros.service.posteriors import Posterior, PosteriorCache
 from mace_ros.service.query import IKQuery, make_query
-from mace_ros.service.scene_models import SceneModels, SceneTuneOutcome, SceneTuningConfig
+from mace_ros.service.scene_mirror import SceneMirror
+from mace_ros.service.scene_models import SceneModels, SceneTuningConfig
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
 from mace_ros.service.solver_process import SolverProcess
-from mace_ros.world.collision import CollisionWorld, Edit, changed_obstacles
+from mace_ros.service.tune_queue import TuneJob, TuneQueue, TuneSummary
+from mace_ros.world.collision import CollisionWorld, Edit
 
 log = logging.getLogger(__name__)
 
@@ -44,10 +47,6 @@ TUNING_NICE = 10  # the tuning thread's nice value (the node's threads run at 0)
 
 class UnreachableTargetError(MaceError):
     """A target outside the arm's reach: no tuning can find an answer for it."""
-
-
-class TuneQueueFullError(MaceError):
-    """As many tuning jobs wait as the queue holds; the caller should retry later."""
 
 
 @dataclass(frozen=True)
@@ -108,86 +107,6 @@ class Answer:
         return self.result is not None and self.result.ok
 
 
-class JobState(str, Enum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    DONE = "done"
-
-
-@dataclass(frozen=True)
-class TuneSummary:
-    """A finished job's figures; the tuned model itself lives only in the cache."""
-
-    iterations: int
-    elapsed_s: float
-    success_rate: float  # of the last batch
-    mean_score: float
-    reached_target: bool
-    cancelled: bool
-    cached: bool  # False when cancelled or when the scene changed while tuning
-
-
-@dataclass(frozen=True)
-class SceneTuneGoal:
-    """What a ~/tune_scene job asks: its targets' region (None: the default region), the kind, the time."""
-
-    region: Region | None
-    full_pose: bool
-    time_budget_s: float
-
-
-@dataclass(eq=False)
-class TuneJob:
-    """A tuning request: for one target (`target`, `config`) or, with `scene`, for the scene model.
-    `on_progress` and `on_done` are dropped once it is done, so a finished job holds no closure that
-    could hold it (or a model) in a reference cycle."""
-
-    target: torch.Tensor | None
-    config: TunerConfig | None
-    source: str  # "action" or "goal"
-    rotation: torch.Tensor | None = None  # (3, 3): tune for the full pose
-    scene: SceneTuneGoal | None = None
-    on_progress: Callable[[Progress], None] | Callable[[SceneProgress], None] | None = None
-    on_done: Callable[["TuneJob"], None] | None = None
-    on_start: Callable[["TuneJob"], None] | None = None  # from the tuning thread, as the job starts running
-    scene_version: int = -1
-    state: JobState = JobState.QUEUED
-    result: TuneSummary | SceneTuneOutcome | None = None
-    error: str = ""
-    _tuner: MaceTuner | None = None
-    _cancel: threading.Event = field(default_factory=threading.Event)
-    _done: threading.Event = field(default_factory=threading.Event)
-    _waiters: list[Callable[["TuneJob"], None]] = field(default_factory=list)
-    _waiters_lock: threading.Lock = field(default_factory=threading.Lock)
-
-    @property
-    def cancel_requested(self) -> bool:
-        return self._cancel.is_set()
-
-    @property
-    def cancelled(self) -> bool:
-        return self.cancel_requested and (self.result is None or self.result.cancelled)
-
-    def wait(self, timeout: float | None = None) -> bool:
-        return self._done.wait(timeout)
-
-    def add_done_callback(self, callback: Callable[["TuneJob"], None]) -> None:
-        """`callback(job)` from the thread that finishes the job, or at once if it is done."""
-        with self._waiters_lock:
-            if not self._done.is_set():
-                self._waiters.append(callback)
-                return
-        callback(self)
-
-
-@dataclass
-class Posterior:
-    model: TargetConditioned
-    scene_version: int
-    success_rate: float
-    mean_score: float
-
-
 class IKService:
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, config: ServiceConfig = ServiceConfig(),
                  pose_prior: AutoregressiveGMM | None = None, solver_process: SolverProcess | None = None):
@@ -201,23 +120,17 @@ class IKService:
         self.prior = prior
         self.pose_prior = pose_prior
         self.config = config  # replaced whole by `reconfigure`; each request reads it once
-        self._cache: OrderedDict[tuple, Posterior] = OrderedDict()
-        self._cache_lock = threading.Lock()
-        # Tuning jobs: the queue, the running job and the latest ~/goal job change under one lock.
-        self._jobs_cv = threading.Condition()
-        self._queue: deque[TuneJob] = deque()
-        self._current: TuneJob | None = None
-        self._latest_goal: TuneJob | None = None
+        self.scene = SceneMirror(world, solver_process)
+        self.posteriors = PosteriorCache(config.cache_size, config.target_resolution)
+        self._background_stop = threading.Event()  # set when background scene tuning must give way
+        self.tune_queue = TuneQueue(self._background_stop)
         self._goal_on_done: Callable[[TuneJob], None] | None = None
-        self._closed = False
         self.scene_listeners: list[Callable[[int], None]] = []
         self._process = solver_process
         self._solver = solver_process or BatchSolver(world, prior, config.solve, pose_prior=pose_prior)
-        self._edit_lock = threading.Lock()  # a scene change and its forwarding to the solver process, as one
         self._tuning_checker = world.exact_checker()  # the tuner's exact checks never wait for the solver's
         self.scene_models = SceneModels(world, prior, pose_prior, self._solver.set_scene_model, config.solve.refine_options(),
                                         self._tuning_checker, config.scene_tuning)
-        self._background_stop = threading.Event()  # set when background scene tuning must give way
         self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
         self.scheduler = DeadlineScheduler(self._step, self._expired, max_batch=config.max_batch,
                                            on_submit=solver_process.wake if solver_process is not None else None)
@@ -226,13 +139,8 @@ class IKService:
 
     def set_padding(self, padding: float) -> None:
         """A new clearance from obstacles; cached posteriors were tuned for the old one and are dropped."""
-        with self._edit_lock:
-            self.world.set_padding(padding)
-            if self._process is not None:
-                self._process.set_padding(self.world.padding)
-        self._tuning_checker.padding = self.world.padding
-        with self._cache_lock:
-            self._cache.clear()
+        self._tuning_checker.padding = self.scene.set_padding(padding)
+        self.posteriors.clear()
 
     def reconfigure(self, config: ServiceConfig) -> None:
         """New settings for the requests and jobs that start from now on (one attribute swap)."""
@@ -241,74 +149,39 @@ class IKService:
         self._solver.options = config.solve
         self.scheduler.max_batch = config.max_batch
         self.scene_models.config = config.scene_tuning
-        with self._cache_lock:
-            while len(self._cache) > config.cache_size:
-                self._cache.popitem(last=False)
+        self.posteriors.resize(config.cache_size, config.target_resolution)
 
     # ---- scene -------------------------------------------------------------------------------
     @property
     def scene_version(self) -> int:
-        return self.world.version
+        return self.scene.version
 
     def apply(self, edits: Sequence[Edit]) -> int:
         """Atomic scene change; an empty change is no change (the version stays)."""
         if not edits:
-            return self.world.version
-        with self._edit_lock:
-            before, held = self.world.obstacles(), set(self.world.attached())
-            version = self.world.apply(edits)  # validated here: the solver process gets edits that apply
-            if self._process is not None:
-                self._process.apply(edits)
-            after = self.world.obstacles()
-            # Small: one object added or moved, nothing removed, attached or detached.
-            small = len(changed_obstacles(before, after)) <= 1 and set(before) <= set(after) and held == set(self.world.attached())
+            return self.scene.version
+        version, small = self.scene.apply(edits)
         self._scene_changed(version, small)
         return version
 
     def clear(self) -> int:
-        with self._edit_lock:
-            version = self.world.clear()
-            if self._process is not None:
-                self._process.clear()
+        version = self.scene.clear()
         self._scene_changed(version, small=False)
         return version
 
     def _scene_changed(self, version: int, small: bool) -> None:
         self.scene_models.scene_changed(small)
         self._background_stop.set()
-        with self._cache_lock:
-            for key in [k for k, v in self._cache.items() if v.scene_version != version]:
-                del self._cache[key]
+        self.posteriors.keep_version(version)
         for listener in self.scene_listeners:
             listener(version)
-        with self._jobs_cv:
-            self._jobs_cv.notify_all()  # the tuning thread re-reads when background tuning is due
-            goal = self._latest_goal
-            retune = goal is not None and goal.state is not JobState.QUEUED and not goal.cancel_requested
-        if retune:
+        goal = self.tune_queue.goal_to_retune()
+        if goal is not None:
             # What the last goal's posterior depended on changed: tune it again for the new scene.
             self.submit_goal(goal.target, on_done=self._goal_on_done, rotation=goal.rotation)
 
-    # ---- cache -------------------------------------------------------------------------------
-    def _key(self, target: torch.Tensor, version: int, rotation: torch.Tensor | None = None) -> tuple:
-        """Targets within `target_resolution` (and rotations within as many radians, about) share a key."""
-        r = self.config.target_resolution
-        turn = () if rotation is None else tuple(round(float(v) / r) for v in rotation.reshape(-1))
-        return (version, *(round(float(v) / r) for v in target), *turn)
-
     def posterior_for(self, target: torch.Tensor, version: int | None = None, rotation: torch.Tensor | None = None) -> Posterior | None:
-        key = self._key(target, self.world.version if version is None else version, rotation)
-        with self._cache_lock:
-            post = self._cache.get(key)
-            if post is not None:
-                self._cache.move_to_end(key)
-            return post
-
-    def _store(self, target: torch.Tensor, rotation: torch.Tensor | None, post: Posterior) -> None:
-        with self._cache_lock:
-            self._cache[self._key(target, post.scene_version, rotation)] = post
-            while len(self._cache) > self.config.cache_size:
-                self._cache.popitem(last=False)
+        return self.posteriors.get(target, self.scene.version if version is None else version, rotation)
 
     # ---- IK ----------------------------------------------------------------------------------
     def query(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, received: float | None = None,
@@ -333,7 +206,7 @@ class IKService:
         return ticket.wait(timeout_s + 60.0)
 
     def _expired(self, ticket: Ticket, cause: str) -> Answer:
-        return Answer(None, "", self.world.version, timed_out=cause)
+        return Answer(None, "", self.scene.version, timed_out=cause)
 
     def _step(self, arrived: Sequence[Ticket]) -> int:
         """The solver worker's step: admit the requests that arrived (each with its deadline and the best
@@ -353,14 +226,14 @@ class IKService:
                                                                                                  result.scene_version)))
             except Exception as error:  # a bug must cost this answer, not the worker
                 log.exception("admitting a request failed")
-                ticket.finish(Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}"))
+                ticket.finish(Answer(None, "", self.scene.version, error=f"{type(error).__name__}: {error}"))
         try:
             self._solver.step()
         except Exception as error:
             log.exception("solve failed")
             self._solver.abandon()
             for ticket in self._in_flight:
-                ticket.finish(Answer(None, "", self.world.version, error=f"{type(error).__name__}: {error}"))
+                ticket.finish(Answer(None, "", self.scene.version, error=f"{type(error).__name__}: {error}"))
             self._in_flight.clear()
         self._in_flight = [t for t in self._in_flight if not t.done()] + [t for t in arrived if not t.done()]
         return self._solver.active
@@ -399,71 +272,18 @@ class IKService:
         """Queue a job; TuneQueueFullError when it would wait and `tune_queue_size` action jobs already do."""
         if job.scene is None:
             job.target = self.check_reachable(job.target)
-        with self._jobs_cv:
-            queued = list(self._queue)
-            if self._current is None and queued:
-                queued = queued[1:]  # the worker is about to start it: it does not wait
-            waiting = sum(1 for j in queued if j.source == "action")
-            would_wait = bool(self._queue) or self._current is not None
-            if job.source == "action" and would_wait and waiting >= self.config.tune_queue_size:
-                raise TuneQueueFullError(
-                    f"tune queue full: {waiting} jobs wait behind the running one (tune_queue_size "
-                    f"{self.config.tune_queue_size}); retry later or cancel one"
-                )
-            self._enqueue(job)
-        return job
+        return self.tune_queue.submit(job, self.config.tune_queue_size)
 
     def submit_goal(self, target: torch.Tensor, on_done: Callable[[TuneJob], None] | None = None,
                     rotation: torch.Tensor | None = None) -> TuneJob:
         """A ~/goal job: default budget and rate; supersedes (cancels) the previous goal job."""
         job = TuneJob(self.check_reachable(target), self.tuner_config(), "goal", on_done=on_done, rotation=rotation)
-        with self._jobs_cv:
-            previous, self._latest_goal, self._goal_on_done = self._latest_goal, job, on_done
-            dropped = previous is not None and self._cancel_locked(previous)
-            self._enqueue(job)
-        if dropped:
-            self._finish(previous)
-        return job
-
-    def _enqueue(self, job: TuneJob) -> None:
-        if self._closed:
-            raise InvalidInputError("the service is shutting down")
-        job.state = JobState.QUEUED
-        self._queue.append(job)
-        self._background_stop.set()
-        self._jobs_cv.notify_all()
+        self._goal_on_done = on_done
+        return self.tune_queue.submit_goal(job)
 
     def cancel(self, job: TuneJob) -> None:
         """Stop a job: a queued one is finished at once, a running one stops after its current step."""
-        with self._jobs_cv:
-            dropped = self._cancel_locked(job)
-        if dropped:
-            self._finish(job)
-
-    def _cancel_locked(self, job: TuneJob) -> bool:
-        """Flag the job cancelled; True when it was still queued and has been taken out of the queue."""
-        job._cancel.set()
-        if job._tuner is not None:
-            job._tuner.cancel()
-        if job.state is JobState.QUEUED and job in self._queue:
-            self._queue.remove(job)
-            return True
-        return False
-
-    def _finish(self, job: TuneJob) -> None:
-        """Mark the job done and tell its listener; called without `_jobs_cv` held (listeners may block)."""
-        job.state = JobState.DONE
-        job._tuner = None
-        job.on_progress = job.on_start = None
-        on_done, job.on_done = job.on_done, None
-        with job._waiters_lock:
-            job._done.set()
-            waiters, job._waiters = job._waiters, []
-        for listener in ([on_done] if on_done is not None else []) + waiters:
-            try:
-                listener(job)
-            except Exception:  # a listener's failure must not take the worker down; it must be seen
-                log.exception("tune job listener failed")
+        self.tune_queue.cancel(job)
 
     def _run_jobs(self) -> None:
         # Tuning is background work: at a lower OS priority, a chunk of it that is computing when a
@@ -473,25 +293,15 @@ class IKService:
         except OSError:  # not allowed here: tuning still pauses for requests between its steps
             log.warning("could not lower the tuning thread's priority")
         while True:
-            with self._jobs_cv:
-                while not self._queue and not self._closed:
-                    due = self.scene_models.background_wait()
-                    if due == 0:
-                        break
-                    self._jobs_cv.wait(due)  # a scene edit may make it due: it notifies
-                if self._closed:
-                    return
-                if not self._queue:
-                    self._background_stop.clear()
-                    job = None
-                else:
-                    job = self._queue.popleft()
-                    job.state = JobState.RUNNING
-                    job.scene_version = self.world.version
-                    self._current = job
+            job = self.tune_queue.take(self.scene_models.background_wait)
+            if self.tune_queue.closed:
+                if job is not None:
+                    self.tune_queue.done(job)
+                return
             if job is None:
                 self._background_tuning()
                 continue
+            job.scene_version = self.scene.version
             on_start, job.on_start = job.on_start, None
             try:
                 if on_start is not None:
@@ -500,9 +310,7 @@ class IKService:
             except Exception as error:  # a failed job must never take the worker down
                 log.exception("tune job failed")
                 job.error = f"{type(error).__name__}: {error}"
-            with self._jobs_cv:
-                self._current = None
-            self._finish(job)
+            self.tune_queue.done(job)
 
     def _pause_for_requests(self, stop: threading.Event, ends: float) -> Callable[[], None]:
         """Tuning yields to requests (between iterations, Adam steps and the scores' chunks), but not past
@@ -526,7 +334,7 @@ class IKService:
     def _tune_scene(self, job: TuneJob) -> None:
         """A ~/tune_scene job: the scene model of its kind, tuned for its budget in five parts (feedback
         and a publish after each)."""
-        goal, stop = job.scene, job._cancel
+        goal, stop = job.scene, job.cancel_event
         pause = self._pause_for_requests(stop, time.monotonic() + goal.time_budget_s)
         job.result = self.scene_models.tune(goal.full_pose, goal.time_budget_s, goal.region, pause, stop.is_set,
                                             job.on_progress, slices=5)
@@ -534,13 +342,10 @@ class IKService:
     def _tune(self, job: TuneJob) -> None:
         pose = job.rotation is not None
         tuner = MaceTuner(replace(job.config, lr=self.config.pose_learning_rate) if pose else job.config)
-        with self._jobs_cv:
-            job._tuner = tuner
-            if job.cancel_requested:
-                tuner.cancel()
+        job.run_with(tuner)
         model = TargetConditioned(self.pose_prior if pose and self.pose_prior is not None else self.prior, job.target, job.rotation)
         budget = job.config.time_budget_s
-        pause = self._pause_for_requests(job._cancel, time.monotonic() + budget if budget > 0 else math.inf)
+        pause = self._pause_for_requests(job.cancel_event, time.monotonic() + budget if budget > 0 else math.inf)
 
         # Small chunks: between two pauses the tuner holds the interpreter for one chunk's refinement.
         # The refined score refines as the solver does (`refine.advance`), to the server's tolerances.
@@ -548,26 +353,16 @@ class IKService:
             if self.config.tuning_score == "refined" else {}
         score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target, job.rotation, **extra)
         result = tuner.tune(model, score, job.on_progress, pause=pause)
-        cached = not result.cancelled and job.scene_version == self.world.version
+        cached = not result.cancelled and job.scene_version == self.scene.version
         if cached:
             result.model.requires_grad_(False)  # served from now on: frozen, it samples faster
-            self._store(job.target, job.rotation, Posterior(result.model, job.scene_version, result.success_rate, result.mean_score))
+            self.posteriors.store(job.target, job.rotation, Posterior(result.model, job.scene_version, result.success_rate, result.mean_score))
         job.result = TuneSummary(result.iterations, result.elapsed_s, result.success_rate, result.mean_score,
                                  result.reached_target, result.cancelled, cached)
 
     def shutdown(self) -> None:
         self._background_stop.set()
-        with self._jobs_cv:
-            self._closed = True
-            pending = list(self._queue)
-            self._queue.clear()
-            for job in pending:
-                job._cancel.set()
-            if self._current is not None:
-                self._cancel_locked(self._current)
-            self._jobs_cv.notify_all()
-        for job in pending:
-            self._finish(job)
+        self.tune_queue.close()
         self.scheduler.close()
         self._worker.join(timeout=5)
         if self._process is not None:
