@@ -81,8 +81,7 @@ def test_rotated_obstacles_are_placed_right_in_every_checker(robot, quat):
         assert distance[0] < 0 < distance[1]
         fcl_rotation = scene.exact.parts[0].obj.getRotation()
         assert np.allclose(fcl_rotation, Rotation.from_quat(quat).as_matrix(), atol=1e-6)
-        body = next(iter(world._body_owner))
-        _, pb_quat = pb.getBasePositionAndOrientation(body, physicsClientId=world._client)
+        [(_, pb_quat)] = world.pybullet_poses("bar")
         assert np.allclose(Rotation.from_quat(pb_quat).as_matrix(), Rotation.from_quat(quat).as_matrix(), atol=1e-5)
     finally:
         world.close()
@@ -110,7 +109,7 @@ def test_scene_churn_reuses_pybullet_shapes_and_bodies(robot):
             world.move("a", Pose((0.5, 0.0, 0.3 + 0.001 * (i % 10))))
             world.remove("b")
             world.add(box("b", (0.2, 0.1, 0.1), (0.5, 0.3, 0.3 + 0.001 * (i % 7))))
-        assert world.pybullet_counts() == before
+            assert world.pybullet_counts() == before  # each edit synced into the screen reuses its shapes and bodies
         assert world.version == 2 + 3 * 300
     finally:
         world.close()
@@ -123,5 +122,24 @@ def test_a_solve_keeps_the_scene_it_started_with(robot, home):
         world.add(box("b", (0.1, 0.1, 0.1), (0.307, 0.0, 0.59)))
         assert world.verify(home, scene=pinned)[0] and not world.verify(home)[0]
         assert pinned.version == 0 and world.scene.version == 1
+    finally:
+        world.close()
+
+
+def test_a_world_that_only_serves_never_connects_pybullet(robot, home):
+    """The solver's checks (exact, sphere field) need no PyBullet: only `collides` connects it."""
+    probe = pb.connect(pb.DIRECT)
+    pb.disconnect(probe)  # PyBullet hands out the lowest free client id: `probe` until someone connects
+    world = CollisionWorld(robot)
+    try:
+        world.add(box("a", (0.1, 0.1, 0.1), (0.5, 0.0, 0.3)))
+        assert world.verify(home).all() and world.scene.field is not None
+        unused = pb.connect(pb.DIRECT)
+        pb.disconnect(unused)
+        assert unused == probe
+        assert not world.collides(home).item()
+        taken = pb.connect(pb.DIRECT)
+        pb.disconnect(taken)
+        assert taken != probe
     finally:
         world.close()

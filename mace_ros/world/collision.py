@@ -1,7 +1,8 @@
 """The collision world: the robot and its obstacles, seen by three checkers that load the same geometry.
 
-- PyBullet (DIRECT client): the fast screen, `collides` (each link mesh as its convex hull, so it is
-  conservative), for tuning scores and data generation.
+- PyBullet: the fast screen, `collides` (each link mesh as its convex hull, so it is conservative),
+  for the paper's tuning score and data generation; connected on first use (`bullet.py`), so a world
+  that only serves requests, such as the solver process's, never loads it.
 - The sphere model and obstacle signed distances in torch: the clearance refinement descends.
 - FCL on the real triangle meshes: `verify`, the exact check that decides every answer.
 
@@ -9,26 +10,25 @@ Objects the robot holds (`AttachObject`, `AttachWorldObject`, `DetachObject`: Mo
 collision objects) ride on a link; the exact check and the sphere model see them (the PyBullet screen
 does not). Every edit is validated in full before anything changes, so a refused edit leaves the world and its
 version as they were. Each accepted edit publishes an immutable `Scene`; a solve that holds one checks
-against it to the end, while later edits build the next. One lock guards the PyBullet client: PyBullet
-is not thread-safe.
+against it to the end, while later edits build the next. One lock guards the world and its PyBullet
+screen: PyBullet is not thread-safe.
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
 import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as pb
 import torch
 
 from mace_ros.errors import InvalidInputError, UnknownObjectError
+from mace_ros.world.bullet import BulletScreen
 from mace_ros.world.exact import ExactChecker, ObstacleSet
-from mace_ros.world.robot import RobotModel, urdf_with_absolute_meshes
-from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive, TriangleMesh, cone_mesh
+from mace_ros.world.robot import RobotModel
+from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive, TriangleMesh
 from mace_ros.world.spheres import ObstacleField, RobotSpheres
 
 
@@ -102,9 +102,6 @@ class DetachObject:
 
 
 Edit = AddObject | AppendObject | RemoveObject | MoveObject | AttachObject | AttachWorldObject | DetachObject
-PARKING = (0.0, 0.0, -1000.0)  # where bodies out of use wait: no query reaches this far
-
-
 class Scene:
     """One version of the obstacles in every form the solver needs; never changed once published.
 
@@ -240,31 +237,10 @@ class CollisionWorld:
         self.robot = robot
         self.padding = self._checked_padding(padding)
         self._lock = threading.RLock()
-        self._client = pb.connect(pb.DIRECT)
-        self._robot_id = pb.loadURDF(
-            str(urdf_with_absolute_meshes(robot.spec.urdf_path)), useFixedBase=False, flags=pb.URDF_USE_SELF_COLLISION,
-            physicsClientId=self._client,
-        )
-        self._link_index = {self._base_link_name(): -1}
-        joint_index: dict[str, int] = {}
-        for j in range(pb.getNumJoints(self._robot_id, physicsClientId=self._client)):
-            info = pb.getJointInfo(self._robot_id, j, physicsClientId=self._client)
-            joint_index[info[1].decode()] = j
-            self._link_index[info[12].decode()] = j
-        self._joint_ids = [joint_index[name] for name in robot.spec.joint_names]
-        for name, value in robot.spec.fixed_joints.items():
-            pb.resetJointState(self._robot_id, joint_index[name], value, physicsClientId=self._client)
-        self._checked_self_pairs = set()
-        for a, b in robot.spec.self_collision_pairs:
-            ia, ib = self._link_index[a], self._link_index[b]
-            self._checked_self_pairs |= {(ia, ib), (ib, ia)}
         self._obstacles: dict[str, Obstacle] = {}
         self._attached: dict[str, AttachedObject] = {}
-        self._bodies: dict[str, list[tuple[int, int]]] = {}  # obstacle id → (body, collision shape)
-        self._body_owner: dict[int, str] = {}
-        self._shapes: dict[tuple, int] = {}  # geometry → PyBullet collision shape
-        self._parked: dict[int, list[int]] = {}  # shape → bodies out of use, far below the scene
         self._version = 0
+        self._screen: BulletScreen | None = None  # made on the first `collides`
         self._exact = ExactChecker(robot, padding=self.padding) if exact else None
         self._robot_spheres = RobotSpheres(robot) if exact else None
         self._scene = self._publish({}, {})
@@ -286,9 +262,6 @@ class CollisionWorld:
     def _publish(self, obstacles: dict[str, Obstacle], attached: dict[str, AttachedObject]) -> Scene:
         return Scene(self._version, dict(obstacles), dict(attached), self._robot_spheres, self.robot.device, self.robot.dtype,
                      self._exact is not None)
-
-    def _base_link_name(self) -> str:
-        return pb.getBodyInfo(self._robot_id, physicsClientId=self._client)[0].decode()
 
     # ---- scene -------------------------------------------------------------------------------
     @property
@@ -325,10 +298,6 @@ class CollisionWorld:
         """Apply all edits atomically (all or none) and return the new version (+1 per accepted call)."""
         with self._lock:
             after, attached = plan_edits(self._obstacles, edits, self._attached, self.robot)
-            for obstacle_id in changed_obstacles(self._obstacles, after):
-                self._drop_bodies(obstacle_id)
-                if obstacle_id in after:
-                    self._create_bodies(after[obstacle_id])
             self._obstacles, self._attached = after, attached
             self._version += 1
             self._scene = self._publish(after, attached)
@@ -350,96 +319,21 @@ class CollisionWorld:
         with self._lock:
             return self.apply([RemoveObject(i) for i in self._obstacles])
 
-    def _drop_bodies(self, obstacle_id: str) -> None:
-        """Park the obstacle's bodies for reuse: PyBullet cannot free a shape once a body used it."""
-        for body, shape in self._bodies.pop(obstacle_id, []):
-            pb.resetBasePositionAndOrientation(body, PARKING, (0, 0, 0, 1), physicsClientId=self._client)
-            self._parked.setdefault(shape, []).append(body)
-            self._body_owner.pop(body, None)
-
-    def _create_bodies(self, obstacle: Obstacle) -> None:
-        bodies = []
-        for shape, pose in obstacle.shapes_in_base():
-            shape_id = self._collision_shape(shape)
-            parked = self._parked.get(shape_id)
-            if parked:
-                body = parked.pop()
-                pb.resetBasePositionAndOrientation(body, pose.position, pose.orientation, physicsClientId=self._client)
-            else:
-                body = pb.createMultiBody(
-                    baseMass=0, baseCollisionShapeIndex=shape_id, basePosition=pose.position,
-                    baseOrientation=pose.orientation, physicsClientId=self._client,
-                )
-            bodies.append((body, shape_id))
-            self._body_owner[body] = obstacle.id
-        self._bodies[obstacle.id] = bodies
-
-    def _collision_shape(self, shape: Primitive | TriangleMesh) -> int:
-        """One PyBullet shape per distinct geometry, made once: scene churn reuses shapes and bodies."""
-        if isinstance(shape, TriangleMesh):
-            key = ("mesh", hashlib.sha1(shape.vertices.tobytes() + shape.triangles.tobytes()).hexdigest())
-        else:
-            key = (shape.kind, shape.dimensions)
-        if key not in self._shapes:
-            self._shapes[key] = self._new_shape(shape)
-        return self._shapes[key]
-
-    def _new_shape(self, shape: Primitive | TriangleMesh) -> int:
-        c = self._client
-        if isinstance(shape, TriangleMesh):
-            return self._mesh_shape(shape.vertices, shape.triangles)
-        d = shape.dimensions
-        if shape.kind == "box":
-            return pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[v / 2 for v in d], physicsClientId=c)
-        if shape.kind == "sphere":
-            return pb.createCollisionShape(pb.GEOM_SPHERE, radius=d[0], physicsClientId=c)
-        if shape.kind == "cylinder":
-            return pb.createCollisionShape(pb.GEOM_CYLINDER, height=d[0], radius=d[1], physicsClientId=c)
-        vertices, triangles = cone_mesh(d[0], d[1])
-        return self._mesh_shape(vertices, triangles)
-
-    def _mesh_shape(self, vertices: np.ndarray, triangles: np.ndarray) -> int:
-        return pb.createCollisionShape(
-            pb.GEOM_MESH,
-            vertices=vertices.tolist(),
-            indices=triangles.reshape(-1).tolist(),
-            flags=pb.GEOM_FORCE_CONCAVE_TRIMESH,
-            physicsClientId=self._client,
-        )
-
     # ---- queries -----------------------------------------------------------------------------
     def collides(self, q: torch.Tensor | np.ndarray, include_world: bool = True) -> torch.Tensor:
-        """(B, dof) → (B,) bool: True where the robot hits itself (checked pairs) or, optionally, an obstacle.
-
-        A screen of the bare robot: held objects are left to `verify`."""
+        """(B, dof) → (B,) bool: True where the robot hits itself (checked pairs) or, optionally, an obstacle
+        closer than `padding`. The PyBullet screen of the bare robot: held objects are left to `verify`."""
         q_np = self.robot.as_batch(q).detach().cpu().double().numpy()
-        out = np.zeros(len(q_np), dtype=bool)
         with self._lock:
-            for i, config in enumerate(q_np):
-                out[i] = self._collides_one(config, include_world)
+            out = self._synced_screen().collides(q_np, include_world, self.padding)
         return torch.from_numpy(out).to(self.robot.device)
 
-    def _collides_one(self, config: np.ndarray, include_world: bool) -> bool:
-        """Self: penetration of a checked pair. World: any obstacle closer than `padding`.
-
-        Contact points only report penetration, so a padded world query asks for closest points per
-        obstacle body, and only once the cheap contact pass found nothing.
-        """
-        c, robot = self._client, self._robot_id
-        pb.resetJointStatesMultiDof(robot, self._joint_ids, [[v] for v in config], physicsClientId=c)
-        pb.performCollisionDetection(physicsClientId=c)
-        for contact in pb.getContactPoints(bodyA=robot, physicsClientId=c):
-            body_b, link_a, link_b, distance = contact[2], contact[3], contact[4], contact[8]
-            if body_b == robot:
-                if (link_a, link_b) in self._checked_self_pairs and distance < 0:
-                    return True
-            elif include_world and body_b in self._body_owner and distance < self.padding:
-                return True
-        if include_world and self.padding > 0:
-            for body in self._body_owner:
-                if pb.getClosestPoints(robot, body, self.padding, physicsClientId=c):
-                    return True
-        return False
+    def _synced_screen(self) -> BulletScreen:
+        """The PyBullet screen holding the current obstacles (caller holds `_lock`)."""
+        if self._screen is None:
+            self._screen = BulletScreen(self.robot)
+        self._screen.sync(self._version, self._obstacles)
+        return self._screen
 
     def verify(self, q: torch.Tensor | np.ndarray, include_world: bool = True, scene: Scene | None = None,
                checker: ExactChecker | None = None) -> np.ndarray:
@@ -461,18 +355,22 @@ class CollisionWorld:
         return self._scene.obstacle_containing(point)
 
     def pybullet_counts(self) -> tuple[int, int]:
-        """(collision shapes, bodies) alive in the PyBullet client: bounded under churn, not growing."""
+        """(collision shapes, bodies) alive in the PyBullet screen: bounded under churn, not growing."""
         with self._lock:
-            return len(self._shapes), pb.getNumBodies(physicsClientId=self._client)
+            return self._synced_screen().counts()
+
+    def pybullet_poses(self, obstacle_id: str) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
+        """Where the PyBullet screen holds the obstacle's bodies: (position, quaternion xyzw) each."""
+        with self._lock:
+            return self._synced_screen().body_poses(obstacle_id)
 
     def close(self) -> None:
         with self._lock:
-            client, self._client = self._client, None
-            # The id of a closed client is reused by the next connect: never disconnect it twice.
-            if client is not None and pb.isConnected(client):
-                pb.disconnect(client)
+            screen, self._screen = self._screen, None
+            if screen is not None:
+                screen.close()
 
-    def __del__(self) -> None:  # a world dropped without close() must not leak its client
+    def __del__(self) -> None:  # a world dropped without close() must not leak its PyBullet client
         try:
             self.close()
         except Exception:
