@@ -10,7 +10,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export ROS_DOMAIN_ID ?= $(shell echo $$(( $$$$ % 100 + 1 )))
 export PYTHONDONTWRITEBYTECODE := 1
 
-PACKAGE_FILES := $(shell find mace_ros config scenes scripts -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null) setup.py setup.cfg package.xml resource/mace_ros
+PACKAGE_FILES := $(shell find mace_ros config scripts -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null) setup.py setup.cfg package.xml resource/mace_ros
 INTERFACE_FILES := $(shell find srv_defs -type f)
 MOVEIT_MSGS_FILES := $(shell find moveit_msgs_subset -type f)
 

@@ -8,12 +8,11 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(include=["mace_ros", "mace_ros.*"]),
-    package_data={"mace_ros": ["models/*.pt", "models/*.md", "bench/data/*.npz"]},
+    package_data={"mace_ros": ["models/*.pt", "models/*.md"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", glob("config/*.yaml")),
-        ("share/" + package_name + "/scenes", glob("scenes/*.yaml")),
         ("lib/" + package_name, ["scripts/ik_server"]),
     ],
     install_requires=["setuptools"],

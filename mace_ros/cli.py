@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def _gen_data(args: argparse.Namespace) -> int:
@@ -36,9 +37,21 @@ def _train_prior(args: argparse.Namespace) -> int:
     return 0
 
 
+def _checkout_benchmarks() -> None:
+    """The benchmarks live in the repository's `bench/`, outside the installed package: from the
+    repository's root, make them importable."""
+    root = Path.cwd()
+    if not (root / "bench" / "__init__.py").is_file():
+        raise SystemExit("`mace-ros bench` and `mace-ros scene-targets` run from the repository's root: "
+                         "the benchmarks (bench/) are not installed with the package")
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
+
+
 def _scene_targets(args: argparse.Namespace) -> int:
-    from mace_ros.bench.certify import CertifyConfig
-    from mace_ros.bench.scenes import SCENE_NAMES, certify_goals, load_scene, write_targets
+    _checkout_benchmarks()
+    from bench.certify import CertifyConfig
+    from bench.scenes import SCENE_NAMES, certify_goals, load_scene, write_targets
 
     if args.pose:
         return _pose_targets(args)
@@ -52,8 +65,8 @@ def _scene_targets(args: argparse.Namespace) -> int:
 
 
 def _pose_targets(args: argparse.Namespace) -> int:
-    from mace_ros.bench.pose_bench import POSE_SCENES, certify_pose_goals, save_goals
-    from mace_ros.bench.scenes import load_scene
+    from bench.pose_bench import POSE_SCENES, certify_pose_goals, save_goals
+    from bench.scenes import load_scene
 
     for name in args.scenes or POSE_SCENES:
         goals = certify_pose_goals(load_scene(name), args.n, seed=args.seed)
@@ -64,55 +77,56 @@ def _pose_targets(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
+    _checkout_benchmarks()
     suites = args.suite or ["prior", "ik"]
     if "prior" in suites:
-        from mace_ros.bench import prior_bench
+        from bench import prior_bench
 
         result = prior_bench.run(args.prior, args.report_dir, n_targets=args.targets)
         if args.model_card:
             print(f"model card: {prior_bench.write_model_card(args.prior, result, args.model_card)}")
     if "ik" in suites:
-        from mace_ros.bench import ik_bench
+        from bench import ik_bench
 
         ik_bench.run(args.prior, args.report_dir)
     if "node" in suites:
-        from mace_ros.bench import node_bench
+        from bench import node_bench
 
         node_bench.run(args.report_dir)
     if "scenes" in suites:
-        from mace_ros.bench import scenes_bench
+        from bench import scenes_bench
 
         scenes_bench.run(args.report_dir, scenes_bench.ScenesBenchSettings(goals=args.goals), scenes=tuple(args.scenes) or scenes_bench.SCENE_NAMES)
     if "pose" in suites:
-        from mace_ros.bench import pose_bench
+        from bench import pose_bench
 
         pose_bench.run(args.report_dir, pose_bench.PoseBenchSettings(goals=args.goals, node=not args.no_node),
                        scenes=tuple(args.scenes) or pose_bench.POSE_SCENES)
     if "load" in suites:
-        from mace_ros.bench import load_bench
+        from bench import load_bench
 
         duration = {} if args.duration is None else {"duration_s": args.duration}
         load_bench.run(args.report_dir, load_bench.LoadSettings(**duration, clients=args.clients,
                                                                 node_args=tuple(a for p in args.node_param for a in ("-p", p))))
     if "soak" in suites:
-        from mace_ros.bench import load_bench
+        from bench import load_bench
 
         load_bench.soak(args.report_dir, args.minutes)
     if "contention" in suites:
-        from mace_ros.bench import contention_bench
+        from bench import contention_bench
 
         given = {"goals": args.goals, "duration_s": args.duration, "scenes": tuple(args.scenes) or None}
         contention_bench.run(args.report_dir, contention_bench.ContentionSettings(**{k: v for k, v in given.items() if v is not None}))
     if "batch" in suites:
-        from mace_ros.bench import batch_bench
+        from bench import batch_bench
 
         batch_bench.run(args.report_dir)
     if "scene-tune" in suites:
-        from mace_ros.bench import scene_tune_bench
+        from bench import scene_tune_bench
 
         scene_tune_bench.run(args.report_dir, tuple(args.scenes) or scene_tune_bench.SCENES)
     if "speed" in suites:
-        from mace_ros.bench import speed_bench
+        from bench import speed_bench
 
         speed_bench.run(args.report_dir, scenes=tuple(args.scenes) or speed_bench.SCENE_NAMES, goals=args.goals or speed_bench.GOALS)
     return 0
@@ -203,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.set_defaults(func=_train_prior)
 
     sc = sub.add_parser("scene-targets", help="draw goals in the benchmark scenes' regions, certify them independently "
-                                              "(Pinocchio + Coal) and write the certified ones into scenes/*.yaml")
+                                              "(Pinocchio + Coal) and write the certified ones into bench/scenes/*.yaml")
     sc.add_argument("scenes", nargs="*", help="scene names (default: all)")
     sc.add_argument("--n", type=int, default=30, help="certified goals wanted per scene")
     sc.add_argument("--seed", type=int, default=0)
@@ -213,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--pose", action="store_true",
                     help="full-pose goals instead (default scenes: free table shelf shelf3 side_box): uniform random "
                          "configurations the oracle finds collision-free with the tip in the scene's region; writes "
-                         "mace_ros/bench/data/pose_<scene>.npz (--max-draws, --restarts, --budget do not apply)")
+                         "bench/data/pose_<scene>.npz (--max-draws, --restarts, --budget do not apply)")
     sc.set_defaults(func=_scene_targets)
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")

@@ -33,7 +33,7 @@ def executable(name: str) -> Path | None:
 
 
 def share_dir() -> Path:
-    """The folder holding `config/` and `scenes/`.
+    """The folder holding `config/`.
 
     Code running from a checkout (or a `--symlink-install`, whose files resolve into the checkout)
     uses the checkout's files. An installed copy asks the ament index: under colcon the interpreter's

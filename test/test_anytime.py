@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from mace_ros.bench.oracle import Oracle
+from bench.oracle import Oracle
 from mace_ros.ik.budget import REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
 from mace_ros.ik.solver import BatchSolver, SolveRequest, Status, solve
 from mace_ros.world.shapes import box

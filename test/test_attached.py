@@ -10,7 +10,7 @@ import torch
 import trimesh
 
 from mace_ros.world.robot import RobotSpec
-from mace_ros.bench.oracle import Oracle
+from bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError, UnknownObjectError
 from mace_ros.ik.refine import RefineOptions, contact_cost, refine
 from mace_ros.world.collision import (

@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from mace_ros.bench.oracle import ARM_JOINTS, Oracle, arm_config
-from mace_ros.bench.scenes import load_scene
-from mace_ros.ros.client import running_server, scene_objects
+from bench.oracle import ARM_JOINTS, Oracle, arm_config
+from bench.scenes import load_scene
+from bench.server import running_server
+from mace_ros.ros.client import scene_objects
 from moveit_msgs.msg import MoveItErrorCodes
 
 pytestmark = [pytest.mark.node, pytest.mark.timeout(300)]

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from mace_ros.bench import batch_bench
+from bench import batch_bench
 
 pytestmark = [pytest.mark.node, pytest.mark.timeout(300)]
 

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from mace_ros.bench import contention_bench as cb
+from bench import contention_bench as cb
 
 pytestmark = pytest.mark.timeout(180)
 

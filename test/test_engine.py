@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mace_ros.bench.oracle import Oracle
+from bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError
 from mace_ros.ros.parameters import PARAMETERS, launch_settings, settings_from
 from mace_ros.service.engine import EngineParameters, build_service, warm_up

@@ -11,7 +11,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from mace_ros.bench.scenes import SCENE_NAMES, load_scene
+from bench.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.refine import RefineOptions, pose_task, position_task, probe
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel, RobotSpec
 from mace_ros.world.shapes import Obstacle, Pose, Primitive

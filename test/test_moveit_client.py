@@ -30,8 +30,9 @@ from sensor_msgs.msg import JointState
 from shape_msgs.msg import SolidPrimitive
 
 from mace_ros.world.robot import RobotSpec
-from mace_ros.bench.oracle import Oracle
-from mace_ros.ros.client import ServerProcess, SpinningNode
+from bench.oracle import Oracle
+from bench.server import ServerProcess
+from mace_ros.ros.client import SpinningNode
 from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive
 from mace_ros.world.shapes import Pose as CorePose
 

@@ -21,10 +21,11 @@ from geometry_msgs.msg import Point, PointStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import SolidPrimitive
 
-from mace_ros.bench.oracle import ARM_JOINTS, Oracle
-from mace_ros.bench.scenes import load_scene
+from bench.oracle import ARM_JOINTS, Oracle
+from bench.scenes import load_scene
 from mace_ros.paths import executable
-from mace_ros.ros.client import ServerProcess, box_object, running_server, scene_objects
+from bench.server import ServerProcess, running_server
+from mace_ros.ros.client import box_object, scene_objects
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 from moveit_msgs.msg import CollisionObject, MoveItErrorCodes, PlanningSceneComponents
 

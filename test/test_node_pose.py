@@ -18,10 +18,11 @@ import pytest
 from geometry_msgs.msg import PoseStamped
 from scipy.spatial.transform import Rotation
 
-from mace_ros.bench.oracle import ARM_JOINTS, Oracle
-from mace_ros.bench.scenes import load_scene
+from bench.oracle import ARM_JOINTS, Oracle
+from bench.scenes import load_scene
 from mace_ros.paths import executable
-from mace_ros.ros.client import running_server, scene_objects
+from bench.server import running_server
+from mace_ros.ros.client import scene_objects
 from moveit_msgs.msg import MoveItErrorCodes
 from test_node import set_parameters, wait_for
 

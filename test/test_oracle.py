@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from mace_ros.bench.certify import CertifyConfig, certify
-from mace_ros.bench.oracle import Oracle
-from mace_ros.bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene, region_contains
+from bench.certify import CertifyConfig, certify
+from bench.oracle import Oracle
+from bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene, region_contains
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 

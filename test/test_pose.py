@@ -114,7 +114,7 @@ def shipped_pose_prior(robot) -> AutoregressiveGMM:
 
 @pytest.fixture(scope="module")
 def oracle():
-    from mace_ros.bench.oracle import Oracle
+    from bench.oracle import Oracle
 
     return Oracle()
 

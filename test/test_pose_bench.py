@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mace_ros.bench import pose_bench
-from mace_ros.bench.oracle import Oracle
-from mace_ros.bench.peers import PeerRun
-from mace_ros.bench.scenes import load_scene, region_contains
+from bench import pose_bench
+from bench.oracle import Oracle
+from bench.peers import PeerRun
+from bench.scenes import load_scene, region_contains
 
 SCENE = "table"
 

@@ -37,8 +37,9 @@ from rclpy.parameter import get_parameter_value, parameter_value_to_python
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosidl_parser.definition import AbstractNestedType, NamespacedType
 
-from mace_ros.bench.oracle import Oracle
-from mace_ros.ros.client import IKClient, LockedActionClient, running_server
+from bench.oracle import Oracle
+from bench.server import running_server
+from mace_ros.ros.client import IKClient, LockedActionClient
 from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive
 from mace_ros_interfaces.msg import IKSolutions
 from moveit_msgs.msg import MoveItErrorCodes

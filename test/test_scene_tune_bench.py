@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from mace_ros.bench import scene_tune_bench
+from bench import scene_tune_bench
 
 pytestmark = [pytest.mark.node, pytest.mark.timeout(300)]
 

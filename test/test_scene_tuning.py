@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from mace_ros.bench.oracle import Oracle
-from mace_ros.bench.scenes import load_scene
+from bench.oracle import Oracle
+from bench.scenes import load_scene
 from mace_ros.ik.refine import refine
 from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace.scene_tuner import Region, SceneTuneConfig, SceneTuner, mixed_targets

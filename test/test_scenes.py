@@ -1,6 +1,6 @@
 import pytest
 
-from mace_ros.bench.scenes import SCENE_NAMES, load_scene, region_contains
+from bench.scenes import SCENE_NAMES, load_scene, region_contains
 from mace_ros.world.collision import CollisionWorld
 
 

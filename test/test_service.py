@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from mace_ros.bench.oracle import Oracle
+from bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError, MaceError
 from mace_ros.ik.solver import SolveOptions, Status
 from mace_ros.mace import TunerConfig

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from mace_ros.errors import InvalidInputError
-from mace_ros.ik.score import IKScore, TargetConditioned
+from mace_ros.ik.score import IKScore
+from mace_ros.prior.conditioned import TargetConditioned
 from mace_ros.ik.refine import RefineOptions, contact_cost, refine
 from mace_ros.ik.solver import SolveOptions, Status, solve
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, box

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from mace_ros.bench import speed_bench
+from bench import speed_bench
 
 
 def test_the_speed_bench_reports_kernel_and_torch_for_a_scene(tmp_path, monkeypatch):

@@ -1,4 +1,4 @@
-"""A small synchronous client of `ik_server`, for scripts, tests and `mace-ros call`.
+"""A small synchronous client of `ik_server`, for scripts, benchmarks, tests and `mace-ros call`.
 
 It owns a private rclpy Context and spins its node in a background thread, so several clients can
 live in one process and none touches the global context.
@@ -6,15 +6,9 @@ live in one process and none touches the global context.
 
 from __future__ import annotations
 
-import contextlib
-import os
-import signal
-import subprocess
-import sys
-import tempfile
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 
 import rclpy
 from builtin_interfaces.msg import Duration
@@ -28,16 +22,11 @@ from shape_msgs.msg import SolidPrimitive
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from mace_ros.paths import executable
 from mace_ros_interfaces.action import Tune, TuneScene
 from mace_ros_interfaces.msg import IKSolutions
 from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIKBatch, SampleIK
 from moveit_msgs.msg import CollisionObject, PlanningScene, PlanningSceneComponents, PositionIKRequest
 from moveit_msgs.srv import ApplyPlanningScene, GetPlanningScene, GetPositionIK
-
-
-# Node arguments for clients that ask compute_ik for positions (the paper's mode; KDL's parameter name).
-POSITION_ONLY = ("--ros-args", "-p", "position_only_ik:=true")
 
 
 def _quaternion(xyzw: Sequence[float]) -> Quaternion:
@@ -294,51 +283,3 @@ def _pose(pose) -> Pose:
     msg.position = Point(x=pose.position[0], y=pose.position[1], z=pose.position[2])
     msg.orientation.x, msg.orientation.y, msg.orientation.z, msg.orientation.w = pose.orientation
     return msg
-
-
-class ServerProcess:
-    """`ik_server` as a subprocess in its own session, on loopback, stopped with SIGINT to its group.
-
-    `prefix` goes before the command, for a wrapper that execs it (`taskset -c 0` pins the node)."""
-
-    def __init__(self, args: Sequence[str] = (), domain_id: int | None = None, prefix: Sequence[str] = ()):
-        env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-        if domain_id is not None:
-            env["ROS_DOMAIN_ID"] = str(domain_id)
-        env.setdefault("ROS_DOMAIN_ID", str(os.getpid() % 100 + 1))
-        os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=env["ROS_DOMAIN_ID"])
-        exe = executable("ik_server")
-        command = [str(exe)] if exe is not None else [sys.executable, "-m", "mace_ros.ros.node"]
-        self.log = tempfile.TemporaryFile(mode="w+")  # a file, not a pipe: a full pipe would block the node
-        self.process = subprocess.Popen([*prefix, *command, *args], env=env, start_new_session=True,
-                                        stdout=self.log, stderr=subprocess.STDOUT, text=True)
-
-    def alive(self) -> bool:
-        return self.process.poll() is None
-
-    def stop(self) -> str:
-        """Stop the server and return what it printed."""
-        if self.alive():
-            os.killpg(self.process.pid, signal.SIGINT)
-            try:
-                self.process.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                os.killpg(self.process.pid, signal.SIGKILL)
-        self.log.seek(0)
-        return self.log.read()
-
-
-@contextlib.contextmanager
-def running_server(args: Sequence[str] = (), prefix: Sequence[str] = ()) -> Iterator[tuple[ServerProcess, IKClient]]:
-    """`ik_server` as a subprocess (behind `prefix`, see ServerProcess) and a client connected to it; if
-    the node does not come up, what it printed is shown. The caller stops the process (and may keep its log)."""
-    proc = ServerProcess(args, prefix=prefix)
-    try:
-        client = IKClient(timeout=90)
-    except Exception:
-        print(proc.stop())
-        raise
-    try:
-        yield proc, client
-    finally:
-        client.close()

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 from scipy.spatial.transform import Rotation
 
-from mace_ros.bench import median_ms, write_report
+from bench import median_ms, write_report
 from mace_ros.paths import DEFAULT_PRIOR, portable
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.prior.dataset import generate

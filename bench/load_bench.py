@@ -26,10 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mace_ros.bench import write_report
-from mace_ros.bench.oracle import Oracle
-from mace_ros.bench.scenes import load_scene
-from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, box_object, scene_objects
+from bench import write_report
+from bench.oracle import Oracle
+from bench.scenes import load_scene
+from bench.server import POSITION_ONLY, ServerProcess
+from mace_ros.ros.client import IKClient, box_object, scene_objects
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 from moveit_msgs.msg import MoveItErrorCodes
 

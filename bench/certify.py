@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mace_ros.bench.oracle import Oracle
+from bench.oracle import Oracle
 
 
 @dataclass(frozen=True)

@@ -1,16 +1,16 @@
 """`mace-ros bench pose`: full-pose IK (1 mm, 0.01 rad) on goals certified independently, node and peers.
 
 Goals (`mace-ros scene-targets --pose`): configurations drawn uniformly in the official joint limits,
-kept when the independent oracle (`mace_ros.bench.oracle`: Pinocchio + Coal on the official meshes,
+kept when the independent oracle (`bench.oracle`: Pinocchio + Coal on the official meshes,
 zero padding, no code shared with the pipeline) finds them collision-free in the scene and
 panda_hand inside the scene's goal region (goal i in region i mod #regions); the goal is panda_hand's
 pose in panda_link0 (position, unit quaternion x, y, z, w with w >= 0, from Pinocchio's FK) and the
-configuration is its witness. They are stored per scene in `mace_ros/bench/data/pose_<scene>.npz`
+configuration is its witness. They are stored per scene in `bench/data/pose_<scene>.npz`
 with how many configurations were drawn to find them.
 
 The bench asks each method for every goal with a 0.1 s budget: the node (`ik_server` as a
 subprocess, through rclpy: `compute_ik` and `~/sample_ik` for 16 with the goal's orientation) and the
-full-pose peers of `mace_ros.bench.peers`. Every answer, the node's SUCCESS answers and the peers'
+full-pose peers of `bench.peers`. Every answer, the node's SUCCESS answers and the peers'
 accepted ones, is judged here with Pinocchio FK (position and orientation error, not the node's
 reported errors) and the oracle's collision check; a claimed answer the oracle rejects is a false
 claim.
@@ -31,10 +31,10 @@ import numpy as np
 import pinocchio as pin
 import torch
 
-from mace_ros.bench import write_report
-from mace_ros.bench.oracle import ARM_JOINTS, Oracle, arm_config
-from mace_ros.bench.peers import ANGLE_TOLERANCE, DISTINCT, TOLERANCE, PeerRun, PoseDLSPeer, PosePyBulletPeer, count_distinct
-from mace_ros.bench.scenes import Scene, load_scene, region_contains
+from bench import write_report
+from bench.oracle import ARM_JOINTS, Oracle, arm_config
+from bench.peers import ANGLE_TOLERANCE, DISTINCT, TOLERANCE, PeerRun, PoseDLSPeer, PosePyBulletPeer, count_distinct
+from bench.scenes import Scene, load_scene, region_contains
 
 SUCCESS = 1  # moveit_msgs/MoveItErrorCodes.SUCCESS
 _DLS = inspect.signature(PoseDLSPeer).parameters  # the peer's defaults, for the report
@@ -301,7 +301,8 @@ def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBe
     results, server_log = {}, ""
     try:
         if settings.node:
-            from mace_ros.ros.client import IKClient, ServerProcess
+            from bench.server import ServerProcess
+            from mace_ros.ros.client import IKClient
 
             server = ServerProcess(tuple(server_args))
             try:
@@ -337,7 +338,7 @@ def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBe
         f"configurations drawn uniformly in the official limits, kept when the oracle (Pinocchio + Coal, official "
         f"franka_description meshes and SRDF, zero padding) finds them collision-free with panda_hand in the scene's goal "
         f"region; the goal is that configuration's panda_hand pose in panda_link0, the configuration its witness "
-        f"(`mace_ros/bench/data/pose_<scene>.npz`; drawn = configurations drawn, in region = those with the tip in a region, "
+        f"(`bench/data/pose_<scene>.npz`; drawn = configurations drawn, in region = those with the tip in a region, "
         f"checked for collisions, of which the colliding ones were dropped).\n\n"
         f"Every answer is judged here: official limits, position error <= {TOLERANCE * 1e3:g} mm and orientation error "
         f"(|log3(R_goalᵀ R)|) <= {ANGLE_TOLERANCE:g} rad by Pinocchio FK, collision-free by the oracle. A false claim is an "

@@ -23,11 +23,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from mace_ros.bench import write_report
-from mace_ros.bench.load_bench import LATE_S, Judge, LoadSettings, SceneLog, _percentile, _phase
-from mace_ros.bench.oracle import Oracle, arm_config
-from mace_ros.bench.scenes import SCENE_NAMES, Scene, load_scene
-from mace_ros.ros.client import POSITION_ONLY, IKClient, running_server, scene_objects
+from bench import write_report
+from bench.load_bench import LATE_S, Judge, LoadSettings, SceneLog, _percentile, _phase
+from bench.oracle import Oracle, arm_config
+from bench.scenes import SCENE_NAMES, Scene, load_scene
+from bench.server import POSITION_ONLY, running_server
+from mace_ros.ros.client import IKClient, scene_objects
 from moveit_msgs.msg import MoveItErrorCodes
 
 SUCCESS = MoveItErrorCodes.SUCCESS
@@ -360,7 +361,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ContentionSet
         f"condition's end; pinned: the node started under `{' '.join(PIN)}` (its `solver_cpus` then sees one CPU; this "
         f"process is not pinned). A fresh node first answers {s.warmup_goals} unrecorded goals of `{s.loop_scene}`. "
         f"Per scene, its first {s.goals or 'all'} certified goals, each with compute_ik and sample_ik({s.sample_n}) at a "
-        f"{s.timeout_s:g} s timeout. Every returned solution is judged by `mace_ros.bench.oracle` (Pinocchio + Coal, "
+        f"{s.timeout_s:g} s timeout. Every returned solution is judged by `bench.oracle` (Pinocchio + Coal, "
         f"official meshes, zero padding, 1 mm): an invalid one is a false claim.\n\n"
         f"Success: an oracle-valid answer in a reply within the timeout. ttf: the round trip of a reply holding a valid "
         f"answer (sample_ik's answers arrive together). Late: a reply after timeout + {LATE_S * 1e3:.0f} ms, or none. "

@@ -19,9 +19,9 @@ from dataclasses import replace
 
 import torch
 
-from mace_ros.bench import median_ms, publish
-from mace_ros.bench.oracle import Oracle
-from mace_ros.bench.scenes import SCENE_NAMES, load_scene
+from bench import median_ms, publish
+from bench.oracle import Oracle
+from bench.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.refine import RefineOptions, position_task, probe
 from mace_ros.ik.solver import SolveOptions, solve
 from mace_ros.prior.checkpoint import load_prior

@@ -16,11 +16,12 @@ import time
 import numpy as np
 import torch
 
-from mace_ros.bench import publish
-from mace_ros.bench.oracle import Oracle, arm_config
-from mace_ros.bench.peers import DLSPeer, count_distinct
-from mace_ros.bench.scenes import load_scene
-from mace_ros.ros.client import POSITION_ONLY, IKClient, running_server, scene_objects
+from bench import publish
+from bench.oracle import Oracle, arm_config
+from bench.peers import DLSPeer, count_distinct
+from bench.scenes import load_scene
+from bench.server import POSITION_ONLY, running_server
+from mace_ros.ros.client import IKClient, scene_objects
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
 

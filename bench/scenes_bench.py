@@ -4,7 +4,7 @@
 scene is installed as CollisionObjects; for every certified goal the bench calls `compute_ik` and
 `~/sample_ik` (0.1 s timeouts) and judges EVERY answer with the independent oracle (Pinocchio + Coal,
 official meshes, zero padding): a SUCCESS the oracle rejects is a false claim. The peers
-(`mace_ros.bench.peers`) get the same goals and budget in this process, their answers judged the
+(`bench.peers`) get the same goals and budget in this process, their answers judged the
 same way. On the hard scenes it also measures what tuning buys: after a `~/tune`, distinct
 oracle-valid answers of `sample_ik(use_tuned=true)` against the prior alone in the same time.
 """
@@ -20,11 +20,12 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from mace_ros.bench import write_report
-from mace_ros.bench.oracle import Oracle, arm_config
-from mace_ros.bench.peers import DISTINCT, DLSPeer, PeerRun, PyBulletPeer, count_distinct
-from mace_ros.bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene
-from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, scene_objects
+from bench import write_report
+from bench.oracle import Oracle, arm_config
+from bench.peers import DISTINCT, DLSPeer, PeerRun, PyBulletPeer, count_distinct
+from bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene
+from bench.server import POSITION_ONLY, ServerProcess
+from mace_ros.ros.client import IKClient, scene_objects
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
 
@@ -244,8 +245,8 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ScenesBenchSe
         f"# Scenes benchmark: the node on certified goals, judged by an independent oracle\n\n"
         f"`mace-ros bench scenes` on {machine}; {time.perf_counter() - started:.0f} s. `ik_server` ran as a subprocess "
         f"({' '.join(server_args) or 'default parameters'}) and every call is a round trip through rclpy. Goals were drawn "
-        f"uniformly in each scene's region and certified by `mace_ros.bench.certify` (random-restart DLS on Pinocchio); "
-        f"every answer, the node's and the peers', is judged by `mace_ros.bench.oracle` (Pinocchio + Coal, official "
+        f"uniformly in each scene's region and certified by `bench.certify` (random-restart DLS on Pinocchio); "
+        f"every answer, the node's and the peers', is judged by `bench.oracle` (Pinocchio + Coal, official "
         f"franka_description meshes and SRDF, zero padding, tolerance 1 mm). A false claim is a SUCCESS the oracle rejects.\n\n"
         f"Node rows: compute_ik and sample_ik({settings.sample_n}) with a {settings.timeout_s:g} s timeout. compute_ik: success = "
         f"a valid answer within {settings.timeout_s:g} s of round trip, ttf = the round trip of a valid answer. sample_ik: "

@@ -10,11 +10,12 @@ import time
 
 import numpy as np
 
-from mace_ros.bench import write_report
-from mace_ros.bench.scenes import load_scene
+from bench import write_report
+from bench.scenes import load_scene
 from moveit_msgs.msg import CollisionObject, PlanningScene, PlanningSceneComponents
 
-from mace_ros.ros.client import POSITION_ONLY, IKClient, ServerProcess, box_object, scene_objects
+from bench.server import POSITION_ONLY, ServerProcess
+from mace_ros.ros.client import IKClient, box_object, scene_objects
 from mace_ros.ros.planning_scene import world_diff
 
 PROBE = (-0.4, 0.4, 0.3)  # the edited box's centre: clear of every scene's goals

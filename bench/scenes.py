@@ -1,8 +1,8 @@
 """Benchmark scenes as data: obstacles, target regions, and goals certified independently.
 
-A scene file (`scenes/<name>.yaml`) holds obstacles (SolidPrimitive semantics), one or more target
+A scene file (`bench/scenes/<name>.yaml`) holds obstacles (SolidPrimitive semantics), one or more target
 regions and its goals. Goals are drawn uniformly in the regions and kept only when the independent
-certifier (`mace_ros.bench.certify`, Pinocchio + Coal, no code shared with the pipeline) finds a
+certifier (`bench.certify`, Pinocchio + Coal, no code shared with the pipeline) finds a
 witness for them; the file records how many were drawn, so the share that is solvable at all is
 known. `mace-ros scene-targets` (re)writes them.
 """
@@ -18,13 +18,13 @@ import numpy as np
 import torch
 import yaml
 
-from mace_ros.bench.certify import CertifyConfig, certify
-from mace_ros.bench.oracle import Oracle
+from bench.certify import CertifyConfig, certify
+from bench.oracle import Oracle
 from mace_ros.errors import InvalidInputError
-from mace_ros.paths import share_dir
 from mace_ros.world.collision import AddObject, CollisionWorld, RemoveObject
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 
+SCENES_DIR = Path(__file__).resolve().parent / "scenes"
 SCENE_NAMES = ("free", "wall", "window", "box", "table", "shelf", "side_box", "low_wall", "shelf3", "slot")
 HARD_SCENES = ("side_box", "low_wall", "shelf3", "slot")  # mm to few-cm clearance; random restarts miss some in 0.1 s
 
@@ -51,7 +51,7 @@ def scene_path(name_or_path: str | os.PathLike) -> Path:
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml"):
         return path
-    return share_dir() / "scenes" / f"{name_or_path}.yaml"
+    return SCENES_DIR / f"{name_or_path}.yaml"
 
 
 def _pose(raw: dict | None) -> Pose:

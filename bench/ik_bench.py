@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mace_ros.bench import write_report
-from mace_ros.bench.scenes import SCENE_NAMES, load_scene
+from bench import write_report
+from bench.scenes import SCENE_NAMES, load_scene
 from mace_ros.ik.refine import RefineOptions, refine
 from mace_ros.ik.score import IKScore, RefinedIKScore, tuning_score
 from mace_ros.prior.conditioned import TargetConditioned
