@@ -224,10 +224,9 @@ class PoseDLSPeer(DLSPeer):
         self.rotation_scale = rotation_scale
 
     def _errors(self, q: torch.Tensor, target: torch.Tensor, rotation: torch.Tensor):
-        tip, jac, links, _, axes = self.world.robot.kinematics(q)
-        position_error = target - tip
-        angular_error = rotation_error(rotation, links[self.world.robot.spec.tip_link][:, :3, :3])
-        return position_error, angular_error, jac, axes
+        fk = self.world.robot.kinematics(q)
+        angular_error = rotation_error(rotation, fk.links[self.world.robot.spec.tip_link][:, :3, :3])
+        return target - fk.tip, angular_error, fk.jacobian, fk.joint_axes
 
     def _descend_pose(self, q: torch.Tensor, target: torch.Tensor, rotation: torch.Tensor, deadline: float) -> torch.Tensor:
         robot, s = self.world.robot, self.rotation_scale

@@ -137,7 +137,7 @@ def test_overload_is_shed_before_its_work_runs_and_the_admitted_are_served(world
     hopeless = solver.admit(SolveRequest(targets[0], clock.now + 0.01))
     assert hopeless.result.status is Status.OVERLOADED and "ms left" in hopeless.result.message
     solver.step()
-    started = [j for j in jobs if j.stats["rounds"]]
+    started = [j for j in jobs if j.stats.rounds]
     assert len(started) == 4 and all(j.result is None or j.result.ok for j in started)
     clock.now = deadline - 0.35  # less than a quick solve left for the four still waiting
     while solver.active:
@@ -145,7 +145,7 @@ def test_overload_is_shed_before_its_work_runs_and_the_admitted_are_served(world
         clock.now += 0.001
     shed = [j for j in jobs if j.result.status is Status.OVERLOADED]
     assert shed == [j for j in jobs if j not in started], "the waiting ones are shed, the started ones are not"
-    assert all(len(j.result.solutions) == 0 and j.result.stats["sampled"] == 0 for j in shed), "shed work never ran"
+    assert all(len(j.result.solutions) == 0 and j.result.stats.sampled == 0 for j in shed), "shed work never ran"
     assert "waited" in shed[0].result.message and "ms left" in shed[0].result.message
     for job in started:
         assert job.result.ok, job.result.message
@@ -159,7 +159,7 @@ def test_requests_get_rows_earliest_deadline_first(world, prior):
     late = solver.admit(SolveRequest(FREE_TARGET, now + 5.0))
     soon = solver.admit(SolveRequest(FREE_TARGET + torch.tensor([0.0, 0.05, 0.0]), now + 2.0))
     solver.step()
-    assert soon.stats["rounds"] == 1 and late.stats["rounds"] == 0
+    assert soon.stats.rounds == 1 and late.stats.rounds == 0
     while solver.active:
         solver.step()
     assert soon.result.ok and late.result.ok

@@ -153,12 +153,12 @@ def probe(
     in one call (`kernel.py`); this torch path is the reference and runs on other devices."""
     if options.compiled and q.device.type == "cpu":
         return _compiled_probe(robot, q, task, options, spheres, field, aware)
-    tip, jac, links, origins, axes = robot.kinematics(q)
-    residual, jac, converged = task(tip, jac, links, axes)
+    fk = robot.kinematics(q)
+    residual, jac, converged = task(fk.tip, fk.jacobian, fk.links, fk.joint_axes)
     pinv, step = _task_step(jac, residual, options)
     if aware is None or spheres is None or field is None or field.empty:
         return Probe(residual, converged, torch.zeros_like(residual[:, 0]), robot.clamp(q + step))
-    contact, gradient = _contact_and_gradient(spheres, field, links, origins, axes, options.clearance)
+    contact, gradient = _contact_and_gradient(spheres, field, fk.links, fk.joint_origins, fk.joint_axes, options.clearance)
     identity = torch.eye(robot.dof, dtype=q.dtype, device=q.device)
     projected = ((identity - pinv @ jac) @ gradient.unsqueeze(-1)).squeeze(-1)
     null = -projected * (2 * contact / projected.square().sum(dim=1).clamp(min=1e-12)).unsqueeze(1)
@@ -288,8 +288,8 @@ def refine(
     not wait for the hardest candidates of the batch.
     """
     q = _descend(robot, q, lambda rows: position_task(_rows(target, rows, 1), options), options, spheres, field, deadline, enough)
-    tip, _, links, _, _ = robot.kinematics(q)
-    return Refined(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q))
+    fk = robot.kinematics(q)
+    return Refined(q, (fk.tip - target).norm(dim=1), _final_contact(spheres, field, fk.links, options, q))
 
 
 @torch.no_grad()
@@ -313,6 +313,6 @@ def refine_pose(
     tip_link = robot.spec.tip_link
     q = _descend(robot, q, lambda rows: pose_task(tip_link, _rows(target, rows, 1), _rows(rotation, rows, 2), options), options,
                  spheres, field, deadline, enough, enough_in_free_space=True)
-    tip, _, links, _, _ = robot.kinematics(q)
-    angle = rotation_error(rotation, links[tip_link][:, :3, :3]).norm(dim=1)
-    return RefinedPose(q, (tip - target).norm(dim=1), _final_contact(spheres, field, links, options, q), angle)
+    fk = robot.kinematics(q)
+    angle = rotation_error(rotation, fk.links[tip_link][:, :3, :3]).norm(dim=1)
+    return RefinedPose(q, (fk.tip - target).norm(dim=1), _final_contact(spheres, field, fk.links, options, q), angle)

@@ -79,6 +79,24 @@ class SolveOptions:
 
 
 @dataclass
+class SolveStats:
+    """What one request's search did: how far its candidates got, stage by stage."""
+
+    rounds: int = 0
+    sampled: int = 0
+    converged: int = 0  # within tolerance after refinement
+    clear: int = 0  # of those, out of contact on the sphere model
+    checked: int = 0  # given the exact check
+    verified: int = 0  # valid on the meshes and distinct: answers
+    raw_checked: int = 0  # unscreened first draws followed through (SolveRequest.raw_check)
+    raw_answers: int = 0  # of those, valid answers
+
+    def summary(self) -> str:
+        return (f"sampled {self.sampled}, raw answers {self.raw_answers}/{self.raw_checked}, converged {self.converged}, "
+                f"checked {self.checked}, verified {self.verified}")
+
+
+@dataclass
 class SolveResult:
     status: Status
     message: str
@@ -86,7 +104,7 @@ class SolveResult:
     errors: torch.Tensor  # (k,) metres
     elapsed_s: float = 0.0
     time_to_first_s: float = math.nan
-    stats: dict[str, int] = field(default_factory=dict)
+    stats: SolveStats = field(default_factory=SolveStats)
     scene_version: int = -1  # the scene every solution was verified in
     orientation_errors: torch.Tensor | None = None  # (k,) rad; None for a position-only request
     requested: int = 1  # solutions asked for
@@ -165,8 +183,7 @@ class _Job:
         self.time_to_first = math.nan
         self.rows_at = math.nan  # when it first got candidate rows
         self.solve_s = math.nan  # from then to its first verified answer
-        self.stats = {"rounds": 0, "sampled": 0, "converged": 0, "clear": 0, "checked": 0, "verified": 0,
-                      "raw_checked": 0, "raw_answers": 0}
+        self.stats = SolveStats()
         self.reserve = torch.empty(0, self.prior.dof)  # screened draws waiting for refinement (see BatchSolver._draw)
         self.seed_pending = False  # the seed's row is being refined: the answer waits for it (it ranks first)
         self.result: SolveResult | None = None
@@ -175,18 +192,19 @@ class _Job:
     def needs_answers(self) -> bool:
         return len(self.found) < self.n
 
-    @property
-    def open(self) -> bool:
+    def still_working(self) -> bool:
+        """Not answered, something left to find (or its seed's row pending), and before its deadline (reads the clock)."""
         return self.result is None and (self.needs_answers or self.seed_pending) and time.monotonic() < self.deadline
 
     @property
-    def wanted(self) -> int:
+    def checks_wanted(self) -> int:
+        """Exact checks a round wants: twice the answers still missing, at least 4."""
         return max(4, 2 * (self.n - len(self.found)))
 
     def add(self, q: torch.Tensor, error: float, distinct: float, angle: float) -> None:
         if self.found and torch.stack(self.found).sub(q).norm(dim=1).min() <= distinct:
             return
-        self.stats["verified"] += 1
+        self.stats.verified += 1
         self.found.append(q)
         self.errors.append(error)
         self.angles.append(angle)
@@ -195,7 +213,8 @@ class _Job:
             self.time_to_first = now - self.start
             self.solve_s = now - self.rows_at
 
-    def finish(self, status: Status, message: str, stopped: str, dof: int, device: torch.device) -> SolveResult:
+    def answer(self, status: Status, message: str, stopped: str, dof: int, device: torch.device) -> SolveResult:
+        """Rank what was found (nearest the seed first, else by error) and make the request's result."""
         order: list[int] = list(range(len(self.found)))
         if self.found:
             seed = self.request.seed_q
@@ -210,22 +229,22 @@ class _Job:
                                   self.n, stopped, self.served_by)
         return self.result
 
-    def conclude(self, dof: int, device: torch.device) -> SolveResult:
+    def final_answer(self, dof: int, device: torch.device) -> SolveResult:
         """The answer once the request has what it asked for or its time is up."""
         s, elapsed, version = self.stats, time.monotonic() - self.start, self.scene_version
         stopped = "deadline" if self.needs_answers else "enough"
         if self.found:
-            return self.finish(Status.SUCCESS, f"{min(len(self.found), self.n)} of {self.n} solutions in {elapsed:.3f} s "
+            return self.answer(Status.SUCCESS, f"{min(len(self.found), self.n)} of {self.n} solutions in {elapsed:.3f} s "
                                f"(stopped: {stopped}; scene {version})", stopped, dof, device)
-        if s["converged"] == 0:
+        if s.converged == 0:
             angle = f" and {self.orientation_tolerance:.3f} rad" if self.rotation is not None else ""
             why = f"no candidate converged to {self.position_tolerance * 1000:.1f} mm{angle}"
         else:
-            why = f"all {s['checked']} checked of {s['converged']} converged candidates collide on the robot's meshes"
-            if s["checked"] >= EVIDENCE_CHECKS:
-                return self.finish(Status.NO_COLLISION_FREE, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s['sampled']} "
+            why = f"all {s.checked} checked of {s.converged} converged candidates collide on the robot's meshes"
+            if s.checked >= EVIDENCE_CHECKS:
+                return self.answer(Status.NO_COLLISION_FREE, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s.sampled} "
                                    f"sampled; scene {version})", "collisions", dof, device)
-        return self.finish(Status.TIMED_OUT, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s['sampled']} sampled; "
+        return self.answer(Status.TIMED_OUT, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s.sampled} sampled; "
                            f"stopped: deadline; scene {version})", "deadline", dof, device)
 
 
@@ -265,7 +284,7 @@ class _Group:
         """Refinement descends the contact cost: collisions matter and there are obstacles."""
         return self.avoid and not self.scene.field.empty
 
-    def live(self) -> list[int]:
+    def rows_per_job(self) -> list[int]:
         """Rows being refined per request, in `jobs` order."""
         if self.slot is None:
             return [0] * len(self.jobs)
@@ -370,15 +389,15 @@ class BatchSolver:
         reach = (job.target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()
         inside = scene.obstacle_containing(tuple(job.target.tolist())) if request.avoid_collisions else None
         if reach > spec.reach_radius:
-            job.finish(Status.UNREACHABLE, f"target is {reach:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m",
+            job.answer(Status.UNREACHABLE, f"target is {reach:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m",
                        "unreachable", robot.dof, robot.device)
         elif inside is not None:
-            job.finish(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", "target in obstacle", robot.dof, robot.device)
+            job.answer(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", "target in obstacle", robot.dof, robot.device)
         else:
             alone = not any(j.result is None and j.needs_answers for j, _ in self._jobs)  # alone, a request always starts
             late = "" if alone else self._too_late(job, now)
             if late:
-                job.finish(Status.OVERLOADED, f"overloaded: {self.active} requests in the solver; {late}", "overloaded", robot.dof, robot.device)
+                job.answer(Status.OVERLOADED, f"overloaded: {self.active} requests in the solver; {late}", "overloaded", robot.dof, robot.device)
         self._jobs.append((job, on_done))
         if job.result is not None:
             self._retire()
@@ -396,7 +415,7 @@ class BatchSolver:
         now = time.monotonic()
         next_step = self.costs.iterate(sum(g.rows for g in self._groups.values()))
         for group in list(self._groups.values()):
-            for job, live in zip(list(group.jobs), group.live()):
+            for job, live in zip(list(group.jobs), group.rows_per_job()):
                 if job.result is not None:
                     continue
                 if job.deadline - now <= STEP_MARGIN * next_step + self._final_reserve(job, live):
@@ -417,7 +436,7 @@ class BatchSolver:
     # ---- how the time is spent -----------------------------------------------------------------
     def _final_reserve(self, job: _Job, rows: int) -> float:
         """The time kept at the end of a request for its last probe and exact checks."""
-        return self.costs.final_reserve(max(rows, 1), min(job.wanted, CHECK_CHUNK))
+        return self.costs.final_reserve(max(rows, 1), min(job.checks_wanted, CHECK_CHUNK))
 
     def _round_time(self, job: _Job, rows: int) -> float:
         """The least time a new round of `job`'s candidates needs: a sampling pass and MIN_STEPS steps."""
@@ -441,31 +460,31 @@ class BatchSolver:
         free: drawn (as many as the time allows), screened, added to their group."""
         in_use = sum(g.rows for g in self._groups.values())
         room = self.max_rows - in_use
-        waiting = sorted(((job, group, live) for group in self._groups.values() for job, live in zip(group.jobs, group.live())),
+        waiting = sorted(((job, group, live) for group in self._groups.values() for job, live in zip(group.jobs, group.rows_per_job())),
                          key=lambda entry: entry[0].deadline)
         needy: list[tuple[_Group, _Job, int]] = []  # (group, job, rows to refine)
         robot = self.world.robot
         unanswered = sum(1 for other, _ in self._jobs if other.result is None and other.needs_answers)
         for job, group, live in waiting:
-            if not (job.open and job.needs_answers and live <= job.top_k // 4):
+            if not (job.still_working() and job.needs_answers and live <= job.top_k // 4):
                 continue
             picks = min(job.top_k, room)
-            if not job.stats["rounds"]:  # the first round starts when there are rows for it and time to use them (alone: always)
+            if not job.stats.rounds:  # the first round starts when there are rows for it and time to use them (alone: always)
                 late = "" if unanswered <= 1 else self._too_late(job, now)  # alone, a request always starts
                 if picks < min(job.top_k, MIN_ROWS) or late:
                     if late:
-                        job.finish(Status.OVERLOADED, f"overloaded: waited {(now - job.start) * 1000:.0f} ms for candidate rows "
+                        job.answer(Status.OVERLOADED, f"overloaded: waited {(now - job.start) * 1000:.0f} ms for candidate rows "
                                    f"({self.active} requests in the solver); {late}", "overloaded", robot.dof, robot.device)
                         unanswered -= 1
                     continue
             elif picks < 1 or job.deadline - now - self._final_reserve(job, picks) < self._round_time(job, in_use + picks):
                 if live == 0 and not len(job.reserve):  # nothing left to refine and no time for more: answer now
-                    job.conclude(robot.dof, robot.device)
+                    job.final_answer(robot.dof, robot.device)
                     unanswered -= 1
                 continue
             room -= picks
             in_use += picks
-            if not job.stats["rounds"]:
+            if not job.stats.rounds:
                 job.rows_at = now
             if len(job.reserve):  # screened last time, not refined yet: no sampling pass needed
                 group.add(job, job.reserve[:picks], 0)
@@ -517,9 +536,9 @@ class BatchSolver:
             candidates = drawn[id(job)]
             span = slice(offset, offset + len(candidates))
             offset += len(candidates)
-            first_round = job.stats["rounds"] == 0
-            job.stats["rounds"] += 1
-            job.stats["sampled"] += len(candidates)
+            first_round = job.stats.rounds == 0
+            job.stats.rounds += 1
+            job.stats.sampled += len(candidates)
             error = (positions[span] - job.target).norm(dim=1)
             if group.pose:  # the pose distance refinement descends: metres plus rotation_scale x radians
                 error = error + scale * rotation_error(job.rotation, tips[span, :3, :3]).norm(dim=1)
@@ -563,8 +582,8 @@ class BatchSolver:
         """A request at its end: one probe of its rows, exact checks of those within tolerance (by
         the clock), and its answer with what it has. One that never got rows was overloaded."""
         robot = self.world.robot
-        if not job.stats["rounds"]:
-            job.finish(Status.OVERLOADED, f"overloaded: waited {(time.monotonic() - job.start) * 1000:.0f} ms for candidate rows "
+        if not job.stats.rounds:
+            job.answer(Status.OVERLOADED, f"overloaded: waited {(time.monotonic() - job.start) * 1000:.0f} ms for candidate rows "
                        f"({self.active} requests in the solver) until its deadline", "overloaded", robot.dof, robot.device)
             return
         for group in self._groups.values():
@@ -578,7 +597,7 @@ class BatchSolver:
             p = probe(robot, group.q[rows], group.task(rows), group.options, scene.spheres if group.aware else None,
                       scene.field if group.aware else None, everyone if group.aware else None)
             self._check(job, group, group.q[rows], p.residual, p.converged, p.contact, group.raw[rows], group.seed[rows])
-        job.conclude(robot.dof, robot.device)
+        job.final_answer(robot.dof, robot.device)
 
     def _check_rows(self, group: _Group, done: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
                     contact: torch.Tensor, q: torch.Tensor) -> None:
@@ -603,20 +622,20 @@ class BatchSolver:
                 job.add(q[i], float(error[i]), distinct, float(angle[i]))
             converged = converged & ~seed
         if raw.any():
-            job.stats["raw_checked"] += int(raw.sum())
+            job.stats.raw_checked += int(raw.sum())
             picked = raw & converged
             if picked.any():
                 valid = torch.from_numpy(self._verify(q[picked], avoid, scene)).to(q.device)
-                job.stats["raw_answers"] += int(valid.sum())
-                job.stats["converged"] += int(picked.sum())
-                job.stats["checked"] += int(picked.sum())
+                job.stats.raw_answers += int(valid.sum())
+                job.stats.converged += int(picked.sum())
+                job.stats.checked += int(picked.sum())
                 for i in torch.nonzero(picked).flatten()[valid].tolist():
                     if job.needs_answers:
                         job.add(q[i], float(error[i]), distinct, float(angle[i]))
             converged = converged & ~raw
-        job.stats["converged"] += int(converged.sum())
+        job.stats.converged += int(converged.sum())
         q, error, angle, contact = q[converged], error[converged], angle[converged], contact[converged]
-        job.stats["clear"] += int((contact == 0).sum())
+        job.stats.clear += int((contact == 0).sum())
         if len(q) == 0:
             return
         seed = job.request.seed_q
@@ -626,10 +645,10 @@ class BatchSolver:
         position = 0
         # By the clock; a request that has nothing yet checks one chunk even at its deadline (a few ms
         # of its reply reserve): an answer found is worth more than a TIMED_OUT on time.
-        while position < len(order) and job.needs_answers and (job.open or (not job.found and position == 0)):
-            chunk = order[position : position + min(job.wanted, CHECK_CHUNK)]
+        while position < len(order) and job.needs_answers and (job.still_working() or (not job.found and position == 0)):
+            chunk = order[position : position + min(job.checks_wanted, CHECK_CHUNK)]
             position += len(chunk)
-            job.stats["checked"] += len(chunk)
+            job.stats.checked += len(chunk)
             valid = self._verify(q[chunk], avoid, scene)
             for i in chunk[torch.from_numpy(valid).to(chunk.device)].tolist():
                 job.add(q[i], float(error[i]), distinct, float(angle[i]))
@@ -646,10 +665,10 @@ class BatchSolver:
         robot = self.world.robot
         keep = []
         for job, on_done in self._jobs:
-            if job.result is None and job.open:
+            if job.result is None and job.still_working():
                 keep.append((job, on_done))
                 continue
-            result = job.result or job.conclude(robot.dof, robot.device)
+            result = job.result or job.final_answer(robot.dof, robot.device)
             if not math.isnan(job.solve_s):
                 self.costs.solve.observe(job.solve_s)
                 job.solve_s = math.nan

@@ -214,10 +214,7 @@ class IKServerNode(Node):
                 response.position_errors = [float(e) for e in result.errors]
                 if result.orientation_errors is not None:
                     response.orientation_errors = [float(e) for e in result.orientation_errors]
-                s = result.stats
-                code.message += (f" [sampled {s.get('sampled', 0)}, raw answers {s.get('raw_answers', 0)}/"
-                                 f"{s.get('raw_checked', 0)}, converged {s.get('converged', 0)}, checked {s.get('checked', 0)}, "
-                                 f"verified {s.get('verified', 0)}]")
+                code.message += f" [{result.stats.summary()}]"
             response.error_code = code
         except RequestError as error:
             response.error_code = error.as_code()

@@ -174,6 +174,17 @@ class RobotSpec:
         }
 
 
+@dataclass(frozen=True)
+class ChainKinematics:
+    """One forward pass over a batch, in the base frame."""
+
+    tip: torch.Tensor  # (B, 3)
+    jacobian: torch.Tensor  # (B, 3, dof): the tip position's
+    links: dict[str, torch.Tensor]  # link name → (B, 4, 4) pose
+    joint_origins: torch.Tensor  # (B, dof, 3)
+    joint_axes: torch.Tensor  # (B, dof, 3)
+
+
 class RobotModel:
     """Batched forward kinematics and Jacobians of the base→tip chain, on any torch device."""
 
@@ -337,16 +348,15 @@ class RobotModel:
         self._forward(q, links)
         return links
 
-    def kinematics(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-        """One forward pass for refinement: tip (B, 3), positional Jacobian (B, 3, dof), link poses,
-        joint origins (B, dof, 3) and axes (B, dof, 3) in the base frame."""
+    def kinematics(self, q: torch.Tensor) -> ChainKinematics:
+        """One forward pass for refinement: tip, positional Jacobian, link poses, joint axes."""
         links: dict[str, torch.Tensor] = {}
         transform, joints = self._forward(self.as_batch(q), links)
         tip = transform[:, :3, 3]
         origins = torch.stack([o for o, _ in joints], dim=1)
         axes = torch.stack([a for _, a in joints], dim=1)
-        jac = torch.linalg.cross(axes, (tip.unsqueeze(1) - origins), dim=2).transpose(1, 2)
-        return tip, jac, links, origins, axes
+        jacobian = torch.linalg.cross(axes, (tip.unsqueeze(1) - origins), dim=2).transpose(1, 2)
+        return ChainKinematics(tip, jacobian, links, origins, axes)
 
     @property
     def joints_moving(self) -> dict[str, int]:
