@@ -1,7 +1,7 @@
 """`mace-ros bench contention`: the node's answers when it does not have the CPUs to itself.
 
 A robot's computer runs perception, planning and control beside the IK server, so contention is the
-normal case (issue 15). `ik_server` runs as a subprocess and every call is an rclpy round trip on a
+normal case. `ik_server` runs as a subprocess and every call is an rclpy round trip on a
 scene's certified goals, under four conditions: quiet; one and two CPU-bound processes beside the node
 (started once the node is up, killed when the condition ends); and the node pinned to one core
 (`taskset -c 0`, so its `solver_cpus` sees one CPU). Then 1, 2, 4, 8 closed-loop clients, each its own
@@ -45,7 +45,7 @@ QUANTILES = (50, 90, 99)
 class Condition:
     hogs: int = 0  # CPU-bound processes beside the node
     pinned: bool = False  # the node under `taskset -c 0`
-    min_vs_quiet: float | None = None  # issue 15: compute_ik success relative to quiet, in every scene
+    min_vs_quiet: float | None = None  # the target: compute_ik success relative to quiet, in every scene
 
 
 CONDITIONS = {
@@ -83,7 +83,7 @@ class Call:
     message: str = ""
 
     def success(self, timeout_s: float) -> bool:
-        """A valid answer within the timeout (the issue's "success within 0.1 s")."""
+        """A valid answer within the timeout ("success within 0.1 s")."""
         return self.valid > 0 and self.round_trip_s <= timeout_s
 
     def late(self, timeout_s: float) -> bool:
@@ -223,7 +223,7 @@ def closed_loop(scene: Scene, s: ContentionSettings) -> dict[int, dict]:
 
 def versus_quiet(conditions: dict[str, dict]) -> None:
     """Add each condition's success relative to quiet's: over all scenes, and its lowest scene (the
-    issue's bar holds in every scene; a scene where quiet found nothing has no ratio)."""
+    target holds in every scene; a scene where quiet found nothing has no ratio)."""
     quiet = conditions.get("quiet")
     for row in conditions.values():
         row["vs_quiet"] = {}
@@ -284,7 +284,7 @@ def tables(results: dict, s: ContentionSettings) -> str:
     q = "/".join(f"p{v}" for v in QUANTILES)
     judged = results["verdicts"]
     lines = ["| condition | compute_ik success | vs quiet | lowest scene vs quiet | sample_ik success | vs quiet | late (compute / sample) | "
-             "false claims | load average (1 min) | issue 15: compute_ik vs quiet in every scene |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "false claims | load average (1 min) | target: compute_ik vs quiet in every scene |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, row in results["conditions"].items():
         c, m, v = row["all"]["compute_ik"], row["all"]["sample_ik"], row["vs_quiet"]
         low = v["compute_ik"]
@@ -305,8 +305,8 @@ def tables(results: dict, s: ContentionSettings) -> str:
     ratio = goodput_ratio(loop, s)
     if ratio is not None:
         many, few, bar = s.goodput_bar
-        lines += ["", f"Goodput of {many} clients / {few}: {_fmt(ratio, '.2f')}x (issue 15: >= {bar:g}x): {judged['goodput']}."]
-    lines += ["", f"False claims, everywhere (issue 15: 0): {judged['false claims']}.", "",
+        lines += ["", f"Goodput of {many} clients / {few}: {_fmt(ratio, '.2f')}x (target: >= {bar:g}x): {judged['goodput']}."]
+    lines += ["", f"False claims, everywhere (target: 0): {judged['false claims']}.", "",
               f"| condition | scene | call | calls | success | ttf {q} ms | round trip {q} ms | late | codes | false claims |",
               "|---|---|---|---|---|---|---|---|---|---|"]
     for name, row in results["conditions"].items():
@@ -365,7 +365,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ContentionSet
         f"official meshes, zero padding, 1 mm): an invalid one is a false claim.\n\n"
         f"Success: an oracle-valid answer in a reply within the timeout. ttf: the round trip of a reply holding a valid "
         f"answer (sample_ik's answers arrive together). Late: a reply after timeout + {LATE_S * 1e3:.0f} ms, or none. "
-        f"vs quiet: success over quiet's success, over all scenes and in the lowest scene (issue 15's targets hold in "
+        f"vs quiet: success over quiet's success, over all scenes and in the lowest scene (the targets hold in "
         f"every scene). Closed loop: each client its own rclpy node in this process, sending again as soon as it has "
         f"an answer; goodput = oracle-valid answers within the timeout per second.\n\n{text}\n\n{logs}\n",
     )

@@ -34,7 +34,7 @@ from mace_ros.ros.client import IKClient, box_object, scene_objects
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 from moveit_msgs.msg import MoveItErrorCodes
 
-LATE_S = 0.02  # an answer later than its timeout + this counts as a timeout (the bound)
+LATE_S = 0.02  # an answer later than its timeout + this counts as a timeout (the bound clients are promised)
 NO_REPLY_S = 2.0  # the client gives up after this
 CHURN_SIZE = (0.1, 0.1, 0.1)
 CHURN_PLACES = ((-0.5, 0.5, 0.15), (-0.5, -0.5, 0.15))  # behind the robot: the goals stay certified

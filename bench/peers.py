@@ -27,7 +27,7 @@ from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.rotation import as_rotation_matrix, rotation_error
 
 TOLERANCE = 1e-3  # metres: the node's position tolerance
-ANGLE_TOLERANCE = 0.01  # radians: issue 9's orientation tolerance (IKFlow's), the node's default
+ANGLE_TOLERANCE = 0.01  # radians: the orientation tolerance IKFlow reports at, the node's default
 DISTINCT = 0.1  # radians (joint-space L2): closer answers count as one
 
 

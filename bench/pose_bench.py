@@ -284,7 +284,7 @@ def tables(results: dict, settings: PoseBenchSettings) -> str:
             lines.append(f"| {name} | {row['goals']} ({row['drawn']}, {row['in_region']}) | {method} | {r['success_0.1s']:.3f} | "
                          f"{_fmt(r['median_ttf_ms'], '.1f')} | {dist} | {r['answers']} | {r['false_claims']} |")
     if any("node compute_ik" in row["methods"] for row in results.values()):
-        lines += ["", "| scene | verdict (node vs issue 9's bar) |", "|---|---|"]
+        lines += ["", "| scene | verdict (node vs the target) |", "|---|---|"]
         lines += [f"| {name} | {verdict(name, row['methods'], settings)} |" for name, row in results.items()]
     return "\n".join(lines)
 

@@ -1,4 +1,4 @@
-"""Quality and speed of an IK prior on held-out targets (issue 'core' targets; issue 9's for a pose prior).
+"""Quality and speed of an IK prior on held-out targets (position targets, and full-pose ones for a pose prior).
 
 Held-out targets are tip positions (for a pose prior, tip poses) of random self-collision-free
 configurations drawn with a seed the training data never used. Orientation errors are scipy's

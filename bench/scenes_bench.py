@@ -41,7 +41,7 @@ class ScenesBenchSettings:
     tuned_timeout_s: float = 0.5
     tune_goals: int = 5  # per hard scene
     goals: int | None = None  # per scene; None: every certified goal
-    # What issue 7 asks of the node (the verdict column reads these).
+    # The node's targets (the verdict column reads these).
     min_success: float = 0.99
     max_median_ttf_ms: float = 30.0
     min_distinct_ratio_vs_peer: float = 3.0
@@ -197,7 +197,7 @@ def tables(results: dict, settings: ScenesBenchSettings) -> str:
         for method, r in row["methods"].items():
             lines.append(f"| {name} | {row['goals']} / {row['drawn'] or '-'} | {method} | {r['success_0.1s']:.3f} | {_fmt(r['median_ttf_ms'], '.1f')} | "
                          f"{_fmt(r['median_call_ms'], '.1f')} | {_fmt(r['median_distinct_per_s'], '.0f')} | {r['answers']} | {r['false_claims']} |")
-    lines += ["", "| scene | verdict (node vs issue 7's bar) |", "|---|---|"]
+    lines += ["", "| scene | verdict (node vs the target) |", "|---|---|"]
     lines += [f"| {name} | {_verdict(name, row['methods'], settings)} |" for name, row in results.items()]
     tuned_rows = [(name, t) for name, row in results.items() for t in row.get("tuning", [])]
     if tuned_rows:
@@ -215,7 +215,7 @@ def tables(results: dict, settings: ScenesBenchSettings) -> str:
         ratio = sum(tuned) / max(sum(prior), 1)
         bar = "meets" if share >= 0.9 and ratio >= 2 else "misses"
         lines += ["", f"Goals with >= {settings.tuned_n // 2} tuned answers: {share:.0%}; total tuned {sum(tuned)} vs prior "
-                  f"{sum(prior)} ({ratio:.2f}x); issue 7's bar (>= {settings.tuned_n // 2} on >= 90 % of goals, >= 2x the prior): {bar}. "
+                  f"{sum(prior)} ({ratio:.2f}x); the target (>= {settings.tuned_n // 2} on >= 90 % of goals, >= 2x the prior): {bar}. "
                   f"A call stops at {settings.tuned_n} answers, so where both reach it the call times tell them apart."]
     return "\n".join(lines)
 

@@ -28,7 +28,7 @@ from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
 pytestmark = pytest.mark.timeout(300)
 TARGET = torch.tensor([0.5, 0.1, 0.4])
 FAR = torch.tensor([2.0, 0.0, 0.5])
-LATE_MARGIN = 0.02  # an answer may come this long after its timeout (the bound)
+LATE_MARGIN = 0.02  # an answer may come this long after its timeout (the bound clients are promised)
 
 
 # No early stop (rate 0): in free space the prior is already collision-free and would stop at once.

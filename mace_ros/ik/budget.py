@@ -1,8 +1,8 @@
 """A request's time and how the solver spends it: one budget made at the edge, stage costs measured as it runs.
 
-Why one place: the deadline used to be cut in four layers (a reply margin, a learned start-by time,
-an overrun guard, gates on a running step time) by nine constants, and on a slower or busier core
-the cuts added up to no time at all. Now the edge makes a `TimeBudget` once from the request's
+Why one place: a deadline cut in several layers (a reply margin, a start-by time, an overrun guard,
+gates on a running step time) leaves no time at all on a slower or busier core, where each cut is
+larger. So the edge makes a `TimeBudget` once from the request's
 timeout (what is kept for the reply's trip back is part of it), and the solver sizes each stage from
 `StageCosts`, per-unit costs it measures on the machine it runs on, under the load it runs under.
 """

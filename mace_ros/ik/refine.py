@@ -191,36 +191,37 @@ class Advanced:
     iterations: torch.Tensor  # (B,) contact-descent steps taken
     polished: torch.Tensor  # (B,) task-only steps taken
     finished: torch.Tensor  # (B,) converged, and clear while it still descends the contact cost
-    spent: torch.Tensor  # (B,) out of steps without converging
+    gave_up: torch.Tensor  # (B,) out of steps without converging
 
     @property
     def done(self) -> torch.Tensor:
-        return self.finished | self.spent
+        return self.finished | self.gave_up
 
 
 def advance(
     robot: RobotModel, q: torch.Tensor, iterations: torch.Tensor, polished: torch.Tensor, task: Task, options: RefineOptions,
-    spheres: RobotSpheres | None, field: ObstacleField | None, late: torch.Tensor | bool = False, over: torch.Tensor | bool = False,
+    spheres: RobotSpheres | None, field: ObstacleField | None, stop_descent: torch.Tensor | bool = False,
+    short_polish: torch.Tensor | bool = False,
 ) -> Advanced:
     """The one refinement policy, for serving (`BatchSolver`) and tuning (`refine`) alike.
 
     Among obstacles each candidate first descends the contact cost in the task's null space for up
-    to `iterations` steps (until converged and clear, or `late`), then polishes on the task alone for
-    up to `polish` steps (without obstacles: `iterations + polish` task steps). Once `over`, a
+    to `iterations` steps (until converged and clear, or `stop_descent`), then polishes on the task alone for
+    up to `polish` steps (without obstacles: `iterations + polish` task steps). With `short_polish`, a
     candidate still polishing stops after `MIN_POLISH` steps, so that one pushed off the target by the
     descent comes back to it first.
     """
     aware_scene = spheres is not None and field is not None and not field.empty
-    aware = (iterations < options.iterations) & ~torch.as_tensor(late, device=q.device) if aware_scene else None
+    aware = (iterations < options.iterations) & ~torch.as_tensor(stop_descent, device=q.device) if aware_scene else None
     p = probe(robot, q, task, options, spheres if aware_scene else None, field if aware_scene else None, aware)
     descending = aware if aware is not None else torch.zeros_like(p.converged)
     finished = p.converged & ((p.contact <= 0) | ~descending)
     limit = options.polish if aware_scene else options.iterations + options.polish
-    over = torch.as_tensor(over, device=q.device)
-    spent = ~finished & ~descending & ((polished >= limit) | ((polished >= MIN_POLISH) & over))
-    moving = ~(finished | spent)
+    short_polish = torch.as_tensor(short_polish, device=q.device)
+    gave_up = ~finished & ~descending & ((polished >= limit) | ((polished >= MIN_POLISH) & short_polish))
+    moving = ~(finished | gave_up)
     return Advanced(p, torch.where(moving.unsqueeze(1), p.stepped, q), iterations + (moving & descending),
-                    polished + (moving & ~descending), finished, spent)
+                    polished + (moving & ~descending), finished, gave_up)
 
 
 def _rows(value: torch.Tensor, rows: torch.Tensor, single: int) -> torch.Tensor:
@@ -243,8 +244,9 @@ def _descend(
     polished = torch.zeros_like(iterations)
     good = 0
     while len(rows):
-        over = time.monotonic() > deadline
-        a = advance(robot, q[rows], iterations, polished, task_for(rows), options, spheres, field, late=over, over=over)
+        past_deadline = time.monotonic() > deadline
+        a = advance(robot, q[rows], iterations, polished, task_for(rows), options, spheres, field,
+                    stop_descent=past_deadline, short_polish=past_deadline)
         q[rows] = a.q
         good += int((a.finished & (a.probe.contact <= 0)).sum())
         if count_enough and good >= enough:

@@ -385,12 +385,10 @@ class BatchSolver:
                                         or not request.scene_model):
             scene_model = None  # made for another scene (or a request that ignores the scene, or asks for the prior)
         job = _Job(request, self.prior, self.pose_prior, self.options, now, scene.version, scene_model)
-        spec = robot.spec
-        reach = (job.target - torch.tensor(spec.reach_center, dtype=robot.dtype, device=robot.device)).norm().item()
+        unreachable = robot.beyond_reach(job.target)
         inside = scene.obstacle_containing(tuple(job.target.tolist())) if request.avoid_collisions else None
-        if reach > spec.reach_radius:
-            job.answer(Status.UNREACHABLE, f"target is {reach:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m",
-                       "unreachable", robot.dof, robot.device)
+        if unreachable:
+            job.answer(Status.UNREACHABLE, unreachable, "unreachable", robot.dof, robot.device)
         elif inside is not None:
             job.answer(Status.TARGET_IN_OBSTACLE, f"target lies inside obstacle {inside!r}", "target in obstacle", robot.dof, robot.device)
         else:
@@ -566,11 +564,11 @@ class BatchSolver:
         started = time.monotonic()
         # A request near its end stops the contact descent: its polish and its final checks must fit.
         step = self.costs.iterate(group.rows)
-        late_by_job = torch.tensor([j.deadline - started < self._final_reserve(j, 1) + (MIN_POLISH + 1) * step for j in group.jobs],
-                                   dtype=torch.bool, device=group.q.device)
+        near_end = torch.tensor([j.deadline - started < self._final_reserve(j, 1) + (MIN_POLISH + 1) * step for j in group.jobs],
+                                dtype=torch.bool, device=group.q.device)
         scene = group.scene
         a = advance(robot, group.q, group.iterations, group.polished, group.task(), group.options,
-                    scene.spheres if group.aware else None, scene.field if group.aware else None, late=late_by_job[group.slot])
+                    scene.spheres if group.aware else None, scene.field if group.aware else None, stop_descent=near_end[group.slot])
         self.costs.iterate.observe(group.rows, time.monotonic() - started)
         group.q, group.iterations, group.polished = a.q, a.iterations, a.polished
         done = a.done

@@ -259,13 +259,9 @@ class IKService:
     def check_reachable(self, target: torch.Tensor) -> torch.Tensor:
         """The target as a point, or UnreachableTargetError when it lies beyond the arm's reach."""
         target = self.robot.as_point(target)
-        spec = self.robot.spec
-        center = torch.tensor(spec.reach_center, dtype=target.dtype, device=target.device)
-        distance = float((target - center).norm())
-        if distance > spec.reach_radius:
-            raise UnreachableTargetError(
-                f"target is unreachable: {distance:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m"
-            )
+        why = self.robot.beyond_reach(target)
+        if why:
+            raise UnreachableTargetError(f"unreachable: {why}")
         return target
 
     def submit(self, job: TuneJob) -> TuneJob:

@@ -304,6 +304,14 @@ class RobotModel:
             raise InvalidInputError(f"target must be 3 finite coordinates, got {target.tolist()}")
         return target
 
+    def beyond_reach(self, target: torch.Tensor) -> str:
+        """Why a (3,) target has no answer at any configuration ("" when it is within the arm's reach sphere)."""
+        spec = self.spec
+        distance = float((target - torch.tensor(spec.reach_center, dtype=target.dtype, device=target.device)).norm())
+        if distance <= spec.reach_radius:
+            return ""
+        return f"target is {distance:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m"
+
     def within_limits(self, q: torch.Tensor, tol: float = 0.0) -> torch.Tensor:
         q = self.as_batch(q)
         return ((q >= self.lower - tol) & (q <= self.upper + tol)).all(dim=1)
