@@ -39,7 +39,8 @@ from rosidl_parser.definition import AbstractNestedType, NamespacedType
 
 from bench.oracle import Oracle
 from bench.server import running_server
-from mace_ros.ros.client import IKClient, LockedActionClient
+from mace_ros.ros.action_client import LockedActionClient
+from mace_ros.ros.client import IKClient
 from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive
 from mace_ros_interfaces.msg import IKSolutions
 from moveit_msgs.msg import MoveItErrorCodes

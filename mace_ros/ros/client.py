@@ -13,7 +13,6 @@ from collections.abc import Sequence
 import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Point, PointStamped, Pose, Quaternion
-from rclpy.action import ActionClient
 from rclpy.context import Context
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
@@ -22,6 +21,7 @@ from shape_msgs.msg import SolidPrimitive
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
+from mace_ros.ros.action_client import LockedActionClient
 from mace_ros_interfaces.action import Tune, TuneScene
 from mace_ros_interfaces.msg import IKSolutions
 from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIKBatch, SampleIK
@@ -51,34 +51,6 @@ def box_object(object_id: str, size: Sequence[float], position: Sequence[float],
         pose.orientation.w = 1.0
         msg.primitive_poses = [pose]
     return msg
-
-
-class LockedActionClient(ActionClient):
-    """rclpy 7.1's ActionClient drops a response that its executor takes between the request being
-    sent and registered (ros2/rclpy#1123, fixed upstream in #1519 by a lock across both): a tune's
-    result then never comes (seen once every few `bench load` runs). The same lock here: a response
-    is looked up only once no request is half-sent."""
-
-    def __init__(self, *args, **kwargs):
-        super().__init__(*args, **kwargs)
-        self._sending = threading.Lock()
-
-    def send_goal_async(self, *args, **kwargs):
-        with self._sending:
-            return super().send_goal_async(*args, **kwargs)
-
-    def _cancel_goal_async(self, *args, **kwargs):
-        with self._sending:
-            return super()._cancel_goal_async(*args, **kwargs)
-
-    def _get_result_async(self, *args, **kwargs):
-        with self._sending:
-            return super()._get_result_async(*args, **kwargs)
-
-    async def execute(self, taken_data):
-        with self._sending:
-            pass  # a request being sent is registered by now
-        await super().execute(taken_data)
 
 
 class SpinningNode:
