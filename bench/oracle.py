@@ -1,4 +1,5 @@
-"""An independent judge of IK answers: Pinocchio + Coal on the official franka_description Panda.
+"""An independent judge of IK answers: Pinocchio + Coal on an arm's official description (the
+franka_description Panda by default; any arm example-robot-data ships, such as the UR5).
 
 The bench must not trust the pipeline it measures, so this module shares no code with it: the robot
 comes from example-robot-data's URDF and SRDF through Pinocchio's own loaders (collision meshes as
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import importlib.metadata
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
@@ -24,24 +26,50 @@ import pinocchio as pin
 ARM_JOINTS = tuple(f"panda_joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("panda_finger_joint1", "panda_finger_joint2")
 FINGER_OPENING = 0.04  # metres per finger: the node holds the gripper open
-TIP_FRAME = "panda_hand"
-BASE_FRAME = "panda_link0"
 # Radians of slack on the limits: answers computed in float32 sit on a limit rounded to float32,
 # up to 1.2e-7 rad beyond the float64 value; anything further out is outside the limits.
 LIMIT_SLACK = 1e-6
 
 
-def arm_config(js) -> np.ndarray:
+@dataclass(frozen=True)
+class OracleRobot:
+    """The arm the oracle judges: its official files, the joints answers give, and the frames."""
+
+    urdf: Path
+    srdf: Path
+    package_dir: Path  # where `package://` URIs resolve
+    arm_joints: tuple[str, ...]
+    base_frame: str
+    tip_frame: str
+    held_joints: dict[str, float] = field(default_factory=dict)  # joints off the arm, at these values
+
+
+def example_robot(folder: str, urdf: str, srdf: str, arm_joints: Sequence[str], base_frame: str, tip_frame: str,
+                  held_joints: dict[str, float] | None = None) -> OracleRobot:
+    """An arm from the files example-robot-data installs."""
+    share = Path(str(importlib.metadata.distribution("example-robot-data").locate_file("cmeel.prefix/share")))
+    robot = share / "example-robot-data" / "robots" / folder
+    return OracleRobot(robot / "urdf" / urdf, robot / "srdf" / srdf, share, tuple(arm_joints), base_frame, tip_frame,
+                       dict(held_joints or {}))
+
+
+def panda(finger_opening: float = FINGER_OPENING) -> OracleRobot:
+    return example_robot("panda_description", "panda.urdf", "panda.srdf", ARM_JOINTS, "panda_link0", "panda_hand",
+                         {name: finger_opening for name in FINGER_JOINTS})
+
+
+def ur5() -> OracleRobot:
+    joints = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")
+    return example_robot("ur_description", "ur5_robot.urdf", "ur5.srdf", joints, "base_link", "tool0")
+
+
+ROBOTS = {"panda": panda, "ur5": ur5}  # the arms benchmark scenes may name (`robot:` in a scene file)
+
+
+def arm_config(js, joints: Sequence[str] = ARM_JOINTS) -> np.ndarray:
     """A JointState's arm joints in the oracle's order (a missing joint makes the answer invalid)."""
     by_name = dict(zip(js.name, js.position))
-    return np.array([by_name.get(n, np.nan) for n in ARM_JOINTS], dtype=float)
-
-
-def description_files() -> tuple[Path, Path, Path]:
-    """(URDF, SRDF, package dir) of the Panda that example-robot-data installs."""
-    share = Path(str(importlib.metadata.distribution("example-robot-data").locate_file("cmeel.prefix/share")))
-    robot = share / "example-robot-data" / "robots" / "panda_description"
-    return robot / "urdf" / "panda.urdf", robot / "srdf" / "panda.srdf", share
+    return np.array([by_name.get(n, np.nan) for n in joints], dtype=float)
 
 
 class _PoseLike(Protocol):
@@ -118,15 +146,16 @@ def _geometries(obstacle: ObstacleLike) -> list[tuple[pin.SE3, coal.CollisionGeo
 
 
 class Oracle:
-    """FK, limits and zero-padding collision checks of the official Panda among obstacles."""
+    """FK, limits and zero-padding collision checks of an official arm (default: the Panda) among obstacles."""
 
     def __init__(self, obstacles: Iterable[ObstacleLike] = (), finger_opening: float = FINGER_OPENING,
-                 attached: Iterable[AttachedLike] = ()):
-        urdf, srdf, package_dir = description_files()
-        self.model, self.geom = pin.buildModelsFromUrdf(str(urdf), package_dirs=[str(package_dir)],
+                 attached: Iterable[AttachedLike] = (), robot: OracleRobot | None = None):
+        robot = robot or panda(finger_opening)
+        self.robot = robot
+        self.model, self.geom = pin.buildModelsFromUrdf(str(robot.urdf), package_dirs=[str(robot.package_dir)],
                                                         geometry_types=pin.GeometryType.COLLISION)
         self.geom.addAllCollisionPairs()
-        pin.removeCollisionPairs(self.model, self.geom, str(srdf))
+        pin.removeCollisionPairs(self.model, self.geom, str(robot.srdf))
         robot_geoms = range(self.geom.ngeoms)
         robot_link = [self.model.frames[g.parentFrame].name for g in self.geom.geometryObjects]
         self.obstacle_names: list[str] = []
@@ -158,12 +187,12 @@ class Oracle:
                 held_geoms.append((held.link, gid))
         self.data = self.model.createData()
         self.geom_data = pin.GeometryData(self.geom)
-        self.tip = self.model.getFrameId(TIP_FRAME)
-        self.base = self.model.getFrameId(BASE_FRAME)
-        self._arm_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in ARM_JOINTS])
+        self.tip = self.model.getFrameId(robot.tip_frame)
+        self.base = self.model.getFrameId(robot.base_frame)
+        self._arm_idx = np.array([self.model.idx_qs[self.model.getJointId(n)] for n in robot.arm_joints])
         self._q0 = pin.neutral(self.model)
-        for name in FINGER_JOINTS:
-            self._q0[self.model.idx_qs[self.model.getJointId(name)]] = finger_opening
+        for name, value in robot.held_joints.items():
+            self._q0[self.model.idx_qs[self.model.getJointId(name)]] = value
         self.lower = self.model.lowerPositionLimit[self._arm_idx].copy()
         self.upper = self.model.upperPositionLimit[self._arm_idx].copy()
 
@@ -177,24 +206,24 @@ class Oracle:
         return full
 
     def _tip(self, full: np.ndarray) -> np.ndarray:
-        """panda_hand's origin in panda_link0 (the base frame need not be the world frame)."""
+        """The tip frame's origin in the base frame (which need not be the world frame)."""
         pin.framesForwardKinematics(self.model, self.data, full)
         return (self.data.oMf[self.base].inverse() * self.data.oMf[self.tip]).translation.copy()
 
     def fk(self, q: Sequence[float] | np.ndarray) -> np.ndarray:
-        """(7,) → (3,), or (B, 7) → (B, 3): tip position in the base frame."""
+        """(dof,) → (3,), or (B, dof) → (B, 3): tip position in the base frame."""
         q = np.asarray(q, dtype=float)
         if q.ndim == 1:
             return self._tip(self._full(q))
         return np.stack([self._tip(self._full(c)) for c in q]) if len(q) else np.empty((0, 3))
 
     def tip_pose(self, q: Sequence[float]) -> np.ndarray:
-        """(7,) → (4, 4): panda_hand's pose in the base frame, for judging full-pose answers."""
+        """(dof,) → (4, 4): the tip's pose in the base frame, for judging full-pose answers."""
         pin.framesForwardKinematics(self.model, self.data, self._full(q))
         return (self.data.oMf[self.base].inverse() * self.data.oMf[self.tip]).homogeneous.copy()
 
     def position_jacobian(self, q: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """(tip position (3,), d tip / d arm joints (3, 7)) in the base frame, for the certifier's DLS."""
+        """(tip position (3,), d tip / d arm joints (3, dof)) in the base frame, for the certifier's DLS."""
         full = self._full(q)
         tip = self._tip(full)
         jac = pin.computeFrameJacobian(self.model, self.data, full, self.tip, pin.LOCAL_WORLD_ALIGNED)[:3, self._arm_idx]
@@ -224,14 +253,14 @@ class Oracle:
     def valid_one(self, q: Sequence[float], target: Sequence[float], tol: float = 1e-3) -> bool:
         """Official limits, tip within `tol` of `target`, collision-free: what every answer must be."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (len(ARM_JOINTS),) or not np.all(np.isfinite(q)) or not self.within_limits(q):
+        if q.shape != (len(self.robot.arm_joints),) or not np.all(np.isfinite(q)) or not self.within_limits(q):
             return False
         if np.linalg.norm(self._tip(self._full(q)) - np.asarray(target, dtype=float)) > tol:
             return False
         return not self._collides_one(q)
 
     def pose_errors(self, q: Sequence[float], position: Sequence[float], orientation: Sequence[float]) -> tuple[float, float]:
-        """(metres, radians) between panda_hand at q and the pose (position, unit quaternion x, y, z, w)
+        """(metres, radians) between the tip at q and the pose (position, unit quaternion x, y, z, w)
         in the base frame; the angle is |log3(R_goalᵀ R)|, Pinocchio's own log map."""
         tip = pin.SE3(self.tip_pose(q))
         goal = _se3(_Pose(position, orientation))
@@ -241,7 +270,7 @@ class Oracle:
                        tol: float = 1e-3, angle_tol: float = 0.01) -> bool:
         """Official limits, tip within `tol` m and `angle_tol` rad of the pose, collision-free: a full-pose answer."""
         q = np.asarray(q, dtype=float)
-        if q.shape != (len(ARM_JOINTS),) or not np.all(np.isfinite(q)) or not self.within_limits(q):
+        if q.shape != (len(self.robot.arm_joints),) or not np.all(np.isfinite(q)) or not self.within_limits(q):
             return False
         distance, angle = self.pose_errors(q, position, orientation)
         if not (distance <= tol and angle <= angle_tol):

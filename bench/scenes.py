@@ -19,7 +19,7 @@ import torch
 import yaml
 
 from bench.certify import CertifyConfig, certify
-from bench.oracle import Oracle
+from bench.oracle import ROBOTS, Oracle
 from mace_ros.errors import InvalidInputError
 from mace_ros.world.collision import AddObject, CollisionWorld, RemoveObject
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
@@ -41,6 +41,11 @@ class Scene:
     witnesses: torch.Tensor  # (n, dof)
     drawn: int | None = None  # goals drawn to find these targets (None: not recorded)
     path: Path | None = None
+    robot: str = "panda"  # the arm the goals are certified for (a key of `oracle.ROBOTS`)
+
+    def oracle(self) -> Oracle:
+        """The independent judge of this scene's answers: its arm among its obstacles."""
+        return Oracle(self.obstacles, robot=ROBOTS[self.robot]())
 
     def install(self, world: CollisionWorld) -> int:
         """Replace the world's obstacles with this scene's, in one atomic edit."""
@@ -83,6 +88,7 @@ def load_scene(name_or_path: str | os.PathLike) -> Scene:
         witnesses=torch.tensor([t["witness"] for t in found], dtype=torch.float32).reshape(len(found), -1) if found else torch.empty(0, 7),
         drawn=(raw.get("certification") or {}).get("drawn"),
         path=path,
+        robot=raw.get("robot", "panda"),
     )
 
 
@@ -95,7 +101,7 @@ def draw_goal(scene: Scene, index: int, rng: np.random.Generator) -> np.ndarray:
 def certify_goals(scene: Scene, n: int, seed: int = 0, max_draws: int = 200, config: CertifyConfig = CertifyConfig(),
                   log=print) -> tuple[np.ndarray, np.ndarray, int]:
     """Draw goals until `n` are certified (or `max_draws` were tried): (goals, witnesses, drawn)."""
-    oracle = Oracle(scene.obstacles)
+    oracle = scene.oracle()
     rng = np.random.default_rng(seed)
     goals: list[np.ndarray] = []
     witnesses: list[np.ndarray] = []

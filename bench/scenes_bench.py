@@ -25,6 +25,7 @@ from bench.oracle import Oracle, arm_config
 from bench.peers import DISTINCT, DLSPeer, PeerRun, PyBulletPeer, count_distinct
 from bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene
 from bench.server import POSITION_ONLY, ServerProcess
+from mace_ros.paths import config_path
 from mace_ros.ros.client import IKClient, scene_objects
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
@@ -106,7 +107,7 @@ def _timed(call):
 def _sample_valid(client: IKClient, oracle: Oracle, goal: np.ndarray, n: int, timeout_s: float, use_tuned: bool) -> dict:
     """One sample_ik call judged answer by answer."""
     r, rt = _timed(lambda: client.sample_ik(goal.tolist(), num_solutions=n, timeout=timeout_s, use_tuned=use_tuned))
-    configs = [arm_config(js) for js in r.solutions] if r.error_code.val == SUCCESS else []
+    configs = [arm_config(js, oracle.robot.arm_joints) for js in r.solutions] if r.error_code.val == SUCCESS else []
     valid = [q for q in configs if oracle.valid_one(q, goal)]
     return {"round_trip_s": rt, "answers": len(configs), "valid": valid, "false": len(configs) - len(valid),
             "distinct_valid": count_distinct(valid), "message": r.error_code.message}
@@ -115,7 +116,7 @@ def _sample_valid(client: IKClient, oracle: Oracle, goal: np.ndarray, n: int, ti
 def bench_scene(name: str, client: IKClient, world: CollisionWorld, settings: ScenesBenchSettings) -> dict:
     scene = load_scene(name)
     goals = scene.targets.double().numpy()[: settings.goals]
-    oracle = Oracle(scene.obstacles)
+    oracle = scene.oracle()
     scene.install(world)
     client.clear()
     applied = client.apply(scene_objects(scene.obstacles))
@@ -128,7 +129,7 @@ def bench_scene(name: str, client: IKClient, world: CollisionWorld, settings: Sc
     for goal in goals:
         r, rt = _timed(lambda: client.compute_ik(goal.tolist(), timeout=budget))
         claimed = r.error_code.val == SUCCESS
-        valid = claimed and oracle.valid_one(arm_config(r.solution.joint_state), goal)
+        valid = claimed and oracle.valid_one(arm_config(r.solution.joint_state, oracle.robot.arm_joints), goal)
         tallies["node compute_ik"].add(valid and rt <= budget, rt, int(claimed), int(claimed and not valid),
                                        ttf_s=rt if valid else None)
         s = _sample_valid(client, oracle, goal, settings.sample_n, budget, use_tuned=True)
@@ -223,31 +224,37 @@ def tables(results: dict, settings: ScenesBenchSettings) -> str:
 def run(report_dir: str | os.PathLike = "bench/reports", settings: ScenesBenchSettings = ScenesBenchSettings(),
         scenes: tuple[str, ...] = SCENE_NAMES, server_args: tuple[str, ...] = POSITION_ONLY) -> dict:
     torch.set_num_threads(1)  # the node has its own threads; the peers run one at a time here
-    robot = RobotModel.from_config()
-    world = CollisionWorld(robot, padding=0.0)
     started = time.perf_counter()
-    server = ServerProcess(server_args)
-    results = {}
-    try:
-        client = IKClient(timeout=120)
+    results, log = {}, ""
+    by_robot: dict[str, list[str]] = {}
+    for name in scenes:
+        by_robot.setdefault(load_scene(name).robot, []).append(name)
+    for robot_name, names in by_robot.items():  # one node per arm, started for it
+        robot_config = str(config_path(f"{robot_name}.yaml"))
+        world = CollisionWorld(RobotModel.from_config(robot_config), padding=0.0)
+        ros_args = list(server_args) if "--ros-args" in server_args else ["--ros-args", *server_args]
+        server = ServerProcess([*ros_args, "-p", f"robot_config:={robot_config}"])
         try:
-            for name in scenes:
-                results[name] = bench_scene(name, client, world, settings)
+            client = IKClient(timeout=120)
+            try:
+                for name in names:
+                    results[name] = bench_scene(name, client, world, settings)
+            finally:
+                client.close()
         finally:
-            client.close()
-    finally:
-        log = server.stop()
+            log += server.stop()
+    report = "scenes" if list(by_robot) == ["panda"] else "scenes_" + "_".join(by_robot)
     text = tables(results, settings)
     print(text)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
     write_report(
-        report_dir, "scenes", {"settings": asdict(settings), "machine": machine, "server_args": list(server_args), "scenes": results},
+        report_dir, report, {"settings": asdict(settings), "machine": machine, "server_args": list(server_args), "scenes": results},
         f"# Scenes benchmark: the node on certified goals, judged by an independent oracle\n\n"
         f"`mace-ros bench scenes` on {machine}; {time.perf_counter() - started:.0f} s. `ik_server` ran as a subprocess "
         f"({' '.join(server_args) or 'default parameters'}) and every call is a round trip through rclpy. Goals were drawn "
         f"uniformly in each scene's region and certified by `bench.certify` (random-restart DLS on Pinocchio); "
-        f"every answer, the node's and the peers', is judged by `bench.oracle` (Pinocchio + Coal, official "
-        f"franka_description meshes and SRDF, zero padding, tolerance 1 mm). A false claim is a SUCCESS the oracle rejects.\n\n"
+        f"every answer, the node's and the peers', is judged by `bench.oracle` (Pinocchio + Coal on the arm's official "
+        f"meshes and SRDF, zero padding, tolerance 1 mm; arms: {', '.join(by_robot)}). A false claim is a SUCCESS the oracle rejects.\n\n"
         f"Node rows: compute_ik and sample_ik({settings.sample_n}) with a {settings.timeout_s:g} s timeout. compute_ik: success = "
         f"a valid answer within {settings.timeout_s:g} s of round trip, ttf = the round trip of a valid answer. sample_ik: "
         f"success = a valid answer among those returned, distinct = oracle-valid answers more than {DISTINCT} rad apart, per "

@@ -7,10 +7,21 @@ import sys
 from pathlib import Path
 
 
+def _robot_config(args: argparse.Namespace) -> str:
+    """The robot config to train for: `--robot-config`, or one written for `--urdf` (+ `--srdf`, chain)."""
+    if not args.urdf:
+        return args.robot_config
+    from mace_ros.world.description import robot_config_from_description
+
+    urdf = Path(args.urdf).resolve()
+    return str(robot_config_from_description(urdf.read_text(), Path(args.srdf).read_text() if args.srdf else "",
+                                             args.base_link, args.tip_link, args.group, base_dir=urdf.parent))
+
+
 def _gen_data(args: argparse.Namespace) -> int:
     from mace_ros.prior.dataset import generate
 
-    data = generate(args.n, seed=args.seed, workers=args.workers, robot_config=args.robot_config)
+    data = generate(args.n, seed=args.seed, workers=args.workers, robot_config=_robot_config(args))
     data.save(args.out)
     print(f"wrote {len(data.q)} configurations to {args.out} in {data.meta['seconds']} s")
     return 0
@@ -30,7 +41,7 @@ def _train_prior(args: argparse.Namespace) -> int:
         threads=args.threads,
         max_minutes=args.max_minutes,
         device=args.device,
-        robot_config=args.robot_config,
+        robot_config=_robot_config(args),
         condition=args.condition,
     )
     train(config, resume=args.resume)
@@ -184,9 +195,19 @@ def _call(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def _description_arguments(parser: argparse.ArgumentParser) -> None:
+    from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
+
+    parser.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
+    parser.add_argument("--urdf", default="", help="the robot's URDF instead of --robot-config (meshes by package:// or file://)")
+    parser.add_argument("--srdf", default="", help="its SRDF: the group's chain, disabled collision pairs, named poses")
+    parser.add_argument("--base-link", default="", help="the chain's base (default: the SRDF group's)")
+    parser.add_argument("--tip-link", default="", help="the chain's tip (default: the SRDF group's)")
+    parser.add_argument("--group", default="", help="the SRDF group (default: its first chain)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from mace_ros.paths import DEFAULT_PRIOR
-    from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
 
     parser = argparse.ArgumentParser(prog="mace-ros", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -195,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--n", type=int, default=5_000_000)
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    gen.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
+    _description_arguments(gen)
     gen.add_argument("--out", required=True, help="output .npz")
     gen.set_defaults(func=_gen_data)
 
@@ -210,7 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--threads", type=int, default=None)
     tr.add_argument("--max-minutes", type=float, default=None, help="stop (and save) after this wall time")
     tr.add_argument("--device", default="cpu")
-    tr.add_argument("--robot-config", default=str(DEFAULT_ROBOT_CONFIG))
+    _description_arguments(tr)
     tr.add_argument("--resume", action="store_true")
     tr.add_argument("--condition", choices=["position", "pose"], default="position",
                     help="condition on the tip position (the paper's prior) or the full pose")

@@ -59,7 +59,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     tip_train = tip_all[order[n_val:]]
     torch.manual_seed(config.seed)  # the initial weights too: a run is the same whatever ran before it
     model = AutoregressiveGMM(
-        torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0), tip_train.std(0), PriorConfig(condition=config.condition)
+        torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0), tip_train.std(0), PriorConfig(dof=spec.dof, condition=config.condition)
     ).to(device)
     rotation = torch.from_numpy(data.rotation) if config.condition == "pose" else None
     cond_all = model.condition(tip_all, rotation).cpu()

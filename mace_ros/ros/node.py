@@ -14,6 +14,7 @@ import math
 import os
 import sys
 import threading
+import time
 from typing import Any
 
 import rclpy
@@ -23,11 +24,12 @@ from moveit_msgs.srv import GetPositionIK
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
 from mace_ros.errors import InvalidInputError, MaceError
@@ -43,6 +45,11 @@ from mace_ros.service.ik_service import Answer
 from mace_ros.service.query import IKQuery, InvalidQueryError
 from mace_ros_interfaces.srv import GetPositionIKBatch, SampleIK
 
+DESCRIPTION_TOPIC = "/robot_description"
+# How long after the node's start to look for its publisher: discovery on loopback can wait for the
+# peer's next periodic announcement (Fast DDS: every 3 s) when the first ones came while this process was busy.
+DESCRIPTION_DISCOVERY_S = 3.5
+DESCRIPTION_WAIT_S = 10.0  # for its latched message once a publisher is seen
 OTHER_THREADS = 4  # the executor of everything but the IK services (see `main`)
 MAX_BATCH_GOALS = 4096  # goals in one compute_ik_batch call; more are refused (FAILURE), not queued
 BATCH_GOAL_ROWS = 8  # candidate rows per goal of a batch: sixteen goals share the solver's rows at once
@@ -52,7 +59,10 @@ SAMPLE_RAW_CHECKS = 16  # sample_ik's first draws followed unscreened: how many 
 class IKServerNode(Node):
     def __init__(self, node_name: str = "mace_ik_server", **kwargs):
         super().__init__(node_name, **kwargs)
+        self._started = time.monotonic()
         p = self._declare_parameters()
+        if not (p["robot_description"].strip() or p["robot_config"]):
+            p["robot_description"] = self._published_description()
         engine = launch_settings(p)
         settings = settings_from(p, p["base_link"])
         self.service = build_service(engine, settings.service, settings.collision_padding)
@@ -92,6 +102,29 @@ class IKServerNode(Node):
                     f"(like its default {default!r})"
                 ) from None
         return self._values()
+
+    def _published_description(self) -> str:
+        """robot_state_publisher's latched /robot_description, when something publishes it ("" else:
+        the shipped robot). Read once, before anything else of the node exists."""
+        found = self._started + DESCRIPTION_DISCOVERY_S
+        while not self.count_publishers(DESCRIPTION_TOPIC):
+            if time.monotonic() > found:
+                return ""
+            time.sleep(0.05)
+        received: list[str] = []
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        subscription = self.create_subscription(String, DESCRIPTION_TOPIC, lambda msg: received.append(msg.data), latched)
+        executor = SingleThreadedExecutor(context=self.context)
+        executor.add_node(self)
+        until = time.monotonic() + DESCRIPTION_WAIT_S
+        while not received and time.monotonic() < until:
+            executor.spin_once(timeout_sec=0.1)
+        executor.remove_node(self)
+        self.destroy_subscription(subscription)
+        if not received:
+            raise InvalidInputError(f"{DESCRIPTION_TOPIC} has a publisher but sent nothing in {DESCRIPTION_WAIT_S:.0f} s")
+        self.get_logger().info(f"robot from {DESCRIPTION_TOPIC} ({len(received[0])} characters)")
+        return received[0]
 
     def _values(self) -> dict[str, Any]:
         return {name: self.get_parameter(name).value for name in PARAMETERS}

@@ -24,6 +24,9 @@ MAX_SCENE_TUNE_S = 3600.0  # a ~/tune_scene goal's budget, at most
 # name: (default, why it cannot change while the node runs; "" = it can, and is applied at once)
 PARAMETERS: dict[str, tuple[Any, str]] = {
     "robot_config": ("", "the robot model, collision world and prior are built from it"),
+    "robot_description": ("", "the robot model, collision world and prior are built from it"),
+    "robot_description_semantic": ("", "the robot model, collision world and prior are built from it"),
+    "description_search_path": ([""], "meshes are resolved at launch"),
     "base_link": ("", "the kinematic chain is built for it"),
     "tip_link": ("", "the kinematic chain is built for it"),
     "group_name": ("", ""),
@@ -87,7 +90,10 @@ def launch_settings(p: dict[str, Any]) -> EngineParameters:
         if not ok:
             raise InvalidInputError(message)
     return EngineParameters(
-        robot_config=p["robot_config"], base_link=p["base_link"], tip_link=p["tip_link"], device=p["device"],
+        robot_config=p["robot_config"], robot_description=p["robot_description"],
+        robot_description_semantic=p["robot_description_semantic"],
+        description_search_path=tuple(entry for entry in p["description_search_path"] if entry.strip()),
+        base_link=p["base_link"], tip_link=p["tip_link"], group_name=p["group_name"], device=p["device"],
         prior_checkpoint=p["prior_checkpoint"], pose_prior_checkpoint=p["pose_prior_checkpoint"],
         prior_precision=p["prior_precision"], compiled_kernels=p["compiled_kernels"], solver_process=p["solver_process"],
         solver_cpus=p["solver_cpus"],

@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
-from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR, portable
+from mace_ros.errors import InvalidInputError
+from mace_ros.paths import MODELS_DIR, portable
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.service.ik_service import IKService, ServiceConfig
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, pin_threads, split_cpus
 from mace_ros.world.collision import CollisionWorld
+from mace_ros.world.description import robot_config_from_description
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
 
 
@@ -20,49 +23,65 @@ from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
 class EngineParameters:
     """What is read once at launch. Empty strings take the shipped robot's and priors' own values."""
 
-    robot_config: str = ""  # config/<robot>.yaml; "": the Panda
-    base_link: str = ""  # "": the robot config's
+    robot_config: str = ""  # config/<robot>.yaml; "": the Panda, unless a description is given
+    robot_description: str = ""  # URDF text (MoveIt's parameter); wins over robot_config
+    robot_description_semantic: str = ""  # SRDF text: the group's chain, disabled pairs, named poses
+    description_search_path: tuple[str, ...] = ()  # folders holding the packages `package://` URIs name
+    base_link: str = ""  # "": the robot config's (or the SRDF group's)
     tip_link: str = ""
+    group_name: str = ""  # the SRDF group whose chain is served ("": its first chain)
     device: str = "cpu"  # or cuda[:N]
-    prior_checkpoint: str = ""  # "": the shipped position prior
-    pose_prior_checkpoint: str = ""  # "": the shipped full-pose prior
+    prior_checkpoint: str = ""  # "": the shipped position prior of the robot (models/<robot>_prior.pt)
+    pose_prior_checkpoint: str = ""  # "": the shipped full-pose prior of the robot, if there is one
     prior_precision: str = "auto"
     compiled_kernels: bool = True  # numba kernels for refinement and sampling on the CPU
     solver_process: bool = True  # solve in a process of its own (its own interpreter lock and core)
     solver_cpus: str = "auto"  # see `split_cpus`
 
-    @property
     def robot_path(self) -> str:
+        """The robot config to load: the given one, or one written for the given description."""
+        if self.robot_description.strip():
+            return str(robot_config_from_description(self.robot_description, self.robot_description_semantic, self.base_link,
+                                                     self.tip_link, self.group_name, self.description_search_path))
         return self.robot_config or str(DEFAULT_ROBOT_CONFIG)
 
-    @property
-    def prior_path(self) -> str:
-        return str(self.prior_checkpoint or DEFAULT_PRIOR)
+    def prior_path(self, robot_name: str) -> str:
+        return self.prior_checkpoint or str(MODELS_DIR / f"{robot_name}_prior.pt")
 
-    @property
-    def pose_prior_path(self) -> str:
-        return str(self.pose_prior_checkpoint or DEFAULT_POSE_PRIOR)
+    def pose_prior_path(self, robot_name: str) -> str | None:
+        """The pose prior, or None when none is given and none ships for this robot (full-pose
+        requests are then drawn from the position prior)."""
+        if self.pose_prior_checkpoint:
+            return self.pose_prior_checkpoint
+        shipped = MODELS_DIR / f"{robot_name}_pose_prior.pt"
+        return str(shipped) if shipped.is_file() else None
 
     def describe(self, robot: RobotModel) -> str:
         """One line for the log: what serves."""
-        return (f"{robot.spec.name} {robot.spec.base_link}->{robot.spec.tip_link}, prior {portable(self.prior_path)}, "
-                f"pose prior {portable(self.pose_prior_path)}, device {self.device}")
+        name, pose = robot.spec.name, self.pose_prior_path(robot.spec.name)
+        return (f"{name} {robot.spec.base_link}->{robot.spec.tip_link}, prior {portable(self.prior_path(name))}, "
+                f"pose prior {portable(pose) if pose else 'none'}, device {self.device}")
 
 
 def build_service(engine: EngineParameters, config: ServiceConfig, padding: float) -> IKService:
     """The service and everything it serves with. With `solver_process`, the solver runs in a child
     process (by default on a core of its own) and this process's threads keep the other cores."""
-    robot = RobotModel.from_config(engine.robot_path, device=engine.device, base_link=engine.base_link or None,
+    robot_path = engine.robot_path()
+    robot = RobotModel.from_config(robot_path, device=engine.device, base_link=engine.base_link or None,
                                    tip_link=engine.tip_link or None)
+    prior_path, pose_prior_path = engine.prior_path(robot.spec.name), engine.pose_prior_path(robot.spec.name)
+    if not Path(prior_path).is_file():
+        raise InvalidInputError(f"no prior for {robot.spec.name}: {prior_path} does not exist; train one (docs/training.md) "
+                                f"and give it as prior_checkpoint")
     priors = [load_prior(path, robot.spec, device=engine.device).set_precision(engine.prior_precision).set_compiled(engine.compiled_kernels)
-              for path in (engine.prior_path, engine.pose_prior_path)]
+              if path else None for path in (prior_path, pose_prior_path)]
     world = CollisionWorld(robot, padding=padding)
     solver = None
     if engine.solver_process:
         solver_cpus, node_cpus = split_cpus(engine.solver_cpus, os.sched_getaffinity(0))
         # One torch thread in the child: its ops are small, and idle OpenMP threads spin on the core it needs.
         solver = SolverProcess(EngineSpec(
-            engine.robot_path, robot.spec.base_link, robot.spec.tip_link, engine.device, engine.prior_path, engine.pose_prior_path,
+            robot_path, robot.spec.base_link, robot.spec.tip_link, engine.device, prior_path, pose_prior_path,
             engine.prior_precision, padding, config.solve, torch_threads=1, cpus=solver_cpus,
         ))
         if node_cpus:

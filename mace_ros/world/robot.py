@@ -171,6 +171,7 @@ class RobotSpec:
             "joint_names": list(self.joint_names),
             "lower": list(self.lower),
             "upper": list(self.upper),
+            "description_sha256": hashlib.sha256(self.urdf_path.read_bytes()).hexdigest(),  # recorded, not compared
         }
 
 
