@@ -63,7 +63,11 @@ def ur5() -> OracleRobot:
     return example_robot("ur_description", "ur5_robot.urdf", "ur5.srdf", joints, "base_link", "tool0")
 
 
-ROBOTS = {"panda": panda, "ur5": ur5}  # the arms benchmark scenes may name (`robot:` in a scene file)
+def xarm7() -> OracleRobot:
+    return example_robot("xarm_description", "xarm7.urdf", "xarm7.srdf", tuple(f"joint{i}" for i in range(1, 8)), "link_base", "link_eef")
+
+
+ROBOTS = {"panda": panda, "ur5": ur5, "xarm7": xarm7}  # the arms benchmark scenes may name (`robot:` in a scene file)
 
 
 def arm_config(js, joints: Sequence[str] = ARM_JOINTS) -> np.ndarray:
