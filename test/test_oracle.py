@@ -96,3 +96,11 @@ def test_every_scene_loads_with_enough_certified_goals_in_its_regions():
     levels = [np.all((goals >= np.array(lo) - 1e-4) & (goals <= np.array(hi) + 1e-4), axis=1).sum() for lo, hi in shelf.regions]
     assert len(levels) == 3 and min(levels) >= 5
     assert set(HARD_SCENES) <= set(SCENE_NAMES)
+
+
+@pytest.mark.parametrize("name", ["ur5_free", "ur5_shelf"])
+def test_the_second_arms_witnesses_are_valid_for_its_oracle(name):
+    scene = load_scene(name)
+    oracle = scene.oracle()
+    assert oracle.robot.tip_frame == "tool0" and len(oracle.lower) == 6
+    assert all(oracle.valid_one(w, g, tol=1e-4) for w, g in zip(scene.witnesses.double().numpy(), scene.targets.double().numpy()))

@@ -78,9 +78,20 @@ def urdf_with_absolute_meshes(urdf_path: Path) -> Path:
 
 
 def checked_pairs(urdf_path: Path, srdf_path: Path | None) -> tuple[tuple[str, str], ...]:
-    """Every pair of links with collision geometry, less the SRDF's `disable_collisions` (MoveIt's rule)."""
-    links = [link.get("name") for link in ET.parse(urdf_path).getroot().iter("link") if link.find("collision") is not None]
-    disabled: set[frozenset[str]] = set()
+    """Every pair of links with collision geometry, less the SRDF's `disable_collisions` (MoveIt's rule)
+    and less pairs held rigidly together by fixed joints, which no configuration can part (MoveIt's
+    setup assistant disables those as "Adjacent"; an SRDF that forgot one would make every answer collide)."""
+    root = ET.parse(urdf_path).getroot()
+    links = [link.get("name") for link in root.findall("link") if link.find("collision") is not None]
+    parent = {j.find("child").get("link"): (j.find("parent").get("link"), j.get("type")) for j in root.findall("joint")}
+
+    def body(link: str) -> str:
+        """The link that carries `link` rigidly: up through fixed joints."""
+        while link in parent and parent[link][1] == "fixed":
+            link = parent[link][0]
+        return link
+
+    disabled: set[frozenset[str]] = {frozenset((a, b)) for i, a in enumerate(links) for b in links[i + 1:] if body(a) == body(b)}
     if srdf_path is not None:
         for entry in ET.parse(srdf_path).getroot().iter("disable_collisions"):
             disabled.add(frozenset((entry.get("link1"), entry.get("link2"))))
