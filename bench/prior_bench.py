@@ -1,5 +1,8 @@
 """Quality and speed of an IK prior on held-out targets (position targets, and full-pose ones for a pose prior).
 
+The robot is the one the checkpoint was trained for (`config/<robot>.yaml`). Its tip-error targets
+are the Panda's scaled by the arm's reach (the UR5's 0.96 m against the Panda's 0.86 m: 1.12x).
+
 Held-out targets are tip positions (for a pose prior, tip poses) of random self-collision-free
 configurations drawn with a seed the training data never used. Orientation errors are scipy's
 rotation distance, not the pipeline's log map. A pose prior's best of 256 is the sample nearest in
@@ -17,25 +20,32 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from bench import median_ms, write_report
-from mace_ros.paths import DEFAULT_PRIOR, portable
-from mace_ros.prior.checkpoint import load_prior
+from mace_ros.paths import DEFAULT_PRIOR, config_path, portable
+from mace_ros.prior.checkpoint import load_prior, read_checkpoint
 from mace_ros.prior.dataset import generate
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.ik.refine import RefineOptions
-from mace_ros.world.robot import RobotModel
+from mace_ros.world.robot import RobotModel, RobotSpec
+
+PANDA_REACH = 0.86  # m: the sphere config/panda.yaml bounds its tip by; tip-error targets scale with an arm's reach
+
+
+def _scaled(r: dict, metres: float) -> float:
+    return metres * r.get("reach_scale", 1.0)
+
 
 TARGETS = {
-    "single-sample median tip error": ("<= 4 cm", lambda r: r["single_median_error_m"] <= 0.04),
-    "best-of-256 median tip error": ("<= 5 mm", lambda r: r["best256_median_error_m"] <= 0.005),
+    "single-sample median tip error": ("<= 4 cm x reach", lambda r: r["single_median_error_m"] <= _scaled(r, 0.04)),
+    "best-of-256 median tip error": ("<= 5 mm x reach", lambda r: r["best256_median_error_m"] <= _scaled(r, 0.005)),
     "samples free of self-collision": (">= 97 %", lambda r: r["self_collision_free"] >= 0.97),
     "samples within official limits": ("100 %", lambda r: r["within_limits"] == 1.0),
     "sample 1,024 configurations": ("<= 15 ms", lambda r: r["sample_1024_ms"] <= 15),
     "Adam step on log_prob of 64": ("<= 5 ms", lambda r: r["adam_step_64_ms"] <= 5),
 }
 POSE_TARGETS = {
-    "single-sample median tip error": ("<= 2 cm", lambda r: r["single_median_error_m"] <= 0.02),
+    "single-sample median tip error": ("<= 2 cm x reach", lambda r: r["single_median_error_m"] <= _scaled(r, 0.02)),
     "single-sample median orientation error": ("<= 10°", lambda r: r["single_median_rotation_rad"] <= math.radians(10)),
-    "best-of-256 median tip error": ("<= 3 mm", lambda r: r["best256_median_error_m"] <= 0.003),
+    "best-of-256 median tip error": ("<= 3 mm x reach", lambda r: r["best256_median_error_m"] <= _scaled(r, 0.003)),
     "best-of-256 median orientation error": ("<= 1°", lambda r: r["best256_median_rotation_rad"] <= math.radians(1)),
     **{k: v for k, v in TARGETS.items() if not k.endswith("tip error")},
 }
@@ -48,12 +58,18 @@ def _rotation_distance(rotation: torch.Tensor, target: torch.Tensor) -> torch.Te
     return torch.from_numpy((a * b.inv()).magnitude()).float()
 
 
+def robot_config_of(checkpoint: str | os.PathLike) -> str:
+    """The shipped robot config of the arm the checkpoint was trained for."""
+    return str(config_path(f"{read_checkpoint(checkpoint)['robot']['robot']}.yaml"))
+
+
 def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000, seed: int = 987_654, threads: int = 2) -> dict:
     torch.set_num_threads(threads)
-    robot = RobotModel.from_config()
+    robot_config = robot_config_of(checkpoint)
+    robot = RobotModel.from_config(robot_config)
     prior = load_prior(checkpoint, robot.spec)
     pose = prior.config.condition == "pose"
-    held_out = generate(n_targets, seed=seed, progress=False)
+    held_out = generate(n_targets, seed=seed, progress=False, robot_config=robot_config)
     positions, rotations = torch.from_numpy(held_out.tip), torch.from_numpy(held_out.rotation)
     targets = prior.condition(positions, rotations)  # the positions themselves for a position prior
     gen = torch.Generator().manual_seed(seed)
@@ -115,6 +131,8 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
             timings[f"best256_median_error_m_{precision}_200"] = err.min(dim=1).values.median().item()
     return {
         "checkpoint": portable(checkpoint),
+        "robot": robot.spec.name,
+        "reach_scale": robot.spec.reach_radius / PANDA_REACH,
         "condition": prior.config.condition,
         "n_targets": n_targets,
         "single_median_error_m": single_err.median().item(),
@@ -158,10 +176,12 @@ def run(checkpoint: str | os.PathLike = DEFAULT_PRIOR, report_dir: str | os.Path
     text = table(result)
     print(text)
     pose = result["condition"] == "pose"
+    name = ("pose_prior" if pose else "prior") if result["robot"] == "panda" else f"{result['robot']}_{'pose_prior' if pose else 'prior'}"
     write_report(
-        report_dir, "pose_prior" if pose else "prior", result,
+        report_dir, name, result,
         f"# {'Pose prior' if pose else 'Prior'} benchmark\n\n`mace-ros bench prior --prior {portable(checkpoint)}` on {result['machine']}, "
-        f"{result['threads']} threads, {n_targets} held-out {'poses' if pose else 'targets'}.\n\n{text}\n\n{_spread(result)} Quality rows use float32; "
+        f"{result['threads']} threads, {n_targets} held-out {'poses' if pose else 'targets'} of the {result['robot']} "
+        f"(tip-error targets x {result['reach_scale']:.2f}, its reach over the Panda's).\n\n{text}\n\n{_spread(result)} Quality rows use float32; "
         f"with bfloat16 hidden layers the best-of-256 median error on the first 200 targets is "
         f"{result['best256_median_error_m_bfloat16_200'] * 1000:.2f} mm (float32: {result['best256_median_error_m_float32_200'] * 1000:.2f} mm). "
         f"'met' uses the faster precision.\n"
@@ -191,20 +211,21 @@ def write_model_card(checkpoint: str | os.PathLike, result: dict, command: str) 
     fed = ("the target pose of `{tip}` (in `{base}`: position and the 6-D rotation representation, the first two "
            "columns of the rotation matrix)" if pose else "the target position of `{tip}` (in\n`{base}`)").format(
         tip=payload["robot"]["tip_link"], base=payload["robot"]["base_link"])
-    card = f"""# Panda IK {'pose ' if pose else ''}prior — model card
+    robot = RobotSpec.from_yaml(robot_config_of(checkpoint))
+    card = f"""# {robot.name} IK {'pose ' if pose else ''}prior — model card
 
-The autoregressive IK prior of MACE (Krupnik et al., CoRL 2023, appendix B): joint *i* of the Panda
+The autoregressive IK prior of MACE (Krupnik et al., CoRL 2023, appendix B): joint *i* of the {robot.name}
 from a 2-component 1-D Gaussian mixture, truncated to the official limits, whose parameters come from
 a 5 x 200 LeakyReLU net fed {fed} and joints 1..i-1. {sum(v.numel() for v in load_prior(checkpoint).parameters()):,} parameters.
 
 ## How it was made
 ```bash
-mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers']} --out {config['data']}
+mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers']} --robot-config {config['robot_config']} --out {config['data']}
 {command}
 ```
 - data: {data['n']:,} uniform random configurations within the official limits, free of self-collision
-  in PyBullet on the description of the day (`{data['urdf']}`, {len(data['self_collision_pairs'])} checked pairs, fingers
-  open); generated in {data['seconds']:.0f} s
+  in PyBullet on the description of the day (`{data['urdf']}`, {len(data['self_collision_pairs'])} checked pairs, joints
+  off the chain at {data['fixed_joints'] or 'none'}); generated in {data['seconds']:.0f} s
   on {data['workers']} workers; {training['n_train']:,} train / {training['n_val']:,} validation.
 - training: Adam, lr {config['lr']} with warm-up and cosine decay over {config['epochs']} epochs, batch
   {config['batch_size']}, seed {config['seed']}, {training['epochs_done']} epochs done in
@@ -218,8 +239,8 @@ mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers
 {table(result)}
 
 {_spread(result)} Machine: {result['machine']}, {result['threads']} threads.
-The self-collision share above is measured on the robot description in use now (`config/panda.yaml`:
-franka_description's meshes and SRDF pairs) by the exact check, FCL on the triangles.
+The self-collision share above is measured on the robot description in use now (`{portable(robot_config_of(checkpoint))}`:
+the official meshes and SRDF pairs, {len(robot.self_collision_pairs)} checked) by the exact check, FCL on the triangles.
 """
     path = Path(str(checkpoint).removesuffix(".pt") + ".md")
     path.write_text(card)
