@@ -32,7 +32,7 @@ import pinocchio as pin
 import torch
 
 from bench import write_report
-from bench.oracle import ARM_JOINTS, Oracle, arm_config
+from bench.oracle import Oracle, arm_config
 from bench.peers import ANGLE_TOLERANCE, DISTINCT, TOLERANCE, PeerRun, PoseDLSPeer, PosePyBulletPeer, count_distinct
 from bench.scenes import Scene, load_scene, region_contains
 
@@ -62,7 +62,7 @@ def pose_path(scene: str, data_dir: str | os.PathLike = DATA_DIR) -> Path:
 
 
 def tip_xyzquat(oracle: Oracle, q: Sequence[float]) -> np.ndarray:
-    """(7,): panda_hand's position and unit quaternion (x, y, z, w), w >= 0, by Pinocchio."""
+    """(7,): the tip's position and unit quaternion (x, y, z, w), w >= 0, by Pinocchio."""
     xyzquat = np.asarray(pin.SE3ToXYZQUAT(pin.SE3(oracle.tip_pose(q)))).copy()
     xyzquat[3:] /= np.linalg.norm(xyzquat[3:])
     return xyzquat if xyzquat[6] >= 0 else np.concatenate([xyzquat[:3], -xyzquat[3:]])
@@ -71,7 +71,7 @@ def tip_xyzquat(oracle: Oracle, q: Sequence[float]) -> np.ndarray:
 def certify_pose_goals(scene: Scene, n: int = 30, seed: int = 0, batch: int = 20_000, max_draws: int = 5_000_000,
                        log=print) -> PoseGoals:
     """Rejection sampling in the joint limits: tip in region i mod #regions for goal i, oracle-collision-free."""
-    oracle = Oracle(scene.obstacles)
+    oracle = scene.oracle()
     rng = np.random.default_rng(seed)
     regions = len(scene.regions)
     wanted = [len(range(r, n, regions)) for r in range(regions)]
@@ -79,7 +79,7 @@ def certify_pose_goals(scene: Scene, n: int = 30, seed: int = 0, batch: int = 20
     drawn = in_region = 0
     started = time.perf_counter()
     while any(len(f) < w for f, w in zip(found, wanted)) and drawn < max_draws:
-        q = rng.uniform(oracle.lower, oracle.upper, size=(batch, len(ARM_JOINTS)))
+        q = rng.uniform(oracle.lower, oracle.upper, size=(batch, len(oracle.lower)))
         tips = oracle.fk(q)
         drawn += batch
         for r, (lo, hi) in enumerate(scene.regions):
@@ -94,7 +94,7 @@ def certify_pose_goals(scene: Scene, n: int = 30, seed: int = 0, batch: int = 20
         log(f"  {scene.name}: {sum(map(len, found))}/{n} after {drawn} draws ({in_region} in a region), "
             f"{time.perf_counter() - started:.0f} s")
     order = [found[i % regions][i // regions] for i in range(n) if i // regions < len(found[i % regions])]
-    witnesses = np.array(order).reshape(-1, len(ARM_JOINTS))
+    witnesses = np.array(order).reshape(-1, len(oracle.lower))
     poses = np.array([tip_xyzquat(oracle, w) for w in witnesses]).reshape(-1, 7)
     for w, p in zip(witnesses, poses):  # the stored goal is the witness's own pose: it must pass the judge
         assert oracle.valid_pose_one(w, p[:3], p[3:], tol=1e-9, angle_tol=1e-9), (scene.name, w)
@@ -196,7 +196,8 @@ def bench_scene(name: str, settings: PoseBenchSettings, world, client=None, data
     scene = load_scene(name)
     goals = load_goals(name, data_dir)
     n = len(goals) if settings.goals is None else min(settings.goals, len(goals))
-    oracle = Oracle(scene.obstacles)
+    oracle = scene.oracle()
+    joints = oracle.robot.arm_joints
     scene.install(world)
     methods = ["peer 6-D DLS", "peer PyBullet"]
     if client is not None:
@@ -220,13 +221,13 @@ def bench_scene(name: str, settings: PoseBenchSettings, world, client=None, data
                 r = client.compute_ik(position.tolist(), timeout=budget, orientation=quat)
                 rt = time.perf_counter() - start
                 claimed = r.error_code.val == SUCCESS
-                valid = claimed and judge(oracle, arm_config(r.solution.joint_state), position, orientation)
+                valid = claimed and judge(oracle, arm_config(r.solution.joint_state, joints), position, orientation)
                 tallies["node compute_ik"].add(valid and rt <= budget, rt, None, int(claimed), int(claimed and not valid),
                                                _why(valid, rt, budget, r.error_code))
                 start = time.perf_counter()
                 r = client.sample_ik(position.tolist(), num_solutions=settings.sample_n, timeout=budget, orientation=quat)
                 rt = time.perf_counter() - start
-                configs = [arm_config(js) for js in r.solutions] if r.error_code.val == SUCCESS else []
+                configs = [arm_config(js, joints) for js in r.solutions] if r.error_code.val == SUCCESS else []
                 ok = [q for q in configs if judge(oracle, q, position, orientation)]
                 # Answers arrive together; those of a call over its budget are not answers within it.
                 n_distinct = count_distinct(ok) if rt <= budget else 0
@@ -292,33 +293,40 @@ def tables(results: dict, settings: PoseBenchSettings) -> str:
 def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBenchSettings = PoseBenchSettings(),
         scenes: Sequence[str] = POSE_SCENES, server_args: Sequence[str] = (), data_dir: str | os.PathLike = DATA_DIR,
         log=print) -> dict:
+    from mace_ros.paths import config_path
     from mace_ros.world.collision import CollisionWorld
     from mace_ros.world.robot import RobotModel
 
     torch.set_num_threads(1)  # the node has its own threads; the peers run one at a time here
-    world = CollisionWorld(RobotModel.from_config(), padding=0.0)
     started = time.perf_counter()
     results, server_log = {}, ""
-    try:
-        if settings.node:
-            from bench.server import ServerProcess
-            from mace_ros.ros.client import IKClient
+    by_robot: dict[str, list[str]] = {}
+    for name in scenes:
+        by_robot.setdefault(load_scene(name).robot, []).append(name)
+    for robot_name, names in by_robot.items():  # one node per arm, started for it
+        robot_config = str(config_path(f"{robot_name}.yaml"))
+        world = CollisionWorld(RobotModel.from_config(robot_config), padding=0.0)
+        try:
+            if settings.node:
+                from bench.server import ServerProcess
+                from mace_ros.ros.client import IKClient
 
-            server = ServerProcess(tuple(server_args))
-            try:
-                client = IKClient(timeout=120)
+                ros_args = list(server_args) if "--ros-args" in server_args else ["--ros-args", *server_args]
+                server = ServerProcess([*ros_args, "-p", f"robot_config:={robot_config}"])
                 try:
-                    for name in scenes:
-                        results[name] = bench_scene(name, settings, world, client, data_dir, log)
+                    client = IKClient(timeout=120)
+                    try:
+                        for name in names:
+                            results[name] = bench_scene(name, settings, world, client, data_dir, log)
+                    finally:
+                        client.close()
                 finally:
-                    client.close()
-            finally:
-                server_log = server.stop()
-        else:
-            for name in scenes:
-                results[name] = bench_scene(name, settings, world, None, data_dir, log)
-    finally:
-        world.close()
+                    server_log += server.stop()
+            else:
+                for name in names:
+                    results[name] = bench_scene(name, settings, world, None, data_dir, log)
+        finally:
+            world.close()
     text = tables(results, settings)
     log(text)
     if report_dir is None:
@@ -330,14 +338,14 @@ def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBe
                  f"sample_ik({settings.sample_n}): the answers of a call within {settings.timeout_s:g} s, success = one of "
                  f"them verified, its time = the round trip. " if settings.node else "Peers only (`--no-node`). ")
     write_report(
-        report_dir, "pose",
+        report_dir, "pose" if list(by_robot) == ["panda"] else "pose_" + "_".join(by_robot),
         {"settings": asdict(settings), "machine": machine, "server_args": list(server_args), "scenes": results,
          "tolerances": {"position_m": TOLERANCE, "orientation_rad": ANGLE_TOLERANCE, "distinct_rad": DISTINCT}},
         f"# Full-pose benchmark: 1 mm and 0.01 rad on independently certified goals\n\n"
         f"`mace-ros bench pose` on {machine}; {time.perf_counter() - started:.0f} s. Goals from `mace-ros scene-targets --pose`: "
-        f"configurations drawn uniformly in the official limits, kept when the oracle (Pinocchio + Coal, official "
-        f"franka_description meshes and SRDF, zero padding) finds them collision-free with panda_hand in the scene's goal "
-        f"region; the goal is that configuration's panda_hand pose in panda_link0, the configuration its witness "
+        f"configurations drawn uniformly in the official limits, kept when the oracle (Pinocchio + Coal, the arm's official "
+        f"meshes and SRDF, zero padding; arms: {', '.join(by_robot)}) finds them collision-free with the tip in the scene's goal "
+        f"region; the goal is that configuration's tip pose in the base frame, the configuration its witness "
         f"(`bench/data/pose_<scene>.npz`; drawn = configurations drawn, in region = those with the tip in a region, "
         f"checked for collisions, of which the colliding ones were dropped).\n\n"
         f"Every answer is judged here: official limits, position error <= {TOLERANCE * 1e3:g} mm and orientation error "

@@ -75,3 +75,11 @@ def test_peers_on_two_goals(tmp_path):
         assert row["goals"] == 2 and row["false_claims"] == 0
     assert methods["peer 6-D DLS"]["success_0.1s"] > 0  # batched 6-D DLS solves these in free space around a table
     assert (tmp_path / "pose.md").is_file() and (tmp_path / "pose.json").is_file()
+
+
+@pytest.mark.parametrize("name", ["ur5_free", "ur5_table", "ur5_shelf"])
+def test_the_second_arms_stored_goals_pass_its_judge(name):
+    oracle = load_scene(name).oracle()
+    goals = pose_bench.load_goals(name)
+    assert len(goals) == 30 and goals.witnesses.shape == (30, 6)
+    assert all(pose_bench.judge(oracle, q, p, o) for q, p, o in zip(goals.witnesses, goals.positions, goals.orientations))
