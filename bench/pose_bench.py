@@ -34,7 +34,7 @@ import torch
 from bench import write_report
 from bench.oracle import Oracle, arm_config
 from bench.peers import ANGLE_TOLERANCE, DISTINCT, TOLERANCE, PeerRun, PoseDLSPeer, PosePyBulletPeer, count_distinct
-from bench.scenes import Scene, load_scene, region_contains
+from bench.scenes import Scene, arm_world, by_robot, load_scene, region_contains
 
 SUCCESS = 1  # moveit_msgs/MoveItErrorCodes.SUCCESS
 _DLS = inspect.signature(PoseDLSPeer).parameters  # the peer's defaults, for the report
@@ -293,26 +293,18 @@ def tables(results: dict, settings: PoseBenchSettings) -> str:
 def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBenchSettings = PoseBenchSettings(),
         scenes: Sequence[str] = POSE_SCENES, server_args: Sequence[str] = (), data_dir: str | os.PathLike = DATA_DIR,
         log=print) -> dict:
-    from mace_ros.paths import config_path
-    from mace_ros.world.collision import CollisionWorld
-    from mace_ros.world.robot import RobotModel
-
     torch.set_num_threads(1)  # the node has its own threads; the peers run one at a time here
     started = time.perf_counter()
     results, server_log = {}, ""
-    by_robot: dict[str, list[str]] = {}
-    for name in scenes:
-        by_robot.setdefault(load_scene(name).robot, []).append(name)
-    for robot_name, names in by_robot.items():  # one node per arm, started for it
-        robot_config = str(config_path(f"{robot_name}.yaml"))
-        world = CollisionWorld(RobotModel.from_config(robot_config), padding=0.0)
+    arms = by_robot(scenes)
+    for robot_name, names in arms.items():  # one node per arm, started for it
+        world = arm_world(robot_name)
         try:
             if settings.node:
-                from bench.server import ServerProcess
+                from bench.server import ServerProcess, arm_args
                 from mace_ros.ros.client import IKClient
 
-                ros_args = list(server_args) if "--ros-args" in server_args else ["--ros-args", *server_args]
-                server = ServerProcess([*ros_args, "-p", f"robot_config:={robot_config}"])
+                server = ServerProcess(arm_args(robot_name, server_args))
                 try:
                     client = IKClient(timeout=120)
                     try:
@@ -338,13 +330,13 @@ def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBe
                  f"sample_ik({settings.sample_n}): the answers of a call within {settings.timeout_s:g} s, success = one of "
                  f"them verified, its time = the round trip. " if settings.node else "Peers only (`--no-node`). ")
     write_report(
-        report_dir, "pose" if list(by_robot) == ["panda"] else "pose_" + "_".join(by_robot),
+        report_dir, "pose" if list(arms) == ["panda"] else "pose_" + "_".join(arms),
         {"settings": asdict(settings), "machine": machine, "server_args": list(server_args), "scenes": results,
          "tolerances": {"position_m": TOLERANCE, "orientation_rad": ANGLE_TOLERANCE, "distinct_rad": DISTINCT}},
         f"# Full-pose benchmark: 1 mm and 0.01 rad on independently certified goals\n\n"
         f"`mace-ros bench pose` on {machine}; {time.perf_counter() - started:.0f} s. Goals from `mace-ros scene-targets --pose`: "
         f"configurations drawn uniformly in the official limits, kept when the oracle (Pinocchio + Coal, the arm's official "
-        f"meshes and SRDF, zero padding; arms: {', '.join(by_robot)}) finds them collision-free with the tip in the scene's goal "
+        f"meshes and SRDF, zero padding; arms: {', '.join(arms)}) finds them collision-free with the tip in the scene's goal "
         f"region; the goal is that configuration's tip pose in the base frame, the configuration its witness "
         f"(`bench/data/pose_<scene>.npz`; drawn = configurations drawn, in region = those with the tip in a region, "
         f"checked for collisions, of which the colliding ones were dropped).\n\n"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +22,9 @@ import yaml
 from bench.certify import CertifyConfig, certify
 from bench.oracle import ROBOTS, Oracle
 from mace_ros.errors import InvalidInputError
+from mace_ros.paths import config_path
 from mace_ros.world.collision import AddObject, CollisionWorld, RemoveObject
+from mace_ros.world.robot import RobotModel
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 
 SCENES_DIR = Path(__file__).resolve().parent / "scenes"
@@ -51,6 +54,19 @@ class Scene:
     def install(self, world: CollisionWorld) -> int:
         """Replace the world's obstacles with this scene's, in one atomic edit."""
         return world.apply([RemoveObject(i) for i in world.obstacles()] + [AddObject(o) for o in self.obstacles])
+
+
+def by_robot(names: Sequence[str]) -> dict[str, list[str]]:
+    """Scene names grouped by the arm they were certified for, in order: a bench starts one node per arm."""
+    groups: dict[str, list[str]] = {}
+    for name in names:
+        groups.setdefault(load_scene(name).robot, []).append(name)
+    return groups
+
+
+def arm_world(robot_name: str) -> CollisionWorld:
+    """The node's own model of the arm (for the peers, which share the node's exact check), zero padding."""
+    return CollisionWorld(RobotModel.from_config(config_path(f"{robot_name}.yaml")), padding=0.0)
 
 
 def scene_path(name_or_path: str | os.PathLike) -> Path:

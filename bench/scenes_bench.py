@@ -23,12 +23,10 @@ import torch
 from bench import write_report
 from bench.oracle import Oracle, arm_config
 from bench.peers import DISTINCT, DLSPeer, PeerRun, PyBulletPeer, count_distinct
-from bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene
-from bench.server import POSITION_ONLY, ServerProcess
-from mace_ros.paths import config_path
+from bench.scenes import HARD_SCENES, SCENE_NAMES, arm_world, by_robot, load_scene
+from bench.server import POSITION_ONLY, ServerProcess, arm_args
 from mace_ros.ros.client import IKClient, scene_objects
 from mace_ros.world.collision import CollisionWorld
-from mace_ros.world.robot import RobotModel
 
 SUCCESS = 1  # moveit_msgs/MoveItErrorCodes.SUCCESS
 
@@ -226,14 +224,10 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ScenesBenchSe
     torch.set_num_threads(1)  # the node has its own threads; the peers run one at a time here
     started = time.perf_counter()
     results, log = {}, ""
-    by_robot: dict[str, list[str]] = {}
-    for name in scenes:
-        by_robot.setdefault(load_scene(name).robot, []).append(name)
-    for robot_name, names in by_robot.items():  # one node per arm, started for it
-        robot_config = str(config_path(f"{robot_name}.yaml"))
-        world = CollisionWorld(RobotModel.from_config(robot_config), padding=0.0)
-        ros_args = list(server_args) if "--ros-args" in server_args else ["--ros-args", *server_args]
-        server = ServerProcess([*ros_args, "-p", f"robot_config:={robot_config}"])
+    arms = by_robot(scenes)
+    for robot_name, names in arms.items():  # one node per arm, started for it
+        world = arm_world(robot_name)
+        server = ServerProcess(arm_args(robot_name, server_args))
         try:
             client = IKClient(timeout=120)
             try:
@@ -243,7 +237,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ScenesBenchSe
                 client.close()
         finally:
             log += server.stop()
-    report = "scenes" if list(by_robot) == ["panda"] else "scenes_" + "_".join(by_robot)
+    report = "scenes" if list(arms) == ["panda"] else "scenes_" + "_".join(arms)
     text = tables(results, settings)
     print(text)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"
@@ -254,7 +248,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ScenesBenchSe
         f"({' '.join(server_args) or 'default parameters'}) and every call is a round trip through rclpy. Goals were drawn "
         f"uniformly in each scene's region and certified by `bench.certify` (random-restart DLS on Pinocchio); "
         f"every answer, the node's and the peers', is judged by `bench.oracle` (Pinocchio + Coal on the arm's official "
-        f"meshes and SRDF, zero padding, tolerance 1 mm; arms: {', '.join(by_robot)}). A false claim is a SUCCESS the oracle rejects.\n\n"
+        f"meshes and SRDF, zero padding, tolerance 1 mm; arms: {', '.join(arms)}). A false claim is a SUCCESS the oracle rejects.\n\n"
         f"Node rows: compute_ik and sample_ik({settings.sample_n}) with a {settings.timeout_s:g} s timeout. compute_ik: success = "
         f"a valid answer within {settings.timeout_s:g} s of round trip, ttf = the round trip of a valid answer. sample_ik: "
         f"success = a valid answer among those returned, distinct = oracle-valid answers more than {DISTINCT} rad apart, per "

@@ -11,11 +11,17 @@ import sys
 import tempfile
 from collections.abc import Iterator, Sequence
 
-from mace_ros.paths import executable
+from mace_ros.paths import config_path, executable
 from mace_ros.ros.client import IKClient
 
 # Node arguments for clients that ask compute_ik for positions (the paper's mode; KDL's parameter name).
 POSITION_ONLY = ("--ros-args", "-p", "position_only_ik:=true")
+
+
+def arm_args(robot_name: str, server_args: Sequence[str] = ()) -> list[str]:
+    """Node arguments for serving `robot_name` (its shipped config), after `server_args`."""
+    ros_args = list(server_args) if "--ros-args" in server_args else ["--ros-args", *server_args]
+    return [*ros_args, "-p", f"robot_config:={config_path(f'{robot_name}.yaml')}"]
 
 
 class ServerProcess:
