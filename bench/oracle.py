@@ -233,6 +233,14 @@ class Oracle:
         jac = pin.computeFrameJacobian(self.model, self.data, full, self.tip, pin.LOCAL_WORLD_ALIGNED)[:3, self._arm_idx]
         return tip, self.data.oMf[self.base].rotation.T @ jac
 
+    def pose_jacobian(self, q: Sequence[float]) -> tuple[pin.SE3, np.ndarray]:
+        """(the tip's pose in the base frame, d tip twist / d arm joints (6, dof) in the tip's own frame)."""
+        full = self._full(q)
+        pin.framesForwardKinematics(self.model, self.data, full)
+        tip = self.data.oMf[self.base].inverse() * self.data.oMf[self.tip]
+        jac = pin.computeFrameJacobian(self.model, self.data, full, self.tip, pin.LOCAL)[:, self._arm_idx]
+        return tip, jac
+
     def within_limits(self, q: Sequence[float]) -> bool:
         q = np.asarray(q, dtype=float)
         return bool(np.all(q >= self.lower - LIMIT_SLACK) and np.all(q <= self.upper + LIMIT_SLACK))

@@ -189,6 +189,7 @@ class PoseBenchSettings:
     free_max_median_ttf_ms: float = 20.0
     free_min_distinct: int = 8
     scene_min_success: float = 0.95
+    branch_goals: int = 10  # per scene of a 6-joint arm: goals whose solution branches are counted
 
 
 def bench_scene(name: str, settings: PoseBenchSettings, world, client=None, data_dir: str | os.PathLike = DATA_DIR,
@@ -287,6 +288,15 @@ def tables(results: dict, settings: PoseBenchSettings) -> str:
     if any("node compute_ik" in row["methods"] for row in results.values()):
         lines += ["", "| scene | verdict (node vs the target) |", "|---|---|"]
         lines += [f"| {name} | {verdict(name, row['methods'], settings)} |" for name, row in results.items()]
+    counted = [(name, row["branches"]) for name, row in results.items() if "branches" in row]
+    if counted:
+        asked, timeout = counted[0][1]["asked"], counted[0][1]["timeout_s"]
+        lines += ["", f"Solution branches of a 6-joint arm (verified answers distinct once each joint is taken modulo a full "
+                  f"turn) among `sample_ik({asked}, {timeout:g} s)`'s answers, against an exhaustive reference (6-D DLS on "
+                  f"Pinocchio from 400 uniform seeds, every result judged here):", "",
+                  "| scene | goals | node: median branches | reference: median branches | node / reference, all goals |", "|---|---|---|---|---|"]
+        lines += [f"| {name} | {len(b['goals'])} | {b['median_node']:g} | {b['median_reference']:g} | {b['share_of_reference']:.2f} |"
+                  for name, b in counted]
     return "\n".join(lines)
 
 
@@ -310,6 +320,8 @@ def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBe
                     try:
                         for name in names:
                             results[name] = bench_scene(name, settings, world, client, data_dir, log)
+                            if world.robot.dof == 6:
+                                results[name]["branches"] = branch_counts(client, name, settings.branch_goals)
                     finally:
                         client.close()
                 finally:
@@ -351,3 +363,50 @@ def run(report_dir: str | os.PathLike | None = "bench/reports", settings: PoseBe
         + (f"\nNode log tail:\n\n```\n{server_log[-1500:]}\n```\n" if settings.node else ""),
     )
     return results
+
+
+# ---- how many of a 6-joint arm's solutions are found -------------------------------------------------
+def wrapped_distinct(configs: Sequence[np.ndarray], threshold: float = DISTINCT) -> int:
+    """Distinct configurations once each joint is taken modulo a full turn: for a 6-joint arm, the
+    pose's solution branches (a UR has up to 8), however many turns its ±2π joints add."""
+    kept: list[np.ndarray] = []
+    for q in configs:
+        if all(np.linalg.norm(np.angle(np.exp(1j * (np.asarray(q) - k)))) > threshold for k in kept):
+            kept.append(np.asarray(q))
+    return len(kept)
+
+
+def reference_branches(oracle: Oracle, position: np.ndarray, orientation: np.ndarray, rng: np.random.Generator,
+                       restarts: int = 400, iterations: int = 60, damping: float = 1e-3) -> list[np.ndarray]:
+    """An exhaustive search's valid full-pose solutions: damped least squares on the 6-D pose error
+    (Pinocchio's log map and Jacobian) from `restarts` uniform seeds, each result judged here."""
+    goal = pin.XYZQUATToSE3(np.array([*position, *orientation], dtype=float))
+    found = []
+    for _ in range(restarts):
+        q = rng.uniform(oracle.lower, oracle.upper)
+        for _ in range(iterations):
+            tip, jac = oracle.pose_jacobian(q)
+            error = pin.log6(tip.inverse() * goal).vector
+            if np.linalg.norm(error) < 1e-7:
+                break
+            q = np.clip(q + jac.T @ np.linalg.solve(jac @ jac.T + damping * np.eye(6), error), oracle.lower, oracle.upper)
+        if judge(oracle, q, position, orientation):
+            found.append(q)
+    return found
+
+
+def branch_counts(client, scene_name: str, n_goals: int, timeout_s: float = 0.5, asked: int = 64) -> dict:
+    """Per goal of a 6-joint arm's scene: the solution branches among `sample_ik(asked, timeout_s)`'s
+    valid answers, against those the exhaustive reference finds."""
+    scene, goals = load_scene(scene_name), load_goals(scene_name)
+    oracle, rng = scene.oracle(), np.random.default_rng(0)
+    rows = []
+    for i in range(min(n_goals, len(goals))):
+        position, orientation = goals.positions[i], goals.orientations[i]
+        r = client.sample_ik(position.tolist(), num_solutions=asked, timeout=timeout_s, orientation=tuple(map(float, orientation)))
+        configs = [arm_config(js, oracle.robot.arm_joints) for js in r.solutions] if r.error_code.val == SUCCESS else []
+        node = wrapped_distinct([q for q in configs if judge(oracle, q, position, orientation)])
+        rows.append({"node": node, "reference": wrapped_distinct(reference_branches(oracle, position, orientation, rng))})
+    return {"asked": asked, "timeout_s": timeout_s, "goals": rows,
+            "median_node": statistics.median(r["node"] for r in rows), "median_reference": statistics.median(r["reference"] for r in rows),
+            "share_of_reference": sum(r["node"] for r in rows) / max(1, sum(r["reference"] for r in rows))}
