@@ -199,6 +199,15 @@ def _spread(result: dict) -> str:
     return text
 
 
+def folded(training: dict) -> str:
+    """The card's note on joints trained within one turn (a multi-turn joint's limits hold each pose more than once)."""
+    joints = training.get("folded_to_one_turn")
+    if not joints:
+        return ""
+    return (f"\n- joints whose limits span more than a full turn ({', '.join(joints)}) are folded into the turn about"
+            "\n  their limits' middle before training: the same poses, one mode each instead of two or three.")
+
+
 def write_model_card(checkpoint: str | os.PathLike, result: dict, command: str) -> Path:
     """`<checkpoint>.md`: how the prior was made and what `mace-ros bench prior` measured on it."""
     payload = load_prior(checkpoint).metadata
@@ -226,7 +235,7 @@ mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers
 - data: {data['n']:,} uniform random configurations within the official limits, free of self-collision
   in PyBullet on the description of the day (`{data['urdf']}`, {len(data['self_collision_pairs'])} checked pairs, joints
   off the chain at {data['fixed_joints'] or 'none'}); generated in {data['seconds']:.0f} s
-  on {data['workers']} workers; {training['n_train']:,} train / {training['n_val']:,} validation.
+  on {data['workers']} workers; {training['n_train']:,} train / {training['n_val']:,} validation.{folded(training)}
 - training: Adam, lr {config['lr']} with warm-up and cosine decay over {config['epochs']} epochs, batch
   {config['batch_size']}, seed {config['seed']}, {training['epochs_done']} epochs done in
   {training['seconds'] / 60:.1f} min wall time on {config['threads'] or 'all'} CPU thread(s){' (stopped at the --max-minutes limit)' if training['stopped_early'] else ''}.

@@ -60,3 +60,27 @@ def test_bad_configurations_raise_clear_errors(robot, bad):
 def test_unknown_tip_link_is_refused():
     with pytest.raises(InvalidInputError, match="unknown link name 'panda_nose'"):
         RobotModel(RobotSpec.from_yaml(tip_link="panda_nose"))
+
+
+def test_one_turn_places_every_link_alike_within_the_limits():
+    """Folding a UR5's multi-turn joints into one turn (random and boundary values, ±2π included) moves
+    no link; a Panda, with no joint spanning a full turn, is left as it is."""
+    ur5 = RobotModel.from_config("config/ur5.yaml")
+    lower, upper = torch.tensor(ur5.spec.lower), torch.tensor(ur5.spec.upper)
+    gen = torch.Generator().manual_seed(3)
+    q = lower + (upper - lower) * torch.rand(256, ur5.dof, generator=gen, dtype=torch.float64)
+    q = torch.cat([q, lower.unsqueeze(0).double(), upper.unsqueeze(0).double(), torch.zeros(1, ur5.dof, dtype=torch.float64)])
+    folded = ur5.spec.one_turn(q)
+    assert ur5.spec.multi_turn_joints() == (0, 1, 2, 3, 4, 5)  # the elbow's ±π is one full turn too
+    assert (folded >= lower - 1e-9).all() and (folded <= upper + 1e-9).all()
+    assert (folded >= -np.pi - 1e-9).all() and (folded < np.pi + 1e-9).all()
+    assert not torch.equal(folded, q)
+    before, after = ur5.kinematics(q), ur5.kinematics(folded)
+    for link, pose in before.links.items():
+        torch.testing.assert_close(after.links[link], pose, atol=1e-5, rtol=0)  # the chain runs in float32
+
+
+def test_one_turn_leaves_an_arm_without_multi_turn_joints_unchanged(robot):
+    q = torch.rand(32, robot.dof, dtype=torch.float64)
+    assert robot.spec.multi_turn_joints() == ()
+    assert torch.equal(robot.spec.one_turn(q), q)

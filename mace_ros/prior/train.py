@@ -55,7 +55,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     gen = torch.Generator().manual_seed(config.seed)
     order = torch.randperm(len(data.q), generator=gen)
     n_val = max(1, int(len(order) * config.val_fraction))
-    q_all, tip_all = torch.from_numpy(data.q), torch.from_numpy(data.tip)
+    q_all, tip_all = spec.one_turn(torch.from_numpy(data.q)), torch.from_numpy(data.tip)
     tip_train = tip_all[order[n_val:]]
     torch.manual_seed(config.seed)  # the initial weights too: a run is the same whatever ran before it
     model = AutoregressiveGMM(
@@ -114,6 +114,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
         training = {
             "config": {**asdict(config), "robot_config": portable(config.robot_config)},
             "data": data.meta,
+            "folded_to_one_turn": [spec.joint_names[i] for i in spec.multi_turn_joints()],
             "n_train": len(q_train),
             "n_val": n_val,
             "epochs_done": epoch + 1,

@@ -173,6 +173,20 @@ class RobotSpec:
     def dof(self) -> int:
         return len(self.joint_names)
 
+    def multi_turn_joints(self) -> tuple[int, ...]:
+        """Joints whose limits span at least a full turn (a UR's ±2π): q and q ± 2π place every link alike."""
+        return tuple(i for i, (lo, hi) in enumerate(zip(self.lower, self.upper)) if hi - lo >= 2 * np.pi)
+
+    def one_turn(self, q: torch.Tensor) -> torch.Tensor:
+        """`q` (B, dof) with each multi-turn joint folded into the full turn about its limits' middle:
+        the same pose of every link, within the limits, so a prior trained on folded data learns one
+        mode per solution where uniform data over ±2π had two or three."""
+        folded = q.clone()
+        for i in self.multi_turn_joints():
+            start = (self.lower[i] + self.upper[i]) / 2 - np.pi
+            folded[:, i] = torch.remainder(q[:, i] - start, 2 * np.pi) + start
+        return folded
+
     def identity(self) -> dict[str, object]:
         """What a checkpoint records to refuse loading into a different robot."""
         return {
