@@ -208,6 +208,15 @@ def folded(training: dict) -> str:
             "\n  their limits' middle before training: the same poses, one mode each instead of two or three.")
 
 
+def lineage(training: dict) -> str:
+    """The card's note on the checkpoint a fine-tuning run started from."""
+    source = training.get("init_from")
+    if not source:
+        return ""
+    return (f"\n- fine-tuned: started from `{source['checkpoint']}` ({source['epochs_done']} epochs on {source['data_n']:,}"
+            f" configurations, best val NLL {source['best_val_nll']:.4f}), under a fresh schedule.")
+
+
 def write_model_card(checkpoint: str | os.PathLike, result: dict, command: str) -> Path:
     """`<checkpoint>.md`: how the prior was made and what `mace-ros bench prior` measured on it."""
     payload = load_prior(checkpoint).metadata
@@ -238,7 +247,7 @@ mace-ros gen-data --n {data['n']} --seed {data['seed']} --workers {data['workers
   on {data['workers']} workers; {training['n_train']:,} train / {training['n_val']:,} validation.{folded(training)}
 - training: Adam, lr {config['lr']} with warm-up and cosine decay over {config['epochs']} epochs, batch
   {config['batch_size']}, seed {config['seed']}, {training['epochs_done']} epochs done in
-  {training['seconds'] / 60:.1f} min wall time on {config['threads'] or 'all'} CPU thread(s){' (stopped at the --max-minutes limit)' if training['stopped_early'] else ''}.
+  {training['seconds'] / 60:.1f} min wall time on {config['threads'] or 'all'} CPU thread(s){' (stopped at the --max-minutes limit)' if training['stopped_early'] else ''}.{lineage(training)}
 
 | epoch | train NLL | val NLL | minutes |
 |---|---|---|---|

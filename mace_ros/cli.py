@@ -43,6 +43,7 @@ def _train_prior(args: argparse.Namespace) -> int:
         device=args.device,
         robot_config=_robot_config(args),
         condition=args.condition,
+        init_from=args.init_from,
     )
     train(config, resume=args.resume)
     return 0
@@ -233,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--device", default="cpu")
     _description_arguments(tr)
     tr.add_argument("--resume", action="store_true")
+    tr.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                    help="start from this checkpoint's weights (same robot, condition and architecture) under a fresh "
+                         "schedule: fine-tuning a shipped prior with a low --lr on more data")
     tr.add_argument("--condition", choices=["position", "pose"], default="position",
                     help="condition on the tip position (the paper's prior) or the full pose")
     tr.set_defaults(func=_train_prior)

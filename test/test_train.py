@@ -54,3 +54,21 @@ def test_tiny_pose_prior_trains_and_its_samples_come_closer_to_the_pose(tmp_path
     with pytest.raises(InvalidInputError):
         prior.condition(position)
     assert load_prior(robot=robot.spec).config.condition == "position"
+
+
+def test_init_from_continues_a_checkpoint_under_a_fresh_schedule_and_refuses_a_mismatch(tmp_path, robot):
+    """`--init-from`: the run starts from the checkpoint's weights (its first validation NLL is near the
+    source's, far below a fresh start's), records where it came from, and refuses another condition."""
+    data, source, tuned, fresh = (tmp_path / n for n in ("d.npz", "source.pt", "tuned.pt", "fresh.pt"))
+    assert cli(["gen-data", "--n", "4000", "--seed", "2", "--workers", "1", "--out", str(data)]) == 0
+    common = ["train-prior", "--data", str(data), "--batch-size", "128", "--threads", "1"]
+    assert cli([*common, "--out", str(source), "--lr", "3e-3", "--epochs", "3"]) == 0
+    assert cli([*common, "--out", str(fresh), "--lr", "1e-4", "--epochs", "1"]) == 0
+    assert cli([*common, "--out", str(tuned), "--lr", "1e-4", "--epochs", "1", "--init-from", str(source)]) == 0
+    source_nll = read_checkpoint(source)["training"]["best_val_nll"]  # the best epoch's, which is what source.pt holds
+    tuned_training, fresh_nll = read_checkpoint(tuned)["training"], read_checkpoint(fresh)["training"]["best_val_nll"]
+    assert tuned_training["best_val_nll"] < source_nll + 0.1 < fresh_nll, (source_nll, tuned_training["best_val_nll"], fresh_nll)
+    source_training = read_checkpoint(source)["training"]
+    assert tuned_training["init_from"]["epochs_done"] == source_training["epochs_done"] and tuned_training["init_from"]["data_n"] == 4000
+    with pytest.raises(InvalidInputError, match="architecture"):
+        cli([*common, "--out", str(tmp_path / "pose.pt"), "--epochs", "1", "--condition", "pose", "--init-from", str(source)])

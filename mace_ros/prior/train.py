@@ -33,6 +33,7 @@ class TrainConfig:
     device: str = "cpu"
     robot_config: str = str(DEFAULT_ROBOT_CONFIG)
     condition: str = "position"  # "position" (the paper's prior) or "pose" (position + 6-D rotation)
+    init_from: str | None = None  # a checkpoint whose weights start this run, under a fresh schedule
 
 
 @torch.no_grad()
@@ -41,6 +42,23 @@ def validation_nll(model: AutoregressiveGMM, q: torch.Tensor, condition: torch.T
     for start in range(0, len(q), batch):
         total += -model.log_prob(q[start : start + batch], condition[start : start + batch]).sum().item()
     return total / len(q)
+
+
+def _initial_weights(config: TrainConfig, spec: RobotSpec) -> AutoregressiveGMM | None:
+    """The checkpoint a fine-tuning run starts from: same robot, condition and architecture, or refused."""
+    if not config.init_from:
+        return None
+    source = load_prior(config.init_from, spec)
+    wanted = PriorConfig(dof=spec.dof, condition=config.condition)
+    if source.config != wanted:
+        raise InvalidInputError(f"--init-from {config.init_from}: its architecture {source.config.to_dict()} is not this run's {wanted.to_dict()}")
+    return source
+
+
+def _lineage(model: AutoregressiveGMM) -> dict:
+    """What a fine-tuned checkpoint records of the one it started from."""
+    training = model.metadata.get("training", {})
+    return {"epochs_done": training.get("epochs_done"), "best_val_nll": training.get("best_val_nll"), "data_n": training.get("data", {}).get("n")}
 
 
 def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
@@ -61,6 +79,9 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     model = AutoregressiveGMM(
         torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0), tip_train.std(0), PriorConfig(dof=spec.dof, condition=config.condition)
     ).to(device)
+    initial = _initial_weights(config, spec)
+    if initial is not None:
+        model.load_state_dict(initial.state_dict())  # its input normalisation too: the net was trained on that scale
     rotation = torch.from_numpy(data.rotation) if config.condition == "pose" else None
     cond_all = model.condition(tip_all, rotation).cpu()
     q_val, cond_val = q_all[order[:n_val]].to(device), cond_all[order[:n_val]].to(device)
@@ -114,6 +135,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
         training = {
             "config": {**asdict(config), "robot_config": portable(config.robot_config)},
             "data": data.meta,
+            "init_from": None if initial is None else {"checkpoint": portable(config.init_from), **_lineage(initial)},
             "folded_to_one_turn": [spec.joint_names[i] for i in spec.multi_turn_joints()],
             "n_train": len(q_train),
             "n_val": n_val,
