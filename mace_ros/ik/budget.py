@@ -101,7 +101,9 @@ class StageCosts:
 
     @classmethod
     def defaults(cls) -> StageCosts:
-        return cls(LinearCost(0.004, 4e-5), LinearCost(0.0025, 2e-5), LinearCost(0.001, 2e-4), SolveTime())
+        # Sampling: 16 draws 2.1 ms, 128 draws 6.2 ms (`bench speed`): the pass is mostly per draw, so
+        # a busier core (whose matmuls slow down per row) scales the part that grows.
+        return cls(LinearCost(0.0015, 4e-5), LinearCost(0.0025, 2e-5), LinearCost(0.001, 2e-4), SolveTime())
 
     def final_reserve(self, rows: int, checks: int) -> float:
         """Time kept at the end of a request: one probe of its rows and exact checks of `checks` of them."""

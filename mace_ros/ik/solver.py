@@ -411,13 +411,16 @@ class BatchSolver:
     def step(self) -> None:
         """One refinement iteration over every open request; answer each that is done or out of time."""
         now = time.monotonic()
-        next_step = self.costs.iterate(sum(g.rows for g in self._groups.values()))
-        for group in list(self._groups.values()):
-            for job, live in zip(list(group.jobs), group.rows_per_job()):
-                if job.result is not None:
-                    continue
-                if job.deadline - now <= STEP_MARGIN * next_step + self._final_reserve(job, live):
-                    self._finalise(job)
+        open_jobs = sorted(((job, live) for group in self._groups.values() for job, live in zip(group.jobs, group.rows_per_job())
+                            if job.result is None), key=lambda entry: entry[0].deadline)
+        next_step = STEP_MARGIN * self._next_step_s(open_jobs)
+        # Requests finalised in one step are finalised one after another: each one's time left must hold
+        # the next step and the final reserves of all those due before it, not its own alone.
+        reserves = 0.0
+        for job, live in open_jobs:
+            reserves += self._final_reserve(job, live)
+            if job.deadline - now <= next_step + reserves:
+                self._finalise(job)
         self._retire()
         self._draw(time.monotonic())
         self._retire()
@@ -432,6 +435,14 @@ class BatchSolver:
         self._groups = {}
 
     # ---- how the time is spent -----------------------------------------------------------------
+    def _next_step_s(self, open_jobs: list[tuple[_Job, int]]) -> float:
+        """What the coming step costs: the sampling pass for the requests running low on rows (at least
+        their rows' worth of draws) and one iteration over every row then."""
+        rows = sum(live for _, live in open_jobs)
+        draws = sum(job.top_k for job, live in open_jobs if job.needs_answers and live <= job.top_k // 4 and not len(job.reserve))
+        room = max(0, self.max_rows - rows)
+        return (self.costs.sample(min(draws, room)) if draws and room else 0.0) + self.costs.iterate(rows + min(draws, room))
+
     def _final_reserve(self, job: _Job, rows: int) -> float:
         """The time kept at the end of a request for its last probe and exact checks."""
         return self.costs.final_reserve(max(rows, 1), min(job.checks_wanted, CHECK_CHUNK))
@@ -492,12 +503,13 @@ class BatchSolver:
         if not needy:
             return
         # One sampling pass draws for every needy request, so the pass is what must fit: a share of the
-        # soonest deadline's time left, split in proportion to the requests' batches. The first round
-        # always starts, with a batch the time allows (at least its rows).
+        # soonest deadline's time left. The pass draws as many for each target as for the largest, so
+        # the draws are split evenly (a request with a larger batch got no more, only the pass longer).
+        # The first round always starts, with a batch the time allows (at least its rows).
         soonest = min(j.deadline for _, j, _ in needy) - now
-        batches = sum(j.batch for _, j, _ in needy)
-        total = self.costs.draw_size(DRAW_SHARE * soonest, sum(picks for _, _, picks in needy), batches)
-        sizes = {id(j): max(picks, total * j.batch // batches) for _, j, picks in needy}
+        total = self.costs.draw_size(DRAW_SHARE * soonest, sum(picks for _, _, picks in needy), sum(j.batch for _, j, _ in needy))
+        even = total // len(needy)
+        sizes = {id(j): max(picks, min(j.batch, even)) for _, j, picks in needy}
         drawn: dict[int, torch.Tensor] = {}
         by_model: dict[int, tuple[AutoregressiveGMM, list[tuple[_Job, int]]]] = {}  # model -> (model, [(request, draws)])
         shares: dict[int, list[AutoregressiveGMM]] = {}  # per request: the conditional models it draws from, in order
