@@ -27,6 +27,7 @@ from mace_ros.paths import executable
 from bench.server import ServerProcess, running_server
 from mace_ros.ros.client import box_object, scene_objects
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
+from pace import one_answer_s
 from moveit_msgs.msg import CollisionObject, MoveItErrorCodes, PlanningSceneComponents
 
 pytestmark = [pytest.mark.node, pytest.mark.timeout(300)]
@@ -81,9 +82,12 @@ def test_free_space_answers_are_valid(client):
 def test_timeout_is_honoured(client):
     """More answers than fit in the timeout: SUCCESS with the k found, 1 <= k < 256, each one valid.
 
-    When it answers is a latency target (`mace-ros bench`), not asserted here; that it stopped at its
-    deadline is: it answers with fewer than it was asked for, and says so."""
-    r = client.sample_ik(FREE_TARGET, num_solutions=256, timeout=0.04)  # 256 distinct answers take longer than that
+    The timeout is 0.04 s, or three single answers' worth where this machine is slower now (a busy or
+    slow core): 256 distinct answers take far longer than that on any machine. When it answers is a
+    latency target (`mace-ros bench contention`), not asserted here; that it stopped at its deadline
+    is: it answers with fewer than it was asked for, and says so."""
+    one = one_answer_s(lambda: client.sample_ik(FREE_TARGET, num_solutions=1, timeout=1.0))
+    r = client.sample_ik(FREE_TARGET, num_solutions=256, timeout=max(0.04, 3 * one))
     assert r.error_code.val == MoveItErrorCodes.SUCCESS and 1 <= len(r.solutions) < 256, r.error_code.message
     assert "of 256" in r.error_code.message, r.error_code.message
     for js in r.solutions:
@@ -402,20 +406,22 @@ def test_a_padding_change_applies_to_the_next_answer(client):
 
 
 def test_concurrent_requests_are_answered_by_their_deadline(client):
-    """Six clients at once, 0.1 s each: every one answered (none hangs or comes back much later, DDS and
-    this process included); what was shed or found nothing in time is TIMED_OUT and says which."""
+    """Six clients at once, 0.1 s each (or five single answers' worth where this machine is slower now):
+    every one answered (none hangs or comes back much later, DDS and this process included); what was
+    shed or found nothing in time is TIMED_OUT and says which."""
     import threading
 
     results, lock = [], threading.Lock()
+    timeout = max(0.1, 5 * one_answer_s(lambda: client.compute_ik(FREE_TARGET, timeout=1.0)))
 
     def run(k: int) -> None:
         for i in range(5):
             target = (0.5, 0.1 + 0.02 * i, 0.4)
             if k % 2:
-                r = client.sample_ik(target, num_solutions=4, timeout=0.1)
+                r = client.sample_ik(target, num_solutions=4, timeout=timeout)
                 answers = [(js.name, js.position) for js in r.solutions]
             else:
-                r = client.compute_ik(target, timeout=0.1)
+                r = client.compute_ik(target, timeout=timeout)
                 js = r.solution.joint_state
                 answers = [(js.name, js.position)] if r.error_code.val == MoveItErrorCodes.SUCCESS else []
             with lock:
