@@ -204,7 +204,7 @@ def folded(training: dict) -> str:
     joints = training.get("folded_to_one_turn")
     if not joints:
         return ""
-    return (f"\n- joints whose limits span more than a full turn ({', '.join(joints)}) are folded into the turn about"
+    return (f"\n- joints whose limits span a full turn or more ({', '.join(joints)}) are folded into the turn about"
             "\n  their limits' middle before training: the same poses, one mode each instead of two or three.")
 
 
