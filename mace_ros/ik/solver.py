@@ -196,6 +196,10 @@ class _Job:
         """Not answered, something left to find (or its seed's row pending), and before its deadline (reads the clock)."""
         return self.result is None and (self.needs_answers or self.seed_pending) and time.monotonic() < self.deadline
 
+    def running_low(self, live: int) -> bool:
+        """Wants more answers and has few candidate rows left (`live`): it gets new ones in the next pass."""
+        return self.needs_answers and live <= self.top_k // 4
+
     @property
     def checks_wanted(self) -> int:
         """Exact checks a round wants: twice the answers still missing, at least 4."""
@@ -439,7 +443,7 @@ class BatchSolver:
         """What the coming step costs: the sampling pass for the requests running low on rows (at least
         their rows' worth of draws) and one iteration over every row then."""
         rows = sum(live for _, live in open_jobs)
-        draws = sum(job.top_k for job, live in open_jobs if job.needs_answers and live <= job.top_k // 4 and not len(job.reserve))
+        draws = sum(job.top_k for job, live in open_jobs if job.running_low(live) and not len(job.reserve))
         room = max(0, self.max_rows - rows)
         return (self.costs.sample(min(draws, room)) if draws and room else 0.0) + self.costs.iterate(rows + min(draws, room))
 
@@ -475,7 +479,7 @@ class BatchSolver:
         robot = self.world.robot
         unanswered = sum(1 for other, _ in self._jobs if other.result is None and other.needs_answers)
         for job, group, live in waiting:
-            if not (job.still_working() and job.needs_answers and live <= job.top_k // 4):
+            if not (job.still_working() and job.running_low(live)):
                 continue
             picks = min(job.top_k, room)
             if not job.stats.rounds:  # the first round starts when there are rows for it and time to use them (alone: always)

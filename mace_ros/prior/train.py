@@ -44,12 +44,11 @@ def validation_nll(model: AutoregressiveGMM, q: torch.Tensor, condition: torch.T
     return total / len(q)
 
 
-def _initial_weights(config: TrainConfig, spec: RobotSpec) -> AutoregressiveGMM | None:
+def _initial_weights(config: TrainConfig, spec: RobotSpec, wanted: PriorConfig) -> AutoregressiveGMM | None:
     """The checkpoint a fine-tuning run starts from: same robot, condition and architecture, or refused."""
     if not config.init_from:
         return None
     source = load_prior(config.init_from, spec)
-    wanted = PriorConfig(dof=spec.dof, condition=config.condition)
     if source.config != wanted:
         raise InvalidInputError(f"--init-from {config.init_from}: its architecture {source.config.to_dict()} is not this run's {wanted.to_dict()}")
     return source
@@ -79,7 +78,7 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     model = AutoregressiveGMM(
         torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0), tip_train.std(0), PriorConfig(dof=spec.dof, condition=config.condition)
     ).to(device)
-    initial = _initial_weights(config, spec)
+    initial = _initial_weights(config, spec, model.config)
     if initial is not None:
         model.load_state_dict(initial.state_dict())  # its input normalisation too: the net was trained on that scale
     rotation = torch.from_numpy(data.rotation) if config.condition == "pose" else None
