@@ -1,10 +1,11 @@
 # Parameters of the mace_ros IK server (`ik_server`). Every one has the same default in code;
-# empty strings mean "the shipped one". All but robot_config, base_link, tip_link, prior_checkpoint,
+# empty strings mean "the shipped one". All but robot_config, robot_description_timeout, base_link, tip_link, prior_checkpoint,
 # pose_prior_checkpoint, prior_precision, device, solver_process, solver_cpus, compiled_kernels,
 # executor_threads and follow_move_group can be changed while the node runs (`ros2 param set`).
 mace_ik_server:
   ros__parameters:
     robot_config: ""            # robot description extras (config/panda.yaml)
+    robot_description_timeout: 60.0  # s to wait for /robot_description when robot_description_semantic comes without it
     base_link: panda_link0
     tip_link: panda_hand
     group_name: panda_arm       # accepted PositionIKRequest.group_name ("" too)

@@ -89,6 +89,25 @@ def test_the_node_serves_the_robot_the_system_publishes(tmp_path):
     assert "robot from /robot_description" in log[0], log[0]
 
 
+def test_an_srdf_without_a_published_urdf_waits_then_says_so(tmp_path):
+    """An SRDF says the robot is the system's: the node waits for /robot_description (as move_group
+    does) instead of serving the shipped robot after a guess of how long discovery takes, and after
+    robot_description_timeout exits with one line naming the topic."""
+    domain = os.getpid() % 50 + 51
+    params = tmp_path / "params.yaml"
+    params.write_text(yaml.safe_dump({"/**": {"ros__parameters": {
+        "robot_description_semantic": (ROBOTS / "panda_description/srdf/panda.srdf").read_text(),
+        "robot_description_timeout": 6.0}}}))
+    proc = ServerProcess(["--ros-args", "--params-file", str(params)], domain_id=domain)
+    try:
+        proc.process.wait(timeout=120)
+    finally:
+        out = proc.stop()
+    assert proc.process.returncode == 2, out
+    assert "waiting for /robot_description" in out, out
+    assert "nothing published /robot_description in 6 s" in out and "Traceback" not in out, out
+
+
 def test_the_second_arm_is_served_from_its_description_alone(tmp_path):
     """The UR5 as a MoveIt system describes it: the URDF on /robot_description, the SRDF (with its
     planning group, as ur_moveit_config's has) as robot_description_semantic; nothing else. The node

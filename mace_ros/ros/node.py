@@ -46,10 +46,12 @@ from mace_ros.service.query import IKQuery, InvalidQueryError
 from mace_ros_interfaces.srv import GetPositionIKBatch, SampleIK
 
 DESCRIPTION_TOPIC = "/robot_description"
-# How long after the node's start to look for its publisher: discovery on loopback can wait for the
-# peer's next periodic announcement (Fast DDS: every 3 s) when the first ones came while this process was busy.
+# With no description parameter at all, how long after the node's start to look for a publisher
+# before serving the shipped robot: discovery on loopback can wait for the peer's next periodic
+# announcement (Fast DDS: every 3 s). With an SRDF given, the node waits for the URDF instead
+# (`robot_description_timeout`), as move_group does: a slow machine must not get the wrong robot.
 DESCRIPTION_DISCOVERY_S = 3.5
-DESCRIPTION_WAIT_S = 10.0  # for its latched message once a publisher is seen
+DESCRIPTION_LOG_EVERY_S = 5.0
 OTHER_THREADS = 4  # the executor of everything but the IK services (see `main`)
 MAX_BATCH_GOALS = 4096  # goals in one compute_ik_batch call; more are refused (FAILURE), not queued
 BATCH_GOAL_ROWS = 8  # candidate rows per goal of a batch: sixteen goals share the solver's rows at once
@@ -62,7 +64,8 @@ class IKServerNode(Node):
         self._started = time.monotonic()
         p = self._declare_parameters()
         if not (p["robot_description"].strip() or p["robot_config"]):
-            p["robot_description"] = self._published_description()
+            p["robot_description"] = self._published_description(required=bool(p["robot_description_semantic"].strip()),
+                                                                  timeout_s=p["robot_description_timeout"])
         engine = launch_settings(p)
         settings = settings_from(p, p["base_link"])
         self.service = build_service(engine, settings.service, settings.collision_padding)
@@ -103,28 +106,42 @@ class IKServerNode(Node):
                 ) from None
         return self._values()
 
-    def _published_description(self) -> str:
-        """robot_state_publisher's latched /robot_description, when something publishes it ("" else:
-        the shipped robot). Read once, before anything else of the node exists."""
-        found = self._started + DESCRIPTION_DISCOVERY_S
-        while not self.count_publishers(DESCRIPTION_TOPIC):
-            if time.monotonic() > found:
-                return ""
-            time.sleep(0.05)
+    def _published_description(self, required: bool, timeout_s: float) -> str:
+        """robot_state_publisher's latched /robot_description. `required` (an SRDF was given): wait
+        for it up to `timeout_s`, else fail naming the topic; not required: "" (the shipped robot)
+        when no publisher shows up within DESCRIPTION_DISCOVERY_S. Read once, before anything else
+        of the node exists."""
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise InvalidInputError("robot_description_timeout must be a finite number of seconds > 0")
         received: list[str] = []
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         subscription = self.create_subscription(String, DESCRIPTION_TOPIC, lambda msg: received.append(msg.data), latched)
         executor = SingleThreadedExecutor(context=self.context)
         executor.add_node(self)
-        until = time.monotonic() + DESCRIPTION_WAIT_S
-        while not received and time.monotonic() < until:
-            executor.spin_once(timeout_sec=0.1)
-        executor.remove_node(self)
-        self.destroy_subscription(subscription)
-        if not received:
-            raise InvalidInputError(f"{DESCRIPTION_TOPIC} has a publisher but sent nothing in {DESCRIPTION_WAIT_S:.0f} s")
-        self.get_logger().info(f"robot from {DESCRIPTION_TOPIC} ({len(received[0])} characters)")
-        return received[0]
+        until = self._started + (timeout_s if required else DESCRIPTION_DISCOVERY_S)
+        publisher_seen = False
+        next_log = self._started + DESCRIPTION_LOG_EVERY_S
+        try:
+            while not received and time.monotonic() < until:
+                if not (required or publisher_seen) and self.count_publishers(DESCRIPTION_TOPIC):
+                    publisher_seen = True  # something publishes it: wait for its latched message
+                    until = max(until, time.monotonic() + timeout_s)
+                if time.monotonic() > next_log:
+                    self.get_logger().info(f"waiting for {DESCRIPTION_TOPIC} ({until - time.monotonic():.0f} s left)")
+                    next_log += DESCRIPTION_LOG_EVERY_S
+                executor.spin_once(timeout_sec=0.1)
+        finally:
+            executor.remove_node(self)
+            self.destroy_subscription(subscription)
+        if received:
+            self.get_logger().info(f"robot from {DESCRIPTION_TOPIC} ({len(received[0])} characters)")
+            return received[0]
+        if required:
+            raise InvalidInputError(f"robot_description_semantic is set but nothing published {DESCRIPTION_TOPIC} "
+                                    f"in {timeout_s:.0f} s (start robot_state_publisher, or pass robot_description)")
+        if publisher_seen:
+            raise InvalidInputError(f"{DESCRIPTION_TOPIC} has a publisher but sent nothing in {timeout_s:.0f} s")
+        return ""
 
     def _values(self) -> dict[str, Any]:
         return {name: self.get_parameter(name).value for name in PARAMETERS}

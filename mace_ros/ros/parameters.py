@@ -26,6 +26,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "robot_config": ("", "the robot model, collision world and prior are built from it"),
     "robot_description": ("", "the robot model, collision world and prior are built from it"),
     "robot_description_semantic": ("", "the robot model, collision world and prior are built from it"),
+    "robot_description_timeout": (60.0, "the robot is read once, at launch"),
     "description_search_path": ([""], "meshes are resolved at launch"),
     "base_link": ("", "the kinematic chain is built for it"),
     "tip_link": ("", "the kinematic chain is built for it"),
