@@ -16,7 +16,7 @@ import torch
 
 from bench.oracle import Oracle
 from mace_ros.ik.budget import REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
-from mace_ros.ik.solver import BatchSolver, SolveRequest, Status, solve
+from mace_ros.ik.solver import DRAW_SHARE, BatchSolver, SolveRequest, Status, solve
 from mace_ros.world.shapes import box
 
 FREE_TARGET = torch.tensor([0.5, 0.1, 0.4])
@@ -150,6 +150,34 @@ def test_overload_is_shed_before_its_work_runs_and_the_admitted_are_served(world
     for job in started:
         assert job.result.ok, job.result.message
         assert world.verify(job.result.solutions).all()
+
+
+@pytest.mark.parametrize("slowdown", [1.0, 10.0])
+def test_a_sampling_pass_that_runs_slower_than_measured_stops_at_its_share_of_the_time(world, prior, monkeypatch, slowdown):
+    """The core becomes `slowdown` times slower than the costs measured so far (another process took
+    it): the pass reads its own pace after the rows the request needs and draws only what still fits
+    its share of the time left, instead of overrunning it by the slowdown. At the measured pace it
+    draws the whole batch it planned."""
+    clock = ManualClock()
+    monkeypatch.setattr("mace_ros.ik.solver.time", clock)
+    costs = StageCosts.defaults()
+    model_sample = prior.sample
+
+    def slow_sample(conditions, n, generator=None):  # takes `slowdown` x what the cost model predicts
+        clock.now += slowdown * costs.sample(n * len(conditions))
+        return model_sample(conditions, n, generator=generator)
+
+    monkeypatch.setattr(prior, "sample", slow_sample)
+    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), costs=costs)
+    started = clock.now
+    job = solver.admit(SolveRequest(FREE_TARGET, started + 0.2, n_solutions=4))
+    planned = costs.draw_size(DRAW_SHARE * 0.2, job.top_k, job.batch)
+    solver.step()
+    if slowdown == 1.0:
+        assert job.stats.sampled == planned
+    else:
+        assert job.top_k <= job.stats.sampled < planned
+        assert clock.now - started <= DRAW_SHARE * 0.2, "the pass ended within its share of the time left"
 
 
 def test_requests_get_rows_earliest_deadline_first(world, prior):

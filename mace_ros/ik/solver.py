@@ -531,10 +531,13 @@ class BatchSolver:
             for model, n in split:
                 by_model.setdefault(id(model), (model, []))[1].append((job, n))
         parts: dict[tuple[int, int], torch.Tensor] = {}
+        picks_of = {id(j): picks for _, j, picks in needy}
+        until = started + DRAW_SHARE * soonest
         for key, (model, wants) in by_model.items():  # a model batches over targets: one pass for every request it serves
-            batch = max(n for _, n in wants)
-            sampled += batch * len(wants)
-            samples = model.sample(torch.stack([job.condition for job, _ in wants]), batch, generator=self.generator)
+            least = max(min(n, picks_of[id(job)]) for job, n in wants)
+            samples = self._sample_until(model, torch.stack([job.condition for job, _ in wants]),
+                                         max(n for _, n in wants), least, until)
+            sampled += samples.shape[0] * samples.shape[1]
             for (job, n), q in zip(wants, samples):
                 parts[(id(job), key)] = q[:n]
         for job_id, models in shares.items():
@@ -573,6 +576,25 @@ class BatchSolver:
                 # state gets the answer nearest to it, not the nearest of random ones.
                 rows, seed_row, job.seed_pending = torch.cat([rows[:raw], job.request.seed_q.unsqueeze(0), rows[raw:]]), raw, True
             group.add(job, rows, raw, seed_row)
+
+    def _sample_until(self, model: AutoregressiveGMM, conditions: torch.Tensor, batch: int, least: int,
+                      until: float) -> torch.Tensor:
+        """`batch` draws per condition, (T, batch, dof), or fewer (`least` at the least) where this
+        pass's own pace says the rest would end after `until`: the pass was sized by the measured cost,
+        which follows a core that just became several times slower only over a few passes, and a pass
+        that overran made every request in the solver late."""
+        started = time.monotonic()
+        first = model.sample(conditions, least, generator=self.generator)
+        if batch <= least:
+            return first
+        cost, targets = self.costs.sample, len(conditions)
+        pace = (time.monotonic() - started) / (cost.fixed_s + cost.per_unit_s * least * targets)  # this pass's scale
+        more = batch - least
+        if pace > 0 and cost.per_unit_s > 0:
+            more = min(more, int(((until - time.monotonic()) / pace - cost.fixed_s) / (cost.per_unit_s * targets)))
+        if more < 1:
+            return first
+        return torch.cat([first, model.sample(conditions, more, generator=self.generator)], dim=1)
 
     def _iterate(self, group: _Group) -> None:
         """One refinement step for a group's candidates; exact checks for those that finished."""
