@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from bench.oracle import Oracle
-from mace_ros.ik.budget import REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
+from mace_ros.ik.budget import MAX_OVERRUN_S, OVERRUN_HALF_LIFE_S, REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
 from mace_ros.ik.solver import DRAW_SHARE, BatchSolver, SolveRequest, Status, solve
 from mace_ros.world.shapes import box
 
@@ -150,6 +150,30 @@ def test_overload_is_shed_before_its_work_runs_and_the_admitted_are_served(world
     for job in started:
         assert job.result.ok, job.result.message
         assert world.verify(job.result.solutions).all()
+
+
+def test_a_stage_remembers_its_worst_recent_overrun_and_forgets_it_in_seconds(monkeypatch):
+    """A call that ran 30 ms past its cost (the process was preempted) is kept as the margin for the
+    calls after it, halves every OVERRUN_HALF_LIFE_S unless renewed, and is capped; calls on time
+    leave it at 0."""
+    clock = ManualClock()
+    monkeypatch.setattr("mace_ros.ik.budget.time", clock)
+    cost = LinearCost(0.002, 5e-5)
+    for _ in range(20):
+        cost.observe(10, cost(10))
+    assert cost.overrun_s == 0.0
+    cost.observe(10, cost(10) + 0.03)
+    assert cost.overrun_s == pytest.approx(0.03, rel=0.01)
+    clock.now += OVERRUN_HALF_LIFE_S
+    cost.observe(10, cost(10))
+    assert cost.overrun_s == pytest.approx(0.015, rel=0.01), "calls on time do not renew it"
+    clock.now += 10 * OVERRUN_HALF_LIFE_S
+    assert cost.overrun_s < 1e-4
+    cost.observe(10, 5.0)
+    assert cost.overrun_s == MAX_OVERRUN_S
+    costs = StageCosts.defaults()
+    costs.iterate.observe(64, costs.iterate(64) + 0.02)
+    assert costs.overrun_s == pytest.approx(0.02, rel=0.01), "a step's margin holds its iteration's overrun"
 
 
 @pytest.mark.parametrize("slowdown", [1.0, 10.0])

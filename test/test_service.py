@@ -130,7 +130,9 @@ def test_concurrent_requests_are_answered_by_their_deadline(either_service):
     assert len(answers) == 48
     # The promise is timeout + 20 ms of the service's own time; what the machine stalled this process
     # (other work preempting it, ~1 ms on a quiet machine) is not the service's to keep.
-    assert max(latencies) <= timeout + LATE_MARGIN + stalls.worst_s, (sorted(latencies)[-5:], stalls.worst_s)
+    latest = sorted(zip(latencies, answers), key=lambda entry: entry[0])[-3:]
+    assert max(latencies) <= timeout + LATE_MARGIN + stalls.worst_s, (
+        timeout, stalls.worst_s, [(round(t, 3), a.timed_out or a.result.message) for t, a in latest])
     # What is not answered was shed (never started, or waited for rows) or ran out of time, and says so.
     missed = [a for a in answers if not a.ok]
     assert all("overloaded" in a.timed_out if a.result is None else a.result.status in (Status.OVERLOADED, Status.TIMED_OUT)

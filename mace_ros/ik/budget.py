@@ -15,6 +15,11 @@ from dataclasses import dataclass
 
 REPLY_RESERVE_S = 0.02  # of a request's timeout (at most a fifth of it), kept for the answer's trip back
 REPLY_RESERVE_SHARE = 0.2
+# The mean follows the level; the worst recent call says how much longer one may take: on a core
+# shared with other work (or an interpreter lock shared with other threads), a call overruns its
+# mean by the time its thread was not running, which does not scale with the call's size.
+OVERRUN_HALF_LIFE_S = 0.5  # a one-off preemption is forgotten in seconds; contention renews it
+MAX_OVERRUN_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -52,6 +57,7 @@ class LinearCost:
         assert fixed_s >= 0 and per_unit_s >= 0 and fixed_s + per_unit_s > 0
         self.fixed_s, self.per_unit_s, self.rate, self.max_jump = fixed_s, per_unit_s, rate, max_jump
         self._log_scale = 0.0
+        self._overrun = (0.0, 0.0)  # (seconds, when): the largest recent measured less predicted
 
     @property
     def scale(self) -> float:
@@ -63,6 +69,13 @@ class LinearCost:
             return
         jump = math.log(self.max_jump)
         self._log_scale += max(-jump, min(jump, self.rate * math.log(seconds / predicted)))
+        self._overrun = (max(min(MAX_OVERRUN_S, seconds - predicted), self.overrun_s), time.monotonic())
+
+    @property
+    def overrun_s(self) -> float:
+        """The worst recent overrun, halved every OVERRUN_HALF_LIFE_S since it was last renewed."""
+        seconds, when = self._overrun
+        return seconds * 0.5 ** ((time.monotonic() - when) / OVERRUN_HALF_LIFE_S)
 
     def __call__(self, units: float) -> float:
         return self.scale * (self.fixed_s + self.per_unit_s * units)
@@ -104,6 +117,11 @@ class StageCosts:
         # Sampling: 16 draws 2.1 ms, 128 draws 6.2 ms (`bench speed`): the pass is mostly per draw, so
         # a busier core (whose matmuls slow down per row) scales the part that grows.
         return cls(LinearCost(0.0015, 4e-5), LinearCost(0.0025, 2e-5), LinearCost(0.001, 2e-4), SolveTime())
+
+    @property
+    def overrun_s(self) -> float:
+        """How much longer than measured a refinement step (its sampling pass and iteration) may take now."""
+        return max(self.sample.overrun_s, self.iterate.overrun_s)
 
     def final_reserve(self, rows: int, checks: int) -> float:
         """Time kept at the end of a request: one probe of its rows and exact checks of `checks` of them."""

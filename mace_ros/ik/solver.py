@@ -39,6 +39,7 @@ from mace_ros.world.rotation import as_rotation_matrix, rotation_error
 
 CHECK_CHUNK = 8  # configurations per exact check call: the clock is read between chunks
 STEP_MARGIN = 1.5  # a step may take this much longer than predicted before a request's final checks are late
+OVERRUN_SHARE = 0.25  # of a request's time, at most, kept for a recent overrun of the stages (see `step`)
 MIN_STEPS = 4  # refinement iterations a new round of candidates needs at the least to converge
 MIN_ROWS = 4  # candidate rows a request's first round needs at the least
 EVIDENCE_CHECKS = 16  # converged candidates that all collide: enough to answer "no collision-free solution", not "timed out"
@@ -418,12 +419,16 @@ class BatchSolver:
         open_jobs = sorted(((job, live) for group in self._groups.values() for job, live in zip(group.jobs, group.rows_per_job())
                             if job.result is None), key=lambda entry: entry[0].deadline)
         next_step = STEP_MARGIN * self._next_step_s(open_jobs)
+        # On a core shared with other work a stage overruns its measured cost by the time this thread
+        # was not running: the largest recent overrun is kept too (`StageCosts.overrun_s`), up to a
+        # share of each request's time, so that a short request still gets to search.
+        overrun = self.costs.overrun_s
         # Requests finalised in one step are finalised one after another: each one's time left must hold
         # the next step and the final reserves of all those due before it, not its own alone.
         reserves = 0.0
         for job, live in open_jobs:
             reserves += self._final_reserve(job, live)
-            if job.deadline - now <= next_step + reserves:
+            if job.deadline - now <= next_step + min(overrun, OVERRUN_SHARE * (job.deadline - job.start)) + reserves:
                 self._finalise(job)
         self._retire()
         self._draw(time.monotonic())
@@ -504,6 +509,7 @@ class BatchSolver:
                 job.reserve = job.reserve[picks:]
             else:
                 needy.append((group, job, picks))
+        self._retire()  # those shed or answered above leave now, not after the pass drawn for the others
         if not needy:
             return
         # One sampling pass draws for every needy request, so the pass is what must fit: a share of the
