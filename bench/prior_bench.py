@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import os
 import platform
+import time
 from pathlib import Path
 
 import torch
@@ -25,8 +26,10 @@ from mace_ros.prior.checkpoint import load_prior, read_checkpoint
 from mace_ros.prior.dataset import generate
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.ik.refine import RefineOptions
+from mace_ros.ik.solver import BatchSolver, SolveRequest
 from mace_ros.world.robot import RobotModel, RobotSpec
 
+REFINE_TARGETS = 200  # held-out targets solved one at a time to count refinement iterations
 PANDA_REACH = 0.86  # m: the sphere config/panda.yaml bounds its tip by; tip-error targets scale with an arm's reach
 
 
@@ -110,6 +113,7 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
         self_free = float(world.verify(checked, include_world=False).mean())
         world.close()
 
+    refinement = refinement_steps(prior, robot, positions[:REFINE_TARGETS], rotations[:REFINE_TARGETS] if pose else None)
     timings = {}
     for precision in ("float32", "bfloat16"):
         model = prior.copy().set_precision(precision)
@@ -140,6 +144,7 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
         "best256_median_error_m": best_err.median().item(),
         "best256_p90_error_m": best_err.quantile(0.9).item(),
         **rotation_errors,
+        **refinement,
         "self_collision_free": self_free,
         "within_limits": within,
         **timings,
@@ -149,6 +154,29 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
         "training": prior.metadata.get("training", {}).get("data", {}).get("n"),
     }
+
+
+def refinement_steps(prior, robot: RobotModel, positions: torch.Tensor, rotations: torch.Tensor | None) -> dict:
+    """What better starting points save: the node's own solver answers each target alone (free space,
+    one answer, no time limit to speak of); how many of its steps (one refinement iteration over the
+    request's rows each) come before the first verified answer."""
+    world = CollisionWorld(robot, padding=0.0)
+    pose = rotations is not None
+    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), pose_prior=prior if pose else None)
+    steps, answered = [], 0
+    for i, position in enumerate(positions):
+        job = solver.admit(SolveRequest(position, time.monotonic() + 30.0, rotation=rotations[i] if pose else None))
+        taken = 0
+        while job.result is None:
+            solver.step()
+            taken += 1
+        answered += job.result.ok
+        if job.result.ok:
+            steps.append(taken)
+    world.close()
+    counted = torch.tensor(steps, dtype=torch.float64) if steps else torch.tensor([math.nan], dtype=torch.float64)
+    return {"refine_targets": len(positions), "refine_answered": answered, "refine_steps_median": counted.median().item(),
+            "refine_steps_mean": counted.mean().item(), "refine_steps_p90": counted.quantile(0.9).item()}
 
 
 def table(result: dict) -> str:
@@ -193,6 +221,11 @@ def _spread(result: dict) -> str:
     """The p90 and mean figures beside the table's medians."""
     text = (f"best-of-256 p90 tip error {result['best256_p90_error_m'] * 1000:.2f} mm; single-sample mean tip error "
             f"{result['single_mean_error_m'] * 100:.2f} cm.")
+    if "refine_steps_median" in result:
+        text += (f" Refinement (the node's solver, one answer per target in free space, {result['refine_targets']} targets, "
+                 f"{result['refine_answered']} answered): a first verified answer after a median of "
+                 f"{result['refine_steps_median']:.0f} solver steps (mean {result['refine_steps_mean']:.1f}, p90 "
+                 f"{result['refine_steps_p90']:.0f}), a step being one refinement iteration of the request's rows.")
     if result.get("condition") == "pose":
         text += (f" Orientation: best-of-256 p90 {math.degrees(result['best256_p90_rotation_rad']):.2f}°, single-sample mean "
                  f"{math.degrees(result['single_mean_rotation_rad']):.2f}°.")
