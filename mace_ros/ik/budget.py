@@ -78,7 +78,17 @@ class LinearCost:
         return seconds * 0.5 ** ((time.monotonic() - when) / OVERRUN_HALF_LIFE_S)
 
     def __call__(self, units: float) -> float:
-        return self.scale * (self.fixed_s + self.per_unit_s * units)
+        return self.scale * self.shape(units)
+
+    def shape(self, units: float) -> float:
+        """The cost at scale 1: what a measured time is divided by to read the level it ran at."""
+        return self.fixed_s + self.per_unit_s * units
+
+    def units_in(self, seconds: float, scale: float | None = None) -> float:
+        """How many units fit in `seconds` at `scale` (default: the level followed so far); inf if none cost."""
+        if self.per_unit_s <= 0:
+            return math.inf
+        return (seconds / (self.scale if scale is None else scale) - self.fixed_s) / self.per_unit_s
 
 
 class SolveTime:
@@ -129,6 +139,4 @@ class StageCosts:
 
     def draw_size(self, time_s: float, least: int, most: int) -> int:
         """How many candidates one sampling pass may draw in `time_s`, within [least, most]."""
-        sample = self.sample
-        fits = most if sample.per_unit_s <= 0 else int((time_s / sample.scale - sample.fixed_s) / sample.per_unit_s)
-        return max(least, min(most, fits))
+        return max(least, min(most, int(min(most, self.sample.units_in(time_s)))))

@@ -594,10 +594,10 @@ class BatchSolver:
         if batch <= least:
             return first
         cost, targets = self.costs.sample, len(conditions)
-        pace = (time.monotonic() - started) / (cost.fixed_s + cost.per_unit_s * least * targets)  # this pass's scale
+        pace = (time.monotonic() - started) / cost.shape(least * targets)  # this pass's scale
         more = batch - least
-        if pace > 0 and cost.per_unit_s > 0:
-            more = min(more, int(((until - time.monotonic()) / pace - cost.fixed_s) / (cost.per_unit_s * targets)))
+        if pace > 0:
+            more = int(min(more, cost.units_in(until - time.monotonic(), pace) / targets))
         if more < 1:
             return first
         return torch.cat([first, model.sample(conditions, more, generator=self.generator)], dim=1)
