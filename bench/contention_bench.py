@@ -4,8 +4,8 @@ A robot's computer runs perception, planning and control beside the IK server, s
 normal case. `ik_server` runs as a subprocess and every call is an rclpy round trip on a
 scene's certified goals, under four conditions: quiet; one and two CPU-bound processes beside the node
 (started once the node is up, killed when the condition ends); and the node pinned to one core
-(`taskset -c 0`, so its `solver_cpus` sees one CPU). Then 1, 2, 4, 8 closed-loop clients, each its own
-node, call compute_ik on a static cluttered scene for goodput. Every returned solution is judged by
+(`taskset -c 0`, so its `solver_cpus` sees one CPU). Then 1, 2, 4, 8 closed-loop clients (service clients
+on one lean node) call compute_ik on a static cluttered scene for goodput. Every returned solution is judged by
 the independent oracle (zero padding): an invalid one is a false claim.
 """
 
@@ -16,6 +16,7 @@ import os
 import platform
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
@@ -24,12 +25,18 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from bench import write_report
-from bench.load_bench import LATE_S, Judge, LoadSettings, SceneLog, _percentile, _phase
+import rclpy
+from bench.load_bench import LATE_S, SCENE_IN_MESSAGE, _percentile
 from bench.oracle import Oracle, arm_config
 from bench.scenes import SCENE_NAMES, Scene, load_scene
 from bench.server import POSITION_ONLY, running_server
-from mace_ros.ros.client import IKClient, scene_objects
+from geometry_msgs.msg import Point
+from mace_ros.ros.client import IKClient, duration, scene_objects
 from moveit_msgs.msg import MoveItErrorCodes
+from moveit_msgs.srv import GetPositionIK
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
 
 SUCCESS = MoveItErrorCodes.SUCCESS
 CODE_NAMES = {v: k for k, v in vars(MoveItErrorCodes).items() if k.isupper() and isinstance(v, int)}
@@ -195,30 +202,105 @@ def bench_condition(name: str, client: IKClient, scenes: dict[str, Scene], oracl
     }
 
 
+class ClosedLoopClients:
+    """`count` compute_ik clients (each its own ROS service client) on one node, spun by one executor
+    thread: each sends again from its reply's callback. A load generator that costs a fraction of a
+    millisecond per call, so the CPU goes to the node under test: eight `IKClient`s, each with a context,
+    ~15 entities and an executor of its own, took most of a core themselves on 2 cores."""
+
+    def __init__(self, count: int, timeout: float = 60.0):
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.node = Node("mace_closed_loop", context=self.context)
+        self.clients = [self.node.create_client(GetPositionIK, "/compute_ik") for _ in range(count)]
+        for client in self.clients:
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise TimeoutError(f"service {client.srv_name} not available after {timeout} s")
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spin.start()
+
+    def run(self, k: int, targets: np.ndarray, timeout_s: float, seconds: float) -> tuple[list[tuple], float, float]:
+        """The first `k` clients in closed loop for `seconds`: (round trip or None, response or None,
+        target) per request, the wall time and this process's CPU seconds meanwhile. A request without a
+        reply 5 s after the end counts as none."""
+        records: list[tuple] = []
+        lock, finished = threading.Lock(), threading.Event()
+        running = [k]
+        stop_at = time.perf_counter() + seconds
+
+        def send(i: int, n: int) -> None:
+            target = targets[(i * 7 + n) % len(targets)]
+            request = GetPositionIK.Request()
+            ik = request.ik_request
+            ik.avoid_collisions = True
+            ik.pose_stamped.pose.position = Point(x=float(target[0]), y=float(target[1]), z=float(target[2]))
+            ik.pose_stamped.pose.orientation.w = 1.0
+            ik.timeout = duration(timeout_s)
+            sent = time.perf_counter()
+            future = self.clients[i].call_async(request)
+            future.add_done_callback(lambda f: answered(i, n, sent, target, f))
+
+        def answered(i: int, n: int, sent: float, target: np.ndarray, future) -> None:
+            now = time.perf_counter()
+            with lock:
+                records.append((now - sent, future.result(), target))
+            if now < stop_at:
+                send(i, n + 1)
+                return
+            with lock:
+                running[0] -= 1
+                if not running[0]:
+                    finished.set()
+
+        cpu, started = os.times(), time.perf_counter()
+        for i in range(k):
+            send(i, 0)
+        finished.wait(seconds + 5.0)
+        elapsed, used = time.perf_counter() - started, os.times()
+        with lock:
+            records += [(None, None, None)] * running[0]
+        return records, elapsed, (used.user + used.system) - (cpu.user + cpu.system)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self._spin.join(timeout=5)
+
+
 def closed_loop(scene: Scene, s: ContentionSettings) -> dict[int, dict]:
-    """Per client count: that many clients, each its own node, sending compute_ik again as soon as they
-    have an answer, for `duration_s`; answers judged in the scene version they name."""
-    clients = [IKClient(timeout=60) for _ in range(max(s.client_counts))]
+    """Per client count: that many clients sending compute_ik again as soon as they have an answer, for
+    `duration_s`; answers judged by the oracle in the scene version they name."""
+    installer, clients = IKClient(timeout=60), ClosedLoopClients(max(s.client_counts))
     try:
-        judge = Judge(scene.obstacles, SceneLog(place_of={_install(clients[0], scene): -1}))
-        targets = scene.targets.numpy()
+        version = _install(installer, scene)
+        oracle, targets = Oracle(scene.obstacles), scene.targets.numpy()
         out = {}
         for k in s.client_counts:
-            load = LoadSettings(scene=scene.name, clients=k, duration_s=s.duration_s, timeout_s=s.timeout_s,
-                                sample_n=0, bad_every=0, paced=False)
-            raw, elapsed = _phase(clients[:k], judge, targets, load, s.duration_s)
-            # load_bench's Call: code 0 is no reply; `valid` is the verdict on the one solution of a SUCCESS.
-            calls = [Call("compute_ik", c.code or None, c.latency_s, int(c.code == SUCCESS), int(bool(c.valid))) for c in raw]
+            records, elapsed, cpu_s = clients.run(k, targets, s.timeout_s, s.duration_s)
+            calls = []
+            for round_trip, response, target in records:
+                if response is None:
+                    calls.append(Call("compute_ik", None, s.timeout_s + 5.0, 0, 0))
+                    continue
+                code, found = response.error_code.val, SCENE_IN_MESSAGE.search(response.error_code.message)
+                # An answer naming another scene version than the one installed is a false claim.
+                valid = code == SUCCESS and found is not None and int(found.group(1)) == version and \
+                    oracle.valid_one(arm_config(response.solution.joint_state), target)
+                calls.append(Call("compute_ik", code, round_trip, int(code == SUCCESS), int(valid), response.error_code.message))
             row = summarise(calls, s.timeout_s)
-            row.update(clients=k, elapsed_s=elapsed, requests_per_s=len(calls) / elapsed,
+            row.update(clients=k, elapsed_s=elapsed, requests_per_s=len(calls) / elapsed, client_cpu=cpu_s / elapsed,
                        goodput_per_s=sum(c.success(s.timeout_s) for c in calls) / elapsed,
                        timed_out=sum(c.code == MoveItErrorCodes.TIMED_OUT for c in calls) / max(len(calls), 1))
             out[k] = row
-            print(f"  closed loop, {k} clients: goodput {row['goodput_per_s']:.1f}/s, success {row['success']:.0%}", flush=True)
+            print(f"  closed loop, {k} clients: goodput {row['goodput_per_s']:.1f}/s, success {row['success']:.0%}, "
+                  f"clients' CPU {row['client_cpu']:.2f} cores", flush=True)
         return out
     finally:
-        for client in clients:
-            client.close()
+        clients.close()
+        installer.close()
 
 
 def versus_quiet(conditions: dict[str, dict]) -> None:
@@ -297,11 +379,11 @@ def tables(results: dict, s: ContentionSettings) -> str:
     if loop:
         lines += ["", f"Closed loop on `{s.loop_scene}` (quiet, compute_ik, {s.timeout_s:g} s timeouts, {s.duration_s:g} s per count):", "",
                   f"| clients | requests | requests/s | goodput (valid answers/s) | success | TIMED_OUT (shed or out of time) | late | "
-                  f"round trip {q} ms | codes | false claims |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  f"round trip {q} ms | codes | false claims | clients' CPU (cores) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for k, x in loop.items():
             lines.append(f"| {k} | {x['calls']} | {x['requests_per_s']:.1f} | {x['goodput_per_s']:.1f} | {x['success']:.1%} | "
                          f"{x['timed_out']:.1%} | {x['late']:.1%} | {_quantiles(x['round_trip_ms'])} | {_codes(x['codes'])} | "
-                         f"{x['false_claims']} |")
+                         f"{x['false_claims']} | {x.get('client_cpu', float('nan')):.2f} |")
     ratio = goodput_ratio(loop, s)
     if ratio is not None:
         many, few, bar = s.goodput_bar
@@ -366,7 +448,8 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ContentionSet
         f"Success: an oracle-valid answer in a reply within the timeout. ttf: the round trip of a reply holding a valid "
         f"answer (sample_ik's answers arrive together). Late: a reply after timeout + {LATE_S * 1e3:.0f} ms, or none. "
         f"vs quiet: success over quiet's success, over all scenes and in the lowest scene (the targets hold in "
-        f"every scene). Closed loop: each client its own rclpy node in this process, sending again as soon as it has "
-        f"an answer; goodput = oracle-valid answers within the timeout per second.\n\n{text}\n\n{logs}\n",
+        f"every scene). Closed loop: each client its own ROS service client, all on one node of this process spun by one "
+        f"executor thread, each sending again from its reply's callback (a load generator that costs the node's CPU "
+        f"little: its own use is the last column); goodput = oracle-valid answers within the timeout per second.\n\n{text}\n\n{logs}\n",
     )
     return data
