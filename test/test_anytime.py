@@ -16,7 +16,7 @@ import torch
 
 from bench.oracle import Oracle
 from mace_ros.ik.budget import MAX_OVERRUN_S, OVERRUN_HALF_LIFE_S, REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
-from mace_ros.ik.solver import DRAW_SHARE, BatchSolver, SolveRequest, Status, solve
+from mace_ros.ik.solver import DRAW_SHARE, MIN_ROWS, BatchSolver, SolveRequest, Status, solve
 from mace_ros.world.shapes import box
 
 FREE_TARGET = torch.tensor([0.5, 0.1, 0.4])
@@ -202,6 +202,31 @@ def test_a_sampling_pass_that_runs_slower_than_measured_stops_at_its_share_of_th
     else:
         assert job.top_k <= job.stats.sampled < planned
         assert clock.now - started <= DRAW_SHARE * 0.2, "the pass ended within its share of the time left"
+
+
+def test_a_request_that_arrives_while_others_refine_gets_a_round_cut_to_the_time_not_shed(world, prior, monkeypatch):
+    """Sampling has become expensive (a busy core: 32 draws would take 0.5 s) and one request is
+    refining. A second one arrives with 0.25 s left, more than a quick solve needs: it is not shed for
+    the cost of a full sampling pass it need not take; it gets a first round of the draws that fit a
+    share of its time (MIN_ROWS at the least), and every open request waits no longer than that pass."""
+    clock = ManualClock()
+    monkeypatch.setattr("mace_ros.ik.solver.time", clock)
+    costs = StageCosts(LinearCost(0.01, 0.015), LinearCost(0.0025, 2e-5), LinearCost(0.001, 2e-4), SolveTime(0.05, 0.01))
+    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), costs=costs)
+    running = solver.admit(SolveRequest(FREE_TARGET, clock.now + 2.0))
+    solver.step()
+    assert running.stats.rounds == 1 and running.result is None
+    arrived = solver.admit(SolveRequest(FREE_TARGET + torch.tensor([0.0, 0.05, 0.0]), clock.now + 0.25))
+    solver.step()
+    assert arrived.result is None or arrived.result.status is not Status.OVERLOADED, arrived.result.message
+    assert arrived.stats.rounds == 1
+    fits = int(costs.sample.units_in(DRAW_SHARE * 0.25))
+    assert arrived.stats.sampled == max(MIN_ROWS, fits) < arrived.batch
+    while solver.active:
+        solver.step()
+        clock.now += 0.005
+    assert running.result.ok and arrived.result.ok, (running.result.message, arrived.result.message)
+    assert world.verify(torch.cat([running.result.solutions, arrived.result.solutions])).all()
 
 
 def test_requests_get_rows_earliest_deadline_first(world, prior):

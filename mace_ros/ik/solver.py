@@ -425,8 +425,16 @@ class BatchSolver:
         overrun = self.costs.overrun_s
         # Requests finalised in one step are finalised one after another: each one's time left must hold
         # the next step and the final reserves of all those due before it, not its own alone.
+        # A request that has no rows yet has nothing to finalise: it is shed in `_draw` when even a quick
+        # solve no longer fits (or here once its deadline passed), not by the cost of a step it is not in:
+        # under load that step holds other requests' sampling pass, and it shed new requests on arrival
+        # (8 closed-loop clients: most requests shed 1 ms after they reached the solver).
         reserves = 0.0
         for job, live in open_jobs:
+            if not job.stats.rounds:
+                if job.deadline <= now:
+                    self._finalise(job)
+                continue
             reserves += self._final_reserve(job, live)
             if job.deadline - now <= next_step + min(overrun, OVERRUN_SHARE * (job.deadline - job.start)) + reserves:
                 self._finalise(job)
@@ -447,10 +455,19 @@ class BatchSolver:
     def _next_step_s(self, open_jobs: list[tuple[_Job, int]]) -> float:
         """What the coming step costs: the sampling pass for the requests running low on rows (at least
         their rows' worth of draws) and one iteration over every row then."""
-        rows = sum(live for _, live in open_jobs)
-        draws = sum(job.top_k for job, live in open_jobs if job.running_low(live) and not len(job.reserve))
-        room = max(0, self.max_rows - rows)
-        return (self.costs.sample(min(draws, room)) if draws and room else 0.0) + self.costs.iterate(rows + min(draws, room))
+        rows, room = sum(live for _, live in open_jobs), max(0, self.max_rows - sum(live for _, live in open_jobs))
+        needy = [job for job, live in open_jobs if job.running_low(live) and not len(job.reserve)]
+        draws = min(sum(job.top_k for job in needy), room)
+        if not draws:
+            return self.costs.iterate(rows)
+        # The pass is cut to its share of the soonest deadline (`_draw`), never below MIN_ROWS a request.
+        floor = self.costs.sample(min(room, MIN_ROWS * len(needy)))
+        sample = max(floor, min(self.costs.sample(draws), DRAW_SHARE * self._soonest(time.monotonic())))
+        return sample + self.costs.iterate(rows + draws)
+
+    def _soonest(self, now: float) -> float:
+        """The time left to the earliest deadline among the open requests."""
+        return min((job.deadline for job, _ in self._jobs if job.result is None), default=now) - now
 
     def _final_reserve(self, job: _Job, rows: int) -> float:
         """The time kept at the end of a request for its last probe and exact checks."""
@@ -512,14 +529,18 @@ class BatchSolver:
         self._retire()  # those shed or answered above leave now, not after the pass drawn for the others
         if not needy:
             return
-        # One sampling pass draws for every needy request, so the pass is what must fit: a share of the
-        # soonest deadline's time left. The pass draws as many for each target as for the largest, so
-        # the draws are split evenly (a request with a larger batch got no more, only the pass longer).
-        # The first round always starts, with a batch the time allows (at least its rows).
-        soonest = min(j.deadline for _, j, _ in needy) - now
-        total = self.costs.draw_size(DRAW_SHARE * soonest, sum(picks for _, _, picks in needy), sum(j.batch for _, j, _ in needy))
+        # One sampling pass draws for every needy request, and every open request waits for it: the pass
+        # is what must fit, a share of the soonest deadline's time left among all of them. The pass draws
+        # as many for each target as for the largest, so the draws are split evenly (a request with a
+        # larger batch got no more, only the pass longer). The first round always starts, with the draws
+        # the time allows (MIN_ROWS at the least): under load many small rounds, not a few large ones
+        # that left the requests already refining two iterations each (8 clients on 2 busy cores).
+        soonest = self._soonest(now)
+        floors = {id(j): min(picks, MIN_ROWS) for _, j, picks in needy}
+        total = self.costs.draw_size(DRAW_SHARE * soonest, sum(floors.values()), sum(j.batch for _, j, _ in needy))
         even = total // len(needy)
-        sizes = {id(j): max(picks, min(j.batch, even)) for _, j, picks in needy}
+        sizes = {id(j): max(floors[id(j)], min(j.batch, even)) for _, j, _ in needy}
+        needy = [(group, j, min(picks, sizes[id(j)])) for group, j, picks in needy]
         drawn: dict[int, torch.Tensor] = {}
         by_model: dict[int, tuple[AutoregressiveGMM, list[tuple[_Job, int]]]] = {}  # model -> (model, [(request, draws)])
         shares: dict[int, list[AutoregressiveGMM]] = {}  # per request: the conditional models it draws from, in order
