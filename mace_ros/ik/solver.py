@@ -453,9 +453,10 @@ class BatchSolver:
 
     # ---- how the time is spent -----------------------------------------------------------------
     def _next_step_s(self, open_jobs: list[tuple[_Job, int]]) -> float:
-        """What the coming step costs: the sampling pass for the requests running low on rows (at least
-        their rows' worth of draws) and one iteration over every row then."""
-        rows, room = sum(live for _, live in open_jobs), max(0, self.max_rows - sum(live for _, live in open_jobs))
+        """What the coming step costs: the sampling pass for the requests running low on rows (cut as
+        `_draw` cuts it) and one iteration over every row then."""
+        rows = sum(live for _, live in open_jobs)
+        room = max(0, self.max_rows - rows)
         needy = [job for job, live in open_jobs if job.running_low(live) and not len(job.reserve)]
         draws = min(sum(job.top_k for job in needy), room)
         if not draws:
