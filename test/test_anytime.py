@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from bench.oracle import Oracle
+from pace import one_answer_s
 from mace_ros.ik.budget import MAX_OVERRUN_S, OVERRUN_HALF_LIFE_S, REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
 from mace_ros.ik.solver import DRAW_SHARE, MIN_ROWS, BatchSolver, SolveRequest, Status, solve
 from mace_ros.world.shapes import box
@@ -102,8 +103,12 @@ def test_the_seed_is_refined_first_and_answers_are_ranked_by_distance_to_it(worl
 
 
 def test_many_answers_in_a_short_time_answers_with_what_it_found(world, prior):
-    """256 asked in 40 ms: SUCCESS with the k found (k >= 1), and the result says how many were asked and why it stopped."""
-    result = solve(FREE_TARGET, world, prior, n_solutions=256, budget_s=0.04)
+    """256 asked in 40 ms (or three single answers' worth where this machine is slower now, as in
+    `test_node::test_timeout_is_honoured`: pinned to a core shared with a CPU-bound process, one answer
+    took longer than 40 ms): SUCCESS with the k found (k >= 1), and the result says how many were
+    asked and why it stopped. Whether 40 ms suffices on a busy machine is `bench contention`'s."""
+    one = one_answer_s(lambda: solve(FREE_TARGET, world, prior, n_solutions=1, budget_s=1.0))
+    result = solve(FREE_TARGET, world, prior, n_solutions=256, budget_s=max(0.04, 3 * one))
     assert result.ok, result.message
     assert 1 <= len(result.solutions) < 256 and result.requested == 256 and result.stopped == "deadline"
     assert world.verify(result.solutions).all()
