@@ -418,7 +418,7 @@ class BatchSolver:
         now = time.monotonic()
         open_jobs = sorted(((job, live) for group in self._groups.values() for job, live in zip(group.jobs, group.rows_per_job())
                             if job.result is None), key=lambda entry: entry[0].deadline)
-        next_step = STEP_MARGIN * self._next_step_s(open_jobs)
+        next_step = STEP_MARGIN * self._next_step_s(open_jobs, now)
         # On a core shared with other work a stage overruns its measured cost by the time this thread
         # was not running: the largest recent overrun is kept too (`StageCosts.overrun_s`), up to a
         # share of each request's time, so that a short request still gets to search.
@@ -452,7 +452,7 @@ class BatchSolver:
         self._groups = {}
 
     # ---- how the time is spent -----------------------------------------------------------------
-    def _next_step_s(self, open_jobs: list[tuple[_Job, int]]) -> float:
+    def _next_step_s(self, open_jobs: list[tuple[_Job, int]], now: float) -> float:
         """What the coming step costs: the sampling pass for the requests running low on rows (cut as
         `_draw` cuts it) and one iteration over every row then."""
         rows = sum(live for _, live in open_jobs)
@@ -463,7 +463,7 @@ class BatchSolver:
             return self.costs.iterate(rows)
         # The pass is cut to its share of the soonest deadline (`_draw`), never below MIN_ROWS a request.
         floor = self.costs.sample(min(room, MIN_ROWS * len(needy)))
-        sample = max(floor, min(self.costs.sample(draws), DRAW_SHARE * self._soonest(time.monotonic())))
+        sample = max(floor, min(self.costs.sample(draws), DRAW_SHARE * self._soonest(now)))
         return sample + self.costs.iterate(rows + draws)
 
     def _soonest(self, now: float) -> float:
