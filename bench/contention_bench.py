@@ -30,8 +30,7 @@ from bench.load_bench import LATE_S, SCENE_IN_MESSAGE, _percentile
 from bench.oracle import Oracle, arm_config
 from bench.scenes import SCENE_NAMES, Scene, load_scene
 from bench.server import POSITION_ONLY, running_server
-from geometry_msgs.msg import Point
-from mace_ros.ros.client import IKClient, duration, scene_objects
+from mace_ros.ros.client import IKClient, compute_ik_request, scene_objects
 from moveit_msgs.msg import MoveItErrorCodes
 from moveit_msgs.srv import GetPositionIK
 from rclpy.context import Context
@@ -232,12 +231,7 @@ class ClosedLoopClients:
 
         def send(i: int, n: int) -> None:
             target = targets[(i * 7 + n) % len(targets)]
-            request = GetPositionIK.Request()
-            ik = request.ik_request
-            ik.avoid_collisions = True
-            ik.pose_stamped.pose.position = Point(x=float(target[0]), y=float(target[1]), z=float(target[2]))
-            ik.pose_stamped.pose.orientation.w = 1.0
-            ik.timeout = duration(timeout_s)
+            request = compute_ik_request(target, timeout_s)
             sent = time.perf_counter()
             future = self.clients[i].call_async(request)
             future.add_done_callback(lambda f: answered(i, n, sent, target, f))

@@ -82,6 +82,26 @@ class SpinningNode:
         self._spin.join(timeout=5)
 
 
+def compute_ik_request(position: Sequence[float], timeout: float = 0.0, frame_id: str = "",
+                       orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0), **fields) -> GetPositionIK.Request:
+    """A GetPositionIK request for a pose (quaternion x, y, z, w), as `IKClient.compute_ik` and load
+    generators send it; `fields`: group_name, avoid_collisions, ik_link_name, timeout_msg, seed (names, values)."""
+    request = GetPositionIK.Request()
+    ik = request.ik_request
+    ik.group_name = fields.pop("group_name", "")
+    ik.avoid_collisions = fields.pop("avoid_collisions", True)
+    ik.ik_link_name = fields.pop("ik_link_name", "")
+    ik.pose_stamped.header.frame_id = frame_id
+    ik.pose_stamped.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+    ik.pose_stamped.pose.orientation = _quaternion(orientation)
+    ik.timeout = fields.pop("timeout_msg", duration(timeout))
+    seed = fields.pop("seed", None)
+    if seed is not None:
+        ik.robot_state.joint_state.name, ik.robot_state.joint_state.position = list(seed[0]), [float(v) for v in seed[1]]
+    assert not fields, f"unknown fields {fields}"
+    return request
+
+
 class IKClient(SpinningNode):
     """The node's services and actions as blocking calls. A `frame_id` of "" is the robot's base
     frame and an empty group name is the server's group, so nothing here names a robot."""
@@ -120,20 +140,7 @@ class IKClient(SpinningNode):
                    orientation: Sequence[float] = (0.0, 0.0, 0.0, 1.0), **fields) -> GetPositionIK.Response:
         """MoveIt's compute_ik for a pose: `orientation` is a quaternion (x, y, z, w); a server with
         `position_only_ik` ignores it."""
-        request = GetPositionIK.Request()
-        ik = request.ik_request
-        ik.group_name = fields.pop("group_name", "")
-        ik.avoid_collisions = fields.pop("avoid_collisions", True)
-        ik.ik_link_name = fields.pop("ik_link_name", "")
-        ik.pose_stamped.header.frame_id = frame_id
-        ik.pose_stamped.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
-        ik.pose_stamped.pose.orientation = _quaternion(orientation)
-        ik.timeout = fields.pop("timeout_msg", duration(timeout))
-        seed = fields.pop("seed", None)
-        if seed is not None:
-            ik.robot_state.joint_state.name, ik.robot_state.joint_state.position = list(seed[0]), [float(v) for v in seed[1]]
-        assert not fields, f"unknown fields {fields}"
-        return self.call(self.compute_ik_client, request)
+        return self.call(self.compute_ik_client, compute_ik_request(position, timeout, frame_id, orientation, **fields))
 
     def compute_ik_batch(self, positions: Sequence[Sequence[float]], timeout: float = 0.0, frame_id: str = "",
                          orientations: Sequence[Sequence[float]] | None = None, avoid_collisions: bool = True,
