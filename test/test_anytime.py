@@ -17,7 +17,7 @@ import torch
 from bench.oracle import Oracle
 from pace import one_answer_s
 from mace_ros.ik.budget import MAX_OVERRUN_S, OVERRUN_HALF_LIFE_S, REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
-from mace_ros.ik.solver import DRAW_SHARE, MIN_ROWS, BatchSolver, SolveRequest, Status, solve
+from mace_ros.ik.solver import DRAW_SHARE, MIN_ROWS, SPLIT_MARGIN, BatchSolver, SolveRequest, Status, solve
 from mace_ros.world.shapes import box
 
 FREE_TARGET = torch.tensor([0.5, 0.1, 0.4])
@@ -103,12 +103,12 @@ def test_the_seed_is_refined_first_and_answers_are_ranked_by_distance_to_it(worl
 
 
 def test_many_answers_in_a_short_time_answers_with_what_it_found(world, prior):
-    """256 asked in 40 ms (or three single answers' worth where this machine is slower now, as in
-    `test_node::test_timeout_is_honoured`: pinned to a core shared with a CPU-bound process, one answer
-    took longer than 40 ms): SUCCESS with the k found (k >= 1), and the result says how many were
-    asked and why it stopped. Whether 40 ms suffices on a busy machine is `bench contention`'s."""
+    """256 asked in three single answers' worth of time: SUCCESS with the k found (k >= 1), and the
+    result says how many were asked and why it stopped. The budget is a ratio to this machine's pace:
+    a fixed 40 ms held all 256 on a fast quiet machine (33 ms) and not one answer on a core shared with
+    a CPU-bound process. Whether 40 ms suffices where is `bench contention`'s."""
     one = one_answer_s(lambda: solve(FREE_TARGET, world, prior, n_solutions=1, budget_s=1.0))
-    result = solve(FREE_TARGET, world, prior, n_solutions=256, budget_s=max(0.04, 3 * one))
+    result = solve(FREE_TARGET, world, prior, n_solutions=256, budget_s=3 * one)
     assert result.ok, result.message
     assert 1 <= len(result.solutions) < 256 and result.requested == 256 and result.stopped == "deadline"
     assert world.verify(result.solutions).all()
@@ -181,32 +181,38 @@ def test_a_stage_remembers_its_worst_recent_overrun_and_forgets_it_in_seconds(mo
     assert costs.overrun_s == pytest.approx(0.02, rel=0.01), "a step's margin holds its iteration's overrun"
 
 
-@pytest.mark.parametrize("slowdown", [1.0, 10.0])
-def test_a_sampling_pass_that_runs_slower_than_measured_stops_at_its_share_of_the_time(world, prior, monkeypatch, slowdown):
+@pytest.mark.parametrize("slowdown, budget", [(1.0, 0.1), (5.0, 0.1), (SPLIT_MARGIN, 2.0)])
+def test_a_sampling_pass_that_runs_slower_than_measured_stops_at_its_share_of_the_time(world, prior, monkeypatch, slowdown, budget):
     """The core becomes `slowdown` times slower than the costs measured so far (another process took
-    it): the pass reads its own pace after the rows the request needs and draws only what still fits
-    its share of the time left, instead of overrunning it by the slowdown. At the measured pace it
-    draws the whole batch it planned."""
+    it). Where the planned pass is a large part of its share of the time left, it reads its own pace
+    after the rows the request needs and draws only what still fits, instead of overrunning it by the
+    slowdown; where the share holds SPLIT_MARGIN such passes, it is one call (a split pays the pass's
+    fixed cost twice) and ends within the share at that slowdown. At the measured pace it draws the
+    whole batch it planned."""
     clock = ManualClock()
     monkeypatch.setattr("mace_ros.ik.solver.time", clock)
     costs = StageCosts.defaults()
     model_sample = prior.sample
+    calls = []
 
     def slow_sample(conditions, n, generator=None):  # takes `slowdown` x what the cost model predicts
+        calls.append(n)
         clock.now += slowdown * costs.sample(n * len(conditions))
         return model_sample(conditions, n, generator=generator)
 
     monkeypatch.setattr(prior, "sample", slow_sample)
     solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), costs=costs)
     started = clock.now
-    job = solver.admit(SolveRequest(FREE_TARGET, started + 0.2, n_solutions=4))
-    planned = costs.draw_size(DRAW_SHARE * 0.2, job.top_k, job.batch)
+    job = solver.admit(SolveRequest(FREE_TARGET, started + budget, n_solutions=4))
+    planned = costs.draw_size(DRAW_SHARE * budget, job.top_k, job.batch)
     solver.step()
     if slowdown == 1.0:
         assert job.stats.sampled == planned
+    elif budget > 1.0:
+        assert job.stats.sampled == planned and calls == [planned]
     else:
-        assert job.top_k <= job.stats.sampled < planned
-        assert clock.now - started <= DRAW_SHARE * 0.2, "the pass ended within its share of the time left"
+        assert job.top_k <= job.stats.sampled < planned and len(calls) == 2
+    assert clock.now - started <= DRAW_SHARE * budget, "the pass ended within its share of the time left"
 
 
 def test_a_request_that_arrives_while_others_refine_gets_a_round_cut_to_the_time_not_shed(world, prior, monkeypatch):

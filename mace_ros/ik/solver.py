@@ -44,6 +44,7 @@ MIN_STEPS = 4  # refinement iterations a new round of candidates needs at the le
 MIN_ROWS = 4  # candidate rows a request's first round needs at the least
 EVIDENCE_CHECKS = 16  # converged candidates that all collide: enough to answer "no collision-free solution", not "timed out"
 DRAW_SHARE = 0.3  # of the time left, at most, for one sampling pass
+SPLIT_MARGIN = 3.0  # a pass drawn in one call must be predicted to fit this many times in its time (else it is split)
 
 
 class Status(str, Enum):
@@ -610,12 +611,16 @@ class BatchSolver:
         """`batch` draws per condition, (T, batch, dof), or fewer (`least` at the least) where this
         pass's own pace says the rest would end after `until`: the pass was sized by the measured cost,
         which follows a core that just became several times slower only over a few passes, and a pass
-        that overran made every request in the solver late."""
+        that overran made every request in the solver late.
+
+        Split only where the time is short: a pass pays a fixed cost (some hundred dispatches) as large
+        as 64 draws', and one request's 64 draws in two calls took twice one call's time (8 requests
+        in closed loop: half the solver's time went to sampling)."""
         started = time.monotonic()
-        first = model.sample(conditions, least, generator=self.generator)
-        if batch <= least:
-            return first
         cost, targets = self.costs.sample, len(conditions)
+        if batch <= least or SPLIT_MARGIN * cost(batch * targets) <= until - started:
+            return model.sample(conditions, batch, generator=self.generator)
+        first = model.sample(conditions, least, generator=self.generator)
         pace = (time.monotonic() - started) / cost.shape(least * targets)  # this pass's scale
         more = batch - least
         if pace > 0:
