@@ -42,9 +42,10 @@ def test_each_joint_net_and_component_match_torch(prior):
             log_w, mean, std = (v[0] for v in prior._mixture(h.unsqueeze(0), slice(i, i + 1)))
             component = (u[:, None] > log_w.exp().cumsum(-1)[:, :-1].double()).sum(-1, keepdim=True)
             want_mean, want_std = mean.gather(-1, component)[:, 0].double(), std.gather(-1, component)[:, 0].double()
-            got_mean, got_std = kernel._component(x.numpy().copy(), u.numpy(), i, net.w_in, net.b_in, net.w_hidden, net.b_hidden,
-                                                  net.w_out, net.b_out, net.centre, net.half, net.components, net.mean_range,
-                                                  net.min_std, net.slope)
+            out = kernel._net(x.numpy().copy(), i, net.w_in, net.b_in, net.w_hidden, net.b_hidden, net.w_out, net.b_out, net.slope)
+            np.testing.assert_allclose(out, h.numpy(), atol=2e-5, rtol=1e-5)
+            got_mean, got_std = kernel._choose(h.numpy(), u.numpy(), i, net.centre, net.half, net.components, net.mean_range,
+                                               net.min_std)
             np.testing.assert_allclose(got_mean, want_mean.numpy(), atol=2e-5, rtol=1e-5)
             np.testing.assert_allclose(got_std, want_std.numpy(), atol=2e-5, rtol=1e-5)
 
@@ -78,3 +79,17 @@ def test_a_model_being_trained_samples_on_the_torch_path_and_never_from_stale_we
 
 def test_set_compiled_false_keeps_the_torch_path(prior):
     assert not prior.copy().set_compiled(False)._compiled_pass()
+
+
+def test_bfloat16_passes_draw_the_mixture_compiled_as_the_torch_path_draws_it(prior, robot):
+    """Matmuls in bfloat16 stay torch's; the mixture's draw is the kernel's, from the same uniforms."""
+    conditions = _conditions(prior, robot, 2, seed=3)
+    try:
+        prior.set_precision("bfloat16")
+        torch_path = prior.set_compiled(False).sample(conditions, 48, generator=torch.Generator().manual_seed(4))
+        compiled = prior.set_compiled(True).sample(conditions, 48, generator=torch.Generator().manual_seed(4))
+    finally:
+        prior.set_precision("float32").set_compiled(True)
+    difference = (compiled - torch_path).abs()
+    assert compiled.shape == (2, 48, prior.dof) and difference.median() < 1e-5 and difference.max() < 1e-2
+    assert bool(((compiled >= prior.lower) & (compiled <= prior.upper)).all())

@@ -80,21 +80,29 @@ def sample_rows(net: NetArrays, x: np.ndarray, uniforms: np.ndarray) -> np.ndarr
     """(R, dof) float32 samples; `x` (R, condition + dof - 1) float32 holds the normalised conditions
     (its joint columns are overwritten), `uniforms` (dof, R, 2) float64 the draws, per joint.
 
-    Per joint, the compiled net picks each row's mixture component; the inverse-CDF draw is SciPy's,
-    vectorised over the rows (the kernel cannot call it and still be cached on disk)."""
+    Per joint, the compiled net and mixture pick each row's component; the inverse-CDF draw is
+    SciPy's, vectorised over the rows (the kernel cannot call it and still be cached on disk)."""
     dof = net.w_in.shape[0]
     q = np.empty((x.shape[0], dof), dtype=np.float32)
     for i in range(dof):
-        mean, std = _component(x, uniforms[i, :, 0], i, net.w_in, net.b_in, net.w_hidden, net.b_hidden, net.w_out, net.b_out,
-                               net.centre, net.half, net.components, net.mean_range, net.min_std, net.slope)
-        lo, hi = net.lower[i], net.upper[i]
-        cdf_lo, cdf_hi = ndtr((lo - mean) / std), ndtr((hi - mean) / std)
-        value = mean + std * ndtri(cdf_lo + uniforms[i, :, 1] * (cdf_hi - cdf_lo))
-        value = np.where(np.isfinite(value), value, mean)  # far in a tail the CDF underflows: the mass sits at the mean's side
-        q[:, i] = np.clip(value, lo, hi)
+        out = _net(x, i, net.w_in, net.b_in, net.w_hidden, net.b_hidden, net.w_out, net.b_out, net.slope)
+        q[:, i] = draw_joint(net, out, uniforms[i], i)
         if i < dof - 1:
             x[:, net.condition_dim + i] = (q[:, i] - net.centre[i]) / net.half[i]
     return q
+
+
+def draw_joint(net: NetArrays, out: np.ndarray, uniforms: np.ndarray, i: int) -> np.ndarray:
+    """Joint i's draws (R,) float32 from its net's raw outputs `out` (R, 3K) float32 and `uniforms`
+    (R, 2) float64: the component by the first uniform, the truncated normal's inverse CDF by the second.
+    A torch pass whose matmuls run in bfloat16 draws here too: the mixture's some twenty small torch
+    operations per joint cost a third of a pass of 64 rows."""
+    mean, std = _choose(out, uniforms[:, 0], i, net.centre, net.half, net.components, net.mean_range, net.min_std)
+    lo, hi = net.lower[i], net.upper[i]
+    cdf_lo, cdf_hi = ndtr((lo - mean) / std), ndtr((hi - mean) / std)
+    value = mean + std * ndtri(cdf_lo + uniforms[:, 1] * (cdf_hi - cdf_lo))
+    value = np.where(np.isfinite(value), value, mean)  # far in a tail the CDF underflows: the mass sits at the mean's side
+    return np.clip(value, lo, hi).astype(np.float32)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -107,15 +115,20 @@ def _leaky(h: np.ndarray, slope: np.float32) -> None:
 
 
 @numba.njit(cache=True, nogil=True)
-def _component(x, u, i, w_in, b_in, w_hidden, b_hidden, w_out, b_out, centre, half, k, mean_range, min_std, slope):
-    """Joint i's net on every row, and each row's chosen mixture component: (mean, std) float64."""
-    rows = x.shape[0]
+def _net(x, i, w_in, b_in, w_hidden, b_hidden, w_out, b_out, slope):
+    """Joint i's net on every row: raw mixture outputs (R, 3K) float32."""
     h = np.dot(x, w_in[i]) + b_in[i]
     _leaky(h, slope)
     for layer in range(w_hidden.shape[0]):
         h = np.dot(h, w_hidden[layer, i]) + b_hidden[layer, i]
         _leaky(h, slope)
-    out = np.dot(h, w_out[i]) + b_out[i]
+    return np.dot(h, w_out[i]) + b_out[i]
+
+
+@numba.njit(cache=True, nogil=True)
+def _choose(out, u, i, centre, half, k, mean_range, min_std):
+    """Each row's mixture component of joint i, chosen by `u`, as (mean, std) float64."""
+    rows = out.shape[0]
     spread = half[i] * mean_range
     two = np.float32(2.0)
     mean = np.empty(rows)

@@ -277,7 +277,8 @@ class AutoregressiveGMM(nn.Module):
         t, c, device, dtype = target.shape[0], self.condition_dim, self.lower.device, self.compute_dtype
         x = torch.zeros(t * n, c + self.dof - 1, device=device, dtype=dtype)
         x[:, :c] = self._normalise_condition(target).repeat_interleave(n, dim=0)
-        if self._compiled_pass():
+        compiled = self._compiled_pass()
+        if compiled and dtype is torch.float32:
             uniforms = torch.stack([torch.rand(t * n, 2, generator=generator, dtype=torch.float64) for _ in range(self.dof)])
             q = torch.from_numpy(kernel.sample_rows(self._net_arrays(), x.numpy(), uniforms.numpy())).view(t, n, self.dof)
             return q[0] if single else q
@@ -292,19 +293,24 @@ class AutoregressiveGMM(nn.Module):
                 h = torch.addmm(b[i, 0], h, w[i])
                 if k < len(layers) - 1:
                     h = activation(h, slope)
-            q[:, i] = self._sample_joint(h.float().unsqueeze(0), i, generator)
+            if compiled:  # bfloat16 matmuls here, the mixture's draw compiled (the same uniforms, in the same order)
+                u = torch.rand(t * n, 2, generator=generator, dtype=torch.float64)
+                q[:, i] = torch.from_numpy(kernel.draw_joint(self._net_arrays(), h.float().numpy(), u.numpy(), i))
+            else:
+                q[:, i] = self._sample_joint(h.float().unsqueeze(0), i, generator)
             if i < self.dof - 1:
                 x[:, c + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
         q = q.view(t, n, self.dof)
         return q[0] if single else q
 
     def _compiled_pass(self) -> bool:
-        """The compiled pass serves float32 sampling on the CPU of a frozen model (one being tuned changes
-        its weights every step: its arrays would be stale)."""
+        """The compiled pass serves sampling on the CPU of a frozen model (one being tuned changes its
+        weights every step: its arrays would be stale): the whole pass in float32, the mixture's draws
+        in bfloat16 (whose matmuls stay torch's)."""
         if any(p.requires_grad for p in self.parameters()):
             self.__dict__.pop("_kernel_arrays", None)  # an optimiser may change the weights in place without notice
             return False
-        return self.compiled and self.lower.device.type == "cpu" and self.compute_dtype is torch.float32
+        return self.compiled and self.lower.device.type == "cpu"
 
     def _net_arrays(self) -> kernel.NetArrays:
         key = tuple((p.data_ptr(), p._version) for p in self.parameters())
