@@ -168,8 +168,12 @@ def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(eith
     driver.start()
     answered = 0
     try:
-        for i in range(24):
+        i = 0
+        # At least 24 solves, and on until the scene has changed ten times meanwhile (a fast machine
+        # does 24 solves in fewer edits): what the answers name must be followed through many edits.
+        while (i < 24 or len(scene_of) < 10) and i < 500:
             target = (0.5, -0.15 + 0.3 * (i % 4) / 3, 0.4)
+            i += 1
             answer = either_service.solve(torch.tensor(target), 2, 0.15)
             if answer.result is None or not answer.ok:
                 continue
@@ -181,7 +185,7 @@ def test_scene_edits_during_solves_are_seen_by_the_version_the_answer_names(eith
         stop.set()
         driver.join()
     assert answered >= 6
-    assert len(scene_of) >= 10, "the scene should have changed many times meanwhile"
+    assert len(scene_of) >= 10, "the scene should have changed many times meanwhile"  # else 500 solves ran
     assert np.percentile(apply_times, 99) < 0.05, "scene edits must not wait behind solves"
 
 
@@ -241,7 +245,13 @@ def test_tuning_pauses_while_requests_wait(service):
         time.sleep(0.01)
     assert stamps, "the job never started"
     start = time.monotonic()
-    tickets = [service.submit_solve(TARGET + torch.tensor([0.0, 0.02 * k, 0.0]), 256, 1.0 + k) for k in range(10)]
+    tickets: list = []
+    # Always two waiting or being solved, for 0.6 s and at least ten (a fast machine answers ten in
+    # less): the solver is never idle meanwhile.
+    while len(tickets) < 10 or time.monotonic() - start < 0.6:
+        while sum(not t.done() for t in tickets) < 2:
+            tickets.append(service.submit_solve(TARGET + torch.tensor([0.0, 0.02 * (len(tickets) % 10), 0.0]), 256, 5.0))
+        time.sleep(0.002)
     answers = [t.wait(10) for t in tickets]
     end = time.monotonic()
     service.cancel(job)
