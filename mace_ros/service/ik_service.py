@@ -231,8 +231,8 @@ class IKService:
             self._solver.step()
         except Exception as error:
             log.exception("solve failed")
-            self._solver.abandon()
-            for ticket in self._in_flight:
+            self._solver.abandon()  # every request it held, those admitted just now too, is answered here
+            for ticket in [*self._in_flight, *arrived]:
                 ticket.finish(Answer(None, "", self.scene.version, error=f"{type(error).__name__}: {error}"))
             self._in_flight.clear()
         self._in_flight = [t for t in self._in_flight if not t.done()] + [t for t in arrived if not t.done()]
