@@ -1,6 +1,6 @@
 # Parameters of the mace_ros IK server (`ik_server`). Every one has the same default in code;
 # empty strings mean "the shipped one". All but robot_config, robot_description_timeout, base_link, tip_link, prior_checkpoint,
-# pose_prior_checkpoint, prior_precision, device, solver_process, solver_cpus, compiled_kernels,
+# pose_prior_checkpoint, prior_precision, device, solver_process, solver_cpus, solver_processes, compiled_kernels,
 # executor_threads and follow_move_group can be changed while the node runs (`ros2 param set`).
 mace_ik_server:
   ros__parameters:
@@ -17,6 +17,7 @@ mace_ik_server:
     executor_threads: 16        # IK requests wait for their answers in these (more concurrent requests queue in DDS)
     solver_process: true        # solve in a child process with its own interpreter lock (false: a thread of this one)
     solver_cpus: auto           # CPUs of the solver process: auto (with 2 or more, the highest is its alone) | none | "2,3"
+    solver_processes: 2         # the first on solver_cpus; the others on the node's CPUs take the overflow under load (1 CPU: one)
     compiled_kernels: true      # on the CPU, each refinement iteration is one compiled (numba) kernel call; false: the torch path
     follow_move_group: false    # true: follow move_group's monitored_planning_scene and take its scene at start-up
     position_tolerance: 0.001   # m

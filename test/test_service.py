@@ -21,6 +21,7 @@ from mace_ros.mace import TunerConfig
 from mace_ros.service.ik_service import IKService, ServiceConfig, UnreachableTargetError
 from mace_ros.service.tune_queue import JobState, TuneJob, TuneQueueFullError
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR
+from mace_ros.service.solver_pool import SolverPool
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, split_cpus
 from mace_ros.world.collision import AddObject, CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
@@ -205,6 +206,43 @@ def test_a_dead_solver_process_costs_answers_not_the_service(robot, prior):
         version = s.scene_version
         assert s.apply([AddObject(box("crate", (0.1, 0.1, 0.1), (-0.5, 0.5, 0.2)))]) == version + 1  # edits go on
         assert "solver process" in s.solve(TARGET, 1, 0.3).error
+    finally:
+        s.shutdown()
+        world.close()
+
+
+def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_scene_and_outlives_a_member(robot, prior):
+    """Two solver processes: a request alone goes to the first; concurrent ones go to both, each
+    answer valid in the scene every member was given; when one member dies, what it held is answered
+    with the error once and the other goes on serving."""
+    world = CollisionWorld(robot)
+    spec = EngineSpec(str(DEFAULT_ROBOT_CONFIG), robot.spec.base_link, robot.spec.tip_link, "cpu", str(DEFAULT_PRIOR), None, "auto", 0.0,
+                      CONFIG.solve)
+    pool = SolverPool([spec, spec])
+    admitted = [0, 0]
+    for i, member in enumerate(pool.members):
+        def counting(request, on_done, i=i, admit=member.admit):
+            admitted[i] += 1
+            admit(request, on_done)
+        member.admit = counting
+    s = IKService(world, prior, CONFIG, solver_process=pool)
+    wall = box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2))
+    try:
+        s.apply([AddObject(wall)])
+        oracle = Oracle([wall])
+        for _ in range(3):
+            assert s.solve(TARGET, 1, 0.5).ok
+        assert admitted == [3, 0], "one request at a time: the first member, on its own core"
+        targets = [torch.tensor([0.55, -0.15 + 0.04 * k, 0.38]) for k in range(8)]
+        answers = [t.wait(10) for t in [s.submit_solve(target, 4, 1.0) for target in targets]]
+        assert admitted[1] >= 1, admitted
+        for target, answer in zip(targets, answers):
+            assert answer.ok, answer.result.message if answer.result else answer.error
+            assert all(oracle.valid(q, target.tolist()) for q in answer.result.solutions.double().numpy())
+        pool.members[0]._process.kill()
+        pool.members[0]._process.join(5)
+        replies = [s.solve(TARGET, 1, 0.5) for _ in range(3)]
+        assert all(r.ok for r in replies[1:]), [r.error for r in replies]
     finally:
         s.shutdown()
         world.close()

@@ -39,6 +39,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "executor_threads": (16, "the executor is made at launch"),
     "solver_process": (True, "the solver is started at launch"),
     "solver_cpus": ("auto", "the solver process is pinned at launch"),
+    "solver_processes": (2, "the solver processes are started at launch"),
     "compiled_kernels": (True, "the solver's refinement is chosen at launch"),
     "torch_threads": (2, ""),
     "position_tolerance": (0.001, ""),
@@ -86,6 +87,7 @@ def launch_settings(p: dict[str, Any]) -> EngineParameters:
         (p["executor_threads"] >= 4, "executor_threads must be >= 4 (IK requests wait in them)"),
         (p["device"] == "cpu" or p["device"].startswith("cuda"), "device must be 'cpu' or 'cuda[:N]'"),
         (p["prior_precision"] in ("auto", "float32", "bfloat16"), "prior_precision must be auto, float32 or bfloat16"),
+        (1 <= p["solver_processes"] <= 8, "solver_processes must be between 1 and 8"),
     ]
     for ok, message in checks:
         if not ok:
@@ -97,7 +99,7 @@ def launch_settings(p: dict[str, Any]) -> EngineParameters:
         base_link=p["base_link"], tip_link=p["tip_link"], group_name=p["group_name"], device=p["device"],
         prior_checkpoint=p["prior_checkpoint"], pose_prior_checkpoint=p["pose_prior_checkpoint"],
         prior_precision=p["prior_precision"], compiled_kernels=p["compiled_kernels"], solver_process=p["solver_process"],
-        solver_cpus=p["solver_cpus"],
+        solver_cpus=p["solver_cpus"], solver_processes=p["solver_processes"],
     )
 
 

@@ -4,7 +4,7 @@ launch parameters: the node calls it once, tests and benches call it without ROS
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -13,7 +13,8 @@ from mace_ros.errors import InvalidInputError
 from mace_ros.paths import MODELS_DIR, portable
 from mace_ros.prior.checkpoint import load_prior
 from mace_ros.service.ik_service import IKService, ServiceConfig
-from mace_ros.service.solver_process import EngineSpec, SolverProcess, pin_threads, split_cpus
+from mace_ros.service.solver_pool import SolverPool
+from mace_ros.service.solver_process import EngineSpec, pin_threads, split_cpus
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.description import robot_config_from_description
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel
@@ -37,6 +38,7 @@ class EngineParameters:
     compiled_kernels: bool = True  # numba kernels for refinement and sampling on the CPU
     solver_process: bool = True  # solve in a process of its own (its own interpreter lock and core)
     solver_cpus: str = "auto"  # see `split_cpus`
+    solver_processes: int = 2  # the first on the solver CPUs, the others on the node's: they take the overflow under load
 
     def robot_path(self) -> str:
         """The robot config to load: the given one, or one written for the given description."""
@@ -79,11 +81,12 @@ def build_service(engine: EngineParameters, config: ServiceConfig, padding: floa
     solver = None
     if engine.solver_process:
         solver_cpus, node_cpus = split_cpus(engine.solver_cpus, os.sched_getaffinity(0))
-        # One torch thread in the child: its ops are small, and idle OpenMP threads spin on the core it needs.
-        solver = SolverProcess(EngineSpec(
-            robot_path, robot.spec.base_link, robot.spec.tip_link, engine.device, prior_path, pose_prior_path,
-            engine.prior_precision, padding, config.solve, torch_threads=1, cpus=solver_cpus,
-        ))
+        # One CPU only: a second process would only switch with the first on it.
+        processes = engine.solver_processes if len(os.sched_getaffinity(0)) > 1 else 1
+        # One torch thread in each child: its ops are small, and idle OpenMP threads spin on the core it needs.
+        spec = EngineSpec(robot_path, robot.spec.base_link, robot.spec.tip_link, engine.device, prior_path, pose_prior_path,
+                          engine.prior_precision, padding, config.solve, torch_threads=1, cpus=solver_cpus)
+        solver = SolverPool([spec] + [replace(spec, cpus=node_cpus)] * (processes - 1))
         if node_cpus:
             pin_threads(node_cpus)
     return IKService(world, priors[0], config, pose_prior=priors[1], solver_process=solver)

@@ -112,32 +112,52 @@ class SolverProcess:
     which arrive through `on_done` in a reader thread; scene edits go through `apply`, `clear` and
     `set_padding`, in the order they were made."""
 
-    def __init__(self, spec: EngineSpec, start_timeout_s: float = 120.0):
+    def __init__(self, spec: EngineSpec, start_timeout_s: float = 120.0, wake: threading.Event | None = None,
+                 wait: bool = True):
+        """`wake`: the event answers and failures set (a pool's members share one); `wait=False`
+        returns once the child is started, and `wait_ready` then waits for its engine (a pool starts
+        its members together)."""
         context = multiprocessing.get_context("spawn")  # no fork after threads and DDS have started
         self._conn, child = context.Pipe()
         self._process = context.Process(target=_serve, args=(child, spec), name="mace-solver-process", daemon=True)
         self._process.start()
         child.close()
-        if not self._conn.poll(start_timeout_s):
+        self._options = spec.options
+        self._send_lock = threading.Lock()
+        self._ids = itertools.count()
+        self._pending: dict[int, Callable[[SolveResult], None]] = {}
+        self._pending_lock = threading.Lock()
+        self._wake = wake or threading.Event()  # an answer, a failure or a new request (`wake`)
+        self._tokens: weakref.WeakKeyDictionary[Any, int] = weakref.WeakKeyDictionary()
+        self._dead: str = ""  # why the process is gone, for good
+        self._failure: str = ""  # a failure the process reported, raised once by the next `step`
+        self._reader: threading.Thread | None = None
+        if wait:
+            self.wait_ready(start_timeout_s)
+
+    def wait_ready(self, timeout_s: float) -> None:
+        """Wait for the child's engine; raise SolverProcessError (the child killed) if it failed."""
+        if not self._conn.poll(timeout_s):
             self._process.kill()
-            raise SolverProcessError(f"the solver process did not start within {start_timeout_s:.0f} s")
+            raise SolverProcessError(f"the solver process did not start within {timeout_s:.0f} s")
         try:
             kind, *rest = pickle.loads(self._conn.recv_bytes())
         except EOFError:  # e.g. a main module that starts the node again when imported (see multiprocessing's "spawn")
             raise SolverProcessError(f"the solver process exited at start (code {self._process.exitcode})") from None
         if kind != "ready":
             raise SolverProcessError(f"the solver process failed to start: {rest[0]}")
-        self._options = spec.options
-        self._send_lock = threading.Lock()
-        self._ids = itertools.count()
-        self._pending: dict[int, Callable[[SolveResult], None]] = {}
-        self._pending_lock = threading.Lock()
-        self._wake = threading.Event()  # an answer, a failure or a new request (`wake`)
-        self._tokens: weakref.WeakKeyDictionary[Any, int] = weakref.WeakKeyDictionary()
-        self._dead: str = ""  # why the process is gone, for good
-        self._failure: str = ""  # a failure the process reported, raised once by the next `step`
         self._reader = threading.Thread(target=self._read, name="mace-solver-process-reader", daemon=True)
         self._reader.start()
+
+    @property
+    def dead(self) -> str:
+        """Why the process is gone ("" while it runs)."""
+        return self._dead
+
+    def take_failure(self) -> str:
+        """The failure the process reported since the last call ("" if none)."""
+        failure, self._failure = self._failure, ""
+        return failure
 
     # ---- the BatchSolver interface ------------------------------------------------------------
     @property
@@ -180,7 +200,7 @@ class SolverProcess:
             raise SolverProcessError(self._dead)
         self._wake.wait(STEP_WAIT_S)
         self._wake.clear()
-        failure, self._failure = self._failure, ""
+        failure = self.take_failure()
         if failure:
             raise SolverProcessError(failure)
 
@@ -208,7 +228,7 @@ class SolverProcess:
             self._send("close")
         except (OSError, SolverProcessError):
             pass
-        self._process.join(timeout=10)
+        self._process.join(timeout=10 if self._reader is not None else 0)
         if self._process.is_alive():
             self._process.kill()
         self._conn.close()
