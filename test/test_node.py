@@ -143,17 +143,18 @@ def test_tune_action_feedback_cancel_and_tuned_sampling(client):
     feedback = []
     # A number of iterations, not of seconds: what the tune achieves must not depend on the CPU's speed
     # (the budget is only a backstop; spending max_iterations ends the tune as "budget spent").
-    accepted, status, result = client.tune(target, time_budget=120.0, max_iterations=7, feedback=feedback, timeout=300)
+    accepted, status, result = client.tune(target, time_budget=120.0, max_iterations=12, feedback=feedback, timeout=300)
     assert accepted and status == SUCCEEDED
     assert result.error_code.val in (MoveItErrorCodes.SUCCESS, MoveItErrorCodes.TIMED_OUT), result.error_code.message
     assert result.iterations == len(feedback) >= 1 and result.elapsed_s > 0
-    assert result.error_code.val == MoveItErrorCodes.SUCCESS or result.iterations == 7, result.error_code.message
+    assert result.error_code.val == MoveItErrorCodes.SUCCESS or result.iterations == 12, result.error_code.message
     assert [f.iteration for f in feedback] == list(range(1, len(feedback) + 1))
     def valid_rate(use_tuned):
         """Share of the model's raw draws that refine into valid answers, as sample_ik reports it, over
-        eight calls (about 128 draws: four calls' 64 left the comparison within its noise)."""
+        sixteen calls (about 256 draws). Seven iterations raised it by 0.08-0.21 over eight calls, and a
+        bar of 0.1 failed a full run; twelve raise it by about 0.3."""
         checked = free = 0
-        for _ in range(8):
+        for _ in range(16):
             r = client.sample_ik(target, num_solutions=8, timeout=0.5, use_tuned=use_tuned)
             assert r.error_code.val == MoveItErrorCodes.SUCCESS
             assert ("tuned posterior" if use_tuned else "from the prior") in r.error_code.message
@@ -510,14 +511,15 @@ def test_bad_parameters_at_launch_give_one_line(args, message):
 
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="solver_cpus: auto pins only with two CPUs or more")
 def test_the_solver_process_has_a_cpu_of_its_own(client, server):
-    """solver_cpus: auto: the highest CPU runs the solver process alone; every node thread keeps off it."""
+    """solver_cpus: auto: the highest CPU runs the first solver process alone; every node thread keeps
+    off it, and the second solver process (solver_processes: 2, the overflow's) runs on the node's."""
     proc, _ = server
     node = proc.process.pid
     children = [int(c) for t in os.listdir(f"/proc/{node}/task") for c in open(f"/proc/{node}/task/{t}/children").read().split()]
     solver = [c for c in children if "spawn_main" in open(f"/proc/{c}/cmdline").read()]
-    assert len(solver) == 1, children
+    assert len(solver) == 2, children
     cpus = sorted(os.sched_getaffinity(0))
-    assert os.sched_getaffinity(solver[0]) == {cpus[-1]}
+    assert sorted(tuple(sorted(os.sched_getaffinity(c))) for c in solver) == sorted([(cpus[-1],), tuple(cpus[:-1])])
     for tid in os.listdir(f"/proc/{node}/task"):
         assert os.sched_getaffinity(int(tid)) == set(cpus[:-1]), f"node thread {tid}"
     assert client.compute_ik(FREE_TARGET, timeout=0.5).error_code.val == MoveItErrorCodes.SUCCESS
