@@ -65,6 +65,11 @@ CONDITIONS = {
 @dataclass(frozen=True)
 class ContentionSettings:
     goals: int | None = 30  # per scene and condition, the first ones (None: every certified goal)
+    # Each goal asked this many times per condition, in rounds over the goals. The ratio to quiet
+    # compares the same goals, so what moves it is the solver's own randomness: in the hardest scene
+    # (slot, ~90 % success) one pass over 30 goals moves by two or three goals between identical runs,
+    # more than the 0.95 bar allows.
+    rounds: int = 3
     scenes: tuple[str, ...] = SCENE_NAMES
     conditions: tuple[str, ...] = tuple(CONDITIONS)
     timeout_s: float = 0.1
@@ -184,7 +189,7 @@ def bench_condition(name: str, client: IKClient, scenes: dict[str, Scene], oracl
             scene, oracle = scenes[scene_name], oracles[scene_name]
             _install(client, scene)
             calls[scene_name] = {kind: [] for kind in KINDS}
-            for goal in scene.targets.double().numpy()[: s.goals]:
+            for goal in [g for _ in range(s.rounds) for g in scene.targets.double().numpy()[: s.goals]]:
                 target = goal.tolist()
                 calls[scene_name]["compute_ik"].append(
                     _judged("compute_ik", lambda: client.compute_ik(target, timeout=s.timeout_s), oracle, goal))
@@ -436,7 +441,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ContentionSet
         f"1 and 2 CPU-bound processes (`python -c 'while True: pass'`) started once the node was up and killed at the "
         f"condition's end; pinned: the node started under `{' '.join(PIN)}` (its `solver_cpus` then sees one CPU; this "
         f"process is not pinned). A fresh node first answers {s.warmup_goals} unrecorded goals of `{s.loop_scene}`. "
-        f"Per scene, its first {s.goals or 'all'} certified goals, each with compute_ik and sample_ik({s.sample_n}) at a "
+        f"Per scene, its first {s.goals or 'all'} certified goals, {s.rounds} rounds over them, each goal with compute_ik and sample_ik({s.sample_n}) at a "
         f"{s.timeout_s:g} s timeout. Every returned solution is judged by `bench.oracle` (Pinocchio + Coal, "
         f"official meshes, zero padding, 1 mm): an invalid one is a false claim.\n\n"
         f"Success: an oracle-valid answer in a reply within the timeout. ttf: the round trip of a reply holding a valid "

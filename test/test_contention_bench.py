@@ -12,7 +12,7 @@ from bench import contention_bench as cb
 
 pytestmark = pytest.mark.timeout(180)
 
-TINY = cb.ContentionSettings(goals=2, scenes=("free", "wall"), conditions=("quiet", "1 hog"), client_counts=(1, 2),
+TINY = cb.ContentionSettings(goals=2, rounds=2, scenes=("free", "wall"), conditions=("quiet", "1 hog"), client_counts=(1, 2),
                              duration_s=2.0, warmup_goals=1)
 
 
@@ -49,7 +49,7 @@ def test_tiny_bench_end_to_end(tmp_path):
     for row in data["conditions"].values():
         assert list(row["scenes"]) == ["free", "wall"]
         for kind in cb.KINDS:
-            for summary, calls in [*((row["scenes"][s][kind], 2) for s in ("free", "wall")), (row["all"][kind], 4)]:
+            for summary, calls in [*((row["scenes"][s][kind], 4) for s in ("free", "wall")), (row["all"][kind], 8)]:
                 assert summary["calls"] == calls == sum(summary["codes"].values())
                 assert 0 <= summary["success"] <= 1 and 0 <= summary["late"] <= 1
                 assert set(summary["ttf_ms"]) == set(summary["round_trip_ms"]) == {"p50", "p90", "p99"}
