@@ -18,6 +18,7 @@ import math
 import multiprocessing
 import os
 import re
+import statistics
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -266,7 +267,19 @@ class SceneDriver:
         log.place_of = place_of
 
 
-def _tune_loop(client: IKClient, target: Sequence[float], budget: float, stop: threading.Event, outcomes: list[str]) -> None:
+def _progress_line(progress: dict[str, list]) -> str:
+    """How far the tunes got: iterations and the success rate each ended with."""
+    iterations, rates = progress["iterations"], progress["success_rate"]
+    if not iterations:
+        return "no tune result"
+    return (f"iterations per tune median {statistics.median(iterations):g} (min {min(iterations)}, max {max(iterations)}), "
+            f"final success rate median {statistics.median(rates):.2f}")
+
+
+def _tune_loop(client: IKClient, target: Sequence[float], budget: float, stop: threading.Event, outcomes: list[str],
+               progress: list[tuple[int, float]] | None = None) -> None:
+    """Tune goals back to back: each one's status:code in `outcomes`, and (iterations, success rate)
+    of each accepted one in `progress` (does tuning still advance under the load?)."""
     while not stop.is_set():
         try:
             accepted, status, result = client.tune(target, time_budget=budget, timeout=budget + 30)
@@ -274,6 +287,8 @@ def _tune_loop(client: IKClient, target: Sequence[float], budget: float, stop: t
             outcomes.append("no result")
             continue
         outcomes.append(f"{status}:{result.error_code.val}" if accepted else "rejected")
+        if accepted and progress is not None:
+            progress.append((result.iterations, result.success_rate))
 
 
 def _phase(clients: Sequence[IKClient], judge: Judge | None, targets: np.ndarray, s: LoadSettings, seconds: float,
@@ -347,6 +362,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
         results["one client"] = _summary(calls, elapsed)
 
         tunes: list[str] = []
+        progress: list[tuple[int, float]] = []
         peak = [rss["start_mb"]]
 
         def watch(stop: threading.Event) -> None:
@@ -354,7 +370,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
                 peak.append(_rss_mb(server.process.pid))
 
         background = [lambda stop: driver.run(log, stop),
-                      lambda stop: _tune_loop(tuner, targets[0].tolist(), s.tune_budget_s, stop, tunes), watch]
+                      lambda stop: _tune_loop(tuner, targets[0].tolist(), s.tune_budget_s, stop, tunes, progress), watch]
         calls, elapsed = _phase(pool, judge, targets, s, s.duration_s, background)
         results["load"] = _summary(calls, elapsed)
         rss.update(end_mb=_rss_mb(server.process.pid), peak_mb=max(peak))
@@ -365,6 +381,7 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
             "topic_edits_not_seen": log.lost_topic,
         }
         results["tunes"] = {outcome: tunes.count(outcome) for outcome in sorted(set(tunes))}
+        results["tune_progress"] = {"iterations": [i for i, _ in progress], "success_rate": [r for _, r in progress]}
         results["rss"] = rss
 
         requests.clear()
@@ -409,7 +426,8 @@ def _table(r: dict, s: LoadSettings) -> str:
         f"apply p50 / p99 {scene['apply_p50_ms']:.1f} / {scene['apply_p99_ms']:.1f} ms; topic edit in effect after "
         f"p50 / p99 {scene['topic_effect_p50_ms']:.1f} / {scene['topic_effect_p99_ms']:.1f} ms "
         f"({scene['topic_edits_not_seen']} not seen within 1 s).",
-        f"Tune goals back to back ({s.tune_budget_s:g} s budget), status:code counts: {r['tunes']}.",
+        f"Tune goals back to back ({s.tune_budget_s:g} s budget), status:code counts: {r['tunes']}; "
+        f"{_progress_line(r['tune_progress'])}.",
         f"Node RSS: {rss['start_mb']:.0f} MB before the load, {rss['end_mb']:.0f} MB after, peak {rss['peak_mb']:.0f} MB.",
     ]
     return "\n".join(lines)
