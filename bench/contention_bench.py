@@ -12,6 +12,7 @@ the independent oracle (zero padding): an invalid one is a false claim.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import platform
 import subprocess
@@ -80,6 +81,9 @@ class ContentionSettings:
     warmup_goals: int = 5
     # Issue 15: goodput of this many clients >= ratio x that of that many.
     goodput_bar: tuple[int, int, float] = (8, 1, 2.0)
+    # Issue 15: sample_ik(256, 0.04 s) in free space, SUCCESS in every call and none late, per condition.
+    many: tuple[int, float] = (256, 0.04)
+    many_scene: str = "free"
 
 
 @dataclass(frozen=True)
@@ -197,13 +201,27 @@ def bench_condition(name: str, client: IKClient, scenes: dict[str, Scene], oracl
                     "sample_ik", lambda: client.sample_ik(target, num_solutions=s.sample_n, timeout=s.timeout_s), oracle, goal))
             print(f"  {name}, {scene_name}: " + ", ".join(
                 f"{kind} {summarise(calls[scene_name][kind], s.timeout_s)['success']:.0%}" for kind in KINDS), flush=True)
+        many = many_answers(client, scenes[s.many_scene], oracles[s.many_scene], s)
         load = os.getloadavg()[0]
     return {
         "elapsed_s": time.perf_counter() - started,
         "load_average_1min": load,
         "scenes": {scene: {kind: summarise(c, s.timeout_s) for kind, c in by_kind.items()} for scene, by_kind in calls.items()},
         "all": {kind: summarise([c for by_kind in calls.values() for c in by_kind[kind]], s.timeout_s) for kind in KINDS},
+        "many_answers": many,
     }
+
+
+def many_answers(client: IKClient, scene: Scene, oracle: Oracle, s: ContentionSettings) -> dict:
+    """sample_ik(n, timeout) for every goal of `scene` once: far more answers than fit the time, so the
+    call must come back by its deadline with what it found."""
+    n, timeout_s = s.many
+    _install(client, scene)
+    calls = [_judged("sample_ik", lambda: client.sample_ik(goal.tolist(), num_solutions=n, timeout=timeout_s), oracle, goal)
+             for goal in scene.targets.double().numpy()[: s.goals]]
+    row = summarise(calls, timeout_s)
+    row["answers_median"] = float(np.median([c.valid for c in calls])) if calls else math.nan
+    return row
 
 
 class ClosedLoopClients:
@@ -341,7 +359,12 @@ def verdicts(results: dict, s: ContentionSettings) -> dict:
     ratio = goodput_ratio(loop, s)
     if ratio is not None:
         out["goodput"] = "meets" if ratio >= s.goodput_bar[2] else "misses"
+    for name, row in results["conditions"].items():
+        many = row.get("many_answers")
+        if many is not None:
+            out[f"many answers, {name}"] = "meets" if many["success"] == 1.0 and many["late"] == 0.0 else "misses"
     false = sum(r[kind]["false_claims"] for row in results["conditions"].values() for r in row["scenes"].values() for kind in KINDS)
+    false += sum(row["many_answers"]["false_claims"] for row in results["conditions"].values() if "many_answers" in row)
     false += sum(r["false_claims"] for r in loop.values())
     out["false claims"] = "meets" if false == 0 else f"misses ({false})"
     return out
@@ -387,6 +410,16 @@ def tables(results: dict, s: ContentionSettings) -> str:
     if ratio is not None:
         many, few, bar = s.goodput_bar
         lines += ["", f"Goodput of {many} clients / {few}: {_fmt(ratio, '.2f')}x (target: >= {bar:g}x): {judged['goodput']}."]
+    many_rows = [(name, row["many_answers"]) for name, row in results["conditions"].items() if "many_answers" in row]
+    if many_rows:
+        n, timeout_s = s.many
+        lines += ["", f"Many answers: `sample_ik({n})` at a {timeout_s:g} s timeout on every `{s.many_scene}` goal (target: "
+                  f"SUCCESS with a valid answer in every call, none later than timeout + {LATE_S * 1e3:.0f} ms):", "",
+                  f"| condition | calls | success | late | valid answers (median) | round trip {q} ms | codes | false claims | target |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for name, m in many_rows:
+            lines.append(f"| {name} | {m['calls']} | {m['success']:.1%} | {m['late']:.1%} | {_fmt(m['answers_median'], '.0f')} | "
+                         f"{_quantiles(m['round_trip_ms'])} | {_codes(m['codes'])} | {m['false_claims']} | {judged[f'many answers, {name}']} |")
     lines += ["", f"False claims, everywhere (target: 0): {judged['false claims']}.", "",
               f"| condition | scene | call | calls | success | ttf {q} ms | round trip {q} ms | late | codes | false claims |",
               "|---|---|---|---|---|---|---|---|---|---|"]
@@ -405,8 +438,8 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: ContentionSet
     if unknown:
         raise ValueError(f"unknown conditions {sorted(unknown)}; known: {list(CONDITIONS)}")
     started = time.perf_counter()
-    scenes = {name: load_scene(name) for name in dict.fromkeys([*s.scenes, s.loop_scene])}
-    oracles = {name: Oracle(scenes[name].obstacles) for name in s.scenes}
+    scenes = {name: load_scene(name) for name in dict.fromkeys([*s.scenes, s.loop_scene, s.many_scene])}
+    oracles = {name: Oracle(scenes[name].obstacles) for name in dict.fromkeys([*s.scenes, s.many_scene])}
     results: dict = {"conditions": {}, "closed_loop": {}, "nodes": {}}
     for pinned in (False, True):  # one node for the unpinned conditions and the closed loop, a pinned one after
         names = [name for name in s.conditions if CONDITIONS[name].pinned == pinned]

@@ -54,12 +54,17 @@ def test_tiny_bench_end_to_end(tmp_path):
                 assert 0 <= summary["success"] <= 1 and 0 <= summary["late"] <= 1
                 assert set(summary["ttf_ms"]) == set(summary["round_trip_ms"]) == {"p50", "p90", "p99"}
                 assert summary["false_claims"] == 0
+        many = row["many_answers"]
+        assert many["calls"] == 2 == sum(many["codes"].values()) and many["false_claims"] == 0 and many["answers_median"] >= 0
         assert set(row["vs_quiet"]) == set(cb.KINDS)
     assert list(data["closed_loop"]) == ["1", "2"]
     for k, row in data["closed_loop"].items():
         assert row["clients"] == int(k) and row["calls"] == sum(row["codes"].values()) > 0
         assert row["false_claims"] == 0 and row["goodput_per_s"] >= 0
-    assert data["verdicts"] == {"1 hog": data["verdicts"]["1 hog"], "false claims": "meets"}  # no goodput bar without 8 and 1 clients
+    # No goodput bar without 8 and 1 clients; the many-answers target in every condition.
+    assert set(data["verdicts"]) == {"1 hog", "false claims", "many answers, quiet", "many answers, 1 hog"}
+    assert data["verdicts"]["false claims"] == "meets"
     assert list(data["nodes"]) == ["default"] and data["nodes"]["default"]["alive_to_the_end"]
     report = (tmp_path / "contention.md").read_text()
-    assert report.index("| condition | compute_ik success |") < report.index("Closed loop on `wall`") < report.index("| condition | scene | call |")
+    assert report.index("| condition | compute_ik success |") < report.index("Closed loop on `wall`") < report.index("Many answers:") \
+        < report.index("| condition | scene | call |")
