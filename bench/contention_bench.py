@@ -221,6 +221,9 @@ def many_answers(client: IKClient, scene: Scene, oracle: Oracle, s: ContentionSe
              for goal in scene.targets.double().numpy()[: s.goals]]
     row = summarise(calls, timeout_s)
     row["answers_median"] = float(np.median([c.valid for c in calls])) if calls else math.nan
+    # The target's reading: a SUCCESS holding a valid answer, replied by timeout + LATE_S (the bench's
+    # "success" asks for the reply within the timeout itself).
+    row["answered"] = sum(c.code == SUCCESS and c.valid > 0 and not c.late(timeout_s) for c in calls) / max(len(calls), 1)
     return row
 
 
@@ -362,7 +365,7 @@ def verdicts(results: dict, s: ContentionSettings) -> dict:
     for name, row in results["conditions"].items():
         many = row.get("many_answers")
         if many is not None:
-            out[f"many answers, {name}"] = "meets" if many["success"] == 1.0 and many["late"] == 0.0 else "misses"
+            out[f"many answers, {name}"] = "meets" if many["answered"] == 1.0 and many["late"] == 0.0 else "misses"
     false = sum(r[kind]["false_claims"] for row in results["conditions"].values() for r in row["scenes"].values() for kind in KINDS)
     false += sum(row["many_answers"]["false_claims"] for row in results["conditions"].values() if "many_answers" in row)
     false += sum(r["false_claims"] for r in loop.values())
@@ -415,10 +418,11 @@ def tables(results: dict, s: ContentionSettings) -> str:
         n, timeout_s = s.many
         lines += ["", f"Many answers: `sample_ik({n})` at a {timeout_s:g} s timeout on every `{s.many_scene}` goal (target: "
                   f"SUCCESS with a valid answer in every call, none later than timeout + {LATE_S * 1e3:.0f} ms):", "",
-                  f"| condition | calls | success | late | valid answers (median) | round trip {q} ms | codes | false claims | target |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  f"| condition | calls | SUCCESS with a valid answer, by timeout + {LATE_S * 1e3:.0f} ms | within the timeout | late | "
+                  f"valid answers (median) | round trip {q} ms | codes | false claims | target |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         for name, m in many_rows:
-            lines.append(f"| {name} | {m['calls']} | {m['success']:.1%} | {m['late']:.1%} | {_fmt(m['answers_median'], '.0f')} | "
+            lines.append(f"| {name} | {m['calls']} | {m['answered']:.1%} | {m['success']:.1%} | {m['late']:.1%} | {_fmt(m['answers_median'], '.0f')} | "
                          f"{_quantiles(m['round_trip_ms'])} | {_codes(m['codes'])} | {m['false_claims']} | {judged[f'many answers, {name}']} |")
     lines += ["", f"False claims, everywhere (target: 0): {judged['false claims']}.", "",
               f"| condition | scene | call | calls | success | ttf {q} ms | round trip {q} ms | late | codes | false claims |",
