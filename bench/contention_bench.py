@@ -68,9 +68,10 @@ class ContentionSettings:
     goals: int | None = 30  # per scene and condition, the first ones (None: every certified goal)
     # Each goal asked this many times per condition, in rounds over the goals. The ratio to quiet
     # compares the same goals, so what moves it is the solver's own randomness: in the hardest scene
-    # (slot, ~90 % success) one pass over 30 goals moves by two or three goals between identical runs,
-    # more than the 0.95 bar allows.
-    rounds: int = 3
+    # (slot, ~88 % success) one pass over 30 goals moves by two or three goals between identical runs,
+    # and three passes still moved its ratio by about ±0.05 (0.93 and 1.08 in two runs of one code),
+    # as much as the 0.95 bar's margin; six halve the variance.
+    rounds: int = 6
     scenes: tuple[str, ...] = SCENE_NAMES
     conditions: tuple[str, ...] = tuple(CONDITIONS)
     timeout_s: float = 0.1
