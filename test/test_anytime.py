@@ -16,7 +16,7 @@ import torch
 
 from bench.oracle import Oracle
 from pace import one_answer_s
-from mace_ros.ik.budget import MAX_OVERRUN_S, OVERRUN_HALF_LIFE_S, REPLY_RESERVE_S, LinearCost, SolveTime, StageCosts, TimeBudget
+from mace_ros.ik.budget import MAX_OVERRUN_S, OVERRUN_HALF_LIFE_S, REPLY_RESERVE_S, LinearCost, ReplyCost, SolveTime, StageCosts, TimeBudget
 from mace_ros.ik.solver import DRAW_SHARE, MIN_ROWS, SPLIT_MARGIN, BatchSolver, SolveRequest, Status, solve
 from mace_ros.world.shapes import box
 
@@ -251,3 +251,15 @@ def test_requests_get_rows_earliest_deadline_first(world, prior):
     while solver.active:
         solver.step()
     assert soon.result.ok and late.result.ok
+
+
+def test_a_many_goal_reply_keeps_a_reserve_that_grows_with_its_goals_and_its_measured_cost():
+    """1,000 full-pose answers overran a 0.5 s timeout by 50-80 ms with the fixed 20 ms reserve: the
+    reserve grows with the goals, by the measured cost of building one answer (and as much again to send it)."""
+    cost = ReplyCost(per_goal_s=1e-5)
+    assert cost.reserve_s(0, 0.02) == 0.02 and cost.reserve_s(1000, 0.02) == pytest.approx(0.04)
+    for _ in range(40):
+        cost.observe(1000, 0.05)  # 50 us an answer, as measured by the edge
+    assert cost.per_goal_s == pytest.approx(5e-5, rel=1e-3) and cost.reserve_s(1000, 0.02) == pytest.approx(0.12, rel=1e-2)
+    budget = TimeBudget.starting(0.5, reply_reserve_s=cost.reserve_s(1000, 0.02))
+    assert budget.reply_reserve_s == pytest.approx(0.1)  # never more than a fifth of the timeout

@@ -43,6 +43,24 @@ class TimeBudget:
         return self.received + self.timeout_s - self.reply_reserve_s
 
 
+class ReplyCost:
+    """What building and sending one answer of a many-goal reply costs, per goal: a batch's reply
+    reserve grows with its goals. 1,000 full-pose answers overran a 0.5 s timeout by 50-80 ms with the
+    fixed 20 ms reserve. The edge times its own building of each reply (the running mean per goal);
+    serialising and sending the message, which it cannot time, is taken as as much again."""
+
+    def __init__(self, per_goal_s: float = 5e-5, rate: float = 0.3):
+        self.per_goal_s, self.rate = per_goal_s, rate
+
+    def observe(self, goals: int, seconds: float) -> None:
+        if goals > 0 and seconds >= 0:
+            self.per_goal_s += self.rate * (seconds / goals - self.per_goal_s)
+
+    def reserve_s(self, goals: int, base_s: float) -> float:
+        """The reply reserve for a reply of `goals` answers (TimeBudget caps it at a share of the timeout)."""
+        return base_s + 2.0 * self.per_goal_s * goals
+
+
 class LinearCost:
     """seconds = scale x (fixed + per_unit x units): a stage's cost, its shape measured once, its level
     followed online.

@@ -33,6 +33,7 @@ from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
 from mace_ros.errors import InvalidInputError, MaceError
+from mace_ros.ik.budget import ReplyCost
 from mace_ros.ros.arrival import ArrivalExecutor, request_arrival
 from mace_ros.ros.conversions import joint_state
 from mace_ros.ros.markers import SceneMarkers
@@ -70,6 +71,7 @@ class IKServerNode(Node):
         settings = settings_from(p, p["base_link"])
         self.service = build_service(engine, settings.service, settings.collision_padding)
         self.robot = self.service.robot
+        self._batch_reply = ReplyCost()  # a compute_ik_batch reply's building, per goal: its reserve grows with its goals
         self._apply(settings)
         warm_up(self.service)
 
@@ -218,10 +220,12 @@ class IKServerNode(Node):
         except RequestError as error:
             codes = [error.as_code()] * len(goals)
         else:
+            reserve = self._batch_reply.reserve_s(len(goals), self.service.config.reply_reserve_s)
             for i, ik in enumerate(goals):
                 try:
                     fields = reader.position_ik(ik)
-                    query = self._query(fields.pop("target"), 1, timeout, received, rows=BATCH_GOAL_ROWS, **fields)
+                    query = self._query(fields.pop("target"), 1, timeout, received, rows=BATCH_GOAL_ROWS, reply_reserve_s=reserve,
+                                        **fields)
                     waiting.append((i, query, self.service.submit_query(query)))
                 except RequestError as error:
                     codes[i] = error.as_code()
@@ -231,8 +235,9 @@ class IKServerNode(Node):
         position_errors, orientation_errors = [math.nan] * len(goals), [math.nan] * len(goals)
         stamp, names = self.get_clock().now().to_msg(), self.robot.spec.joint_names
         versions = []
-        for i, query, ticket in waiting:
-            answer = ticket.wait(query.budget.timeout_s + 10.0)
+        answers = [(i, ticket.wait(query.budget.timeout_s + 10.0)) for i, query, ticket in waiting]
+        building = time.monotonic()  # from the last answer on, this reply is the edge's to build
+        for i, answer in answers:
             codes[i] = answer_code(answer)
             if answer.ok:
                 result = answer.result
@@ -244,6 +249,7 @@ class IKServerNode(Node):
         response.solutions, response.error_codes = solutions, codes
         response.position_errors, response.orientation_errors = position_errors, orientation_errors
         response.scene_version = max(versions, default=self.service.scene_version)
+        self._batch_reply.observe(len(goals), time.monotonic() - building)
         return response
 
     def _sample_ik(self, request: SampleIK.Request, response: SampleIK.Response) -> SampleIK.Response:

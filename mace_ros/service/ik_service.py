@@ -186,12 +186,14 @@ class IKService:
 
     # ---- IK ----------------------------------------------------------------------------------
     def query(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, received: float | None = None,
-              **fields) -> IKQuery:
-        """A typed request under this server's settings (a zero timeout: `default_timeout_s`);
-        InvalidQueryError says what is wrong with one that cannot be served. `fields`: see `IKQuery`."""
+              reply_reserve_s: float | None = None, **fields) -> IKQuery:
+        """A typed request under this server's settings (a zero timeout: `default_timeout_s`; no
+        `reply_reserve_s`: the configured one); InvalidQueryError says what is wrong with one that cannot
+        be served. `fields`: see `IKQuery`."""
         config = self.config
+        reserve = config.reply_reserve_s if reply_reserve_s is None else reply_reserve_s
         return make_query(self.robot, target, n_solutions, timeout_s or config.default_timeout_s, max_solutions=config.max_solutions,
-                          received=received, reply_reserve_s=config.reply_reserve_s, **fields)
+                          received=received, reply_reserve_s=reserve, **fields)
 
     def submit_query(self, query: IKQuery) -> Ticket:
         """Queue a request; its ticket's outcome is an `Answer`, there by the query's deadline."""
