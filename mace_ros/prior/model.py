@@ -283,6 +283,7 @@ class AutoregressiveGMM(nn.Module):
             q = torch.from_numpy(kernel.sample_rows(self._net_arrays(), x.numpy(), uniforms.numpy())).view(t, n, self.dof)
             return q[0] if single else q
         layers = self._weights(dtype)  # cast once, not once per matmul as autocast would
+        net = self._net_arrays() if compiled else None  # its cache key reads every parameter: once a pass, not a joint
         q = torch.empty(t * n, self.dof, device=device)
         activation, slope = F.leaky_relu_, self.config.leaky_slope
         for i in range(self.dof):
@@ -293,9 +294,9 @@ class AutoregressiveGMM(nn.Module):
                 h = torch.addmm(b[i, 0], h, w[i])
                 if k < len(layers) - 1:
                     h = activation(h, slope)
-            if compiled:  # bfloat16 matmuls here, the mixture's draw compiled (the same uniforms, in the same order)
+            if net is not None:  # bfloat16 matmuls here, the mixture's draw compiled (the same uniforms, in the same order)
                 u = torch.rand(t * n, 2, generator=generator, dtype=torch.float64)
-                q[:, i] = torch.from_numpy(kernel.draw_joint(self._net_arrays(), h.float().numpy(), u.numpy(), i))
+                q[:, i] = torch.from_numpy(kernel.draw_joint(net, h.float().numpy(), u.numpy(), i))
             else:
                 q[:, i] = self._sample_joint(h.float().unsqueeze(0), i, generator)
             if i < self.dof - 1:
