@@ -22,7 +22,7 @@ from mace_ros.service.ik_service import IKService, ServiceConfig, UnreachableTar
 from mace_ros.service.tune_queue import JobState, TuneJob, TuneQueueFullError
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR
 from mace_ros.service.solver_pool import SolverPool
-from mace_ros.service.solver_process import EngineSpec, SolverProcess, split_cpus
+from mace_ros.service.solver_process import EngineSpec, split_cpus
 from mace_ros.world.collision import AddObject, CollisionWorld
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
@@ -51,7 +51,7 @@ def process_service(robot, prior):
     world = CollisionWorld(robot)
     spec = EngineSpec(str(DEFAULT_ROBOT_CONFIG), robot.spec.base_link, robot.spec.tip_link, "cpu", str(DEFAULT_PRIOR),
                       str(DEFAULT_POSE_PRIOR), "auto", 0.0, CONFIG.solve)
-    s = IKService(world, prior, CONFIG, solver_process=SolverProcess(spec))
+    s = IKService(world, prior, CONFIG, solver_process=SolverPool([spec]))
     yield s
     s.shutdown()
     world.close()
@@ -195,11 +195,11 @@ def test_a_dead_solver_process_costs_answers_not_the_service(robot, prior):
     world = CollisionWorld(robot)
     spec = EngineSpec(str(DEFAULT_ROBOT_CONFIG), robot.spec.base_link, robot.spec.tip_link, "cpu", str(DEFAULT_PRIOR), None, "auto", 0.0,
                       CONFIG.solve)
-    s = IKService(world, prior, CONFIG, solver_process=SolverProcess(spec))
+    s = IKService(world, prior, CONFIG, solver_process=SolverPool([spec]))
     try:
         assert s.solve(TARGET, 1, 0.3).ok
-        s._process._process.kill()
-        s._process._process.join(5)
+        s._process.members[0]._process.kill()
+        s._process.members[0]._process.join(5)
         start = time.monotonic()
         answer = s.solve(TARGET, 1, 0.3)
         assert not answer.ok and "solver process" in answer.error and time.monotonic() - start < 0.5

@@ -36,7 +36,6 @@ from mace_ros.service.scene_mirror import SceneMirror
 from mace_ros.service.scene_models import SceneModels, SceneTuningConfig
 from mace_ros.service.scheduler import DeadlineScheduler, Ticket
 from mace_ros.service.solver_pool import SolverPool
-from mace_ros.service.solver_process import SolverProcess
 from mace_ros.service.tune_queue import TuneJob, TuneQueue, TuneSummary
 from mace_ros.world.collision import CollisionWorld, Edit
 
@@ -110,10 +109,10 @@ class Answer:
 
 class IKService:
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, config: ServiceConfig = ServiceConfig(),
-                 pose_prior: AutoregressiveGMM | None = None, solver_process: SolverPool | SolverProcess | None = None):
+                 pose_prior: AutoregressiveGMM | None = None, solver_process: SolverPool | None = None):
         """`pose_prior` draws full-pose requests' candidates and is what their tunes start from; without
         one, full-pose requests are served from the position prior (far fewer answers).
-        `solver_process`: solve in that process or pool of them (built from the same robot, priors and padding) instead
+        `solver_process`: solve in that pool of solver processes (built from the same robot, priors and padding) instead
         of this one's solver thread; this service then forwards every scene change to it, in order."""
         config.validate()
         self.world = world

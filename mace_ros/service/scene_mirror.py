@@ -7,12 +7,11 @@ import threading
 from collections.abc import Sequence
 
 from mace_ros.service.solver_pool import SolverPool
-from mace_ros.service.solver_process import SolverProcess
 from mace_ros.world.collision import CollisionWorld, Edit, changed_obstacles
 
 
 class SceneMirror:
-    def __init__(self, world: CollisionWorld, process: SolverPool | SolverProcess | None):
+    def __init__(self, world: CollisionWorld, process: SolverPool | None):
         self.world = world
         self._process = process
         self._lock = threading.Lock()  # a change and its forwarding to the solver process, as one

@@ -14,7 +14,9 @@ import threading
 from collections.abc import Callable, Sequence
 
 from mace_ros.ik.solver import SceneModel, SolveOptions, SolveRequest, SolveResult
-from mace_ros.service.solver_process import STEP_WAIT_S, EngineSpec, SolverProcess, SolverProcessError
+from mace_ros.service.solver_process import EngineSpec, SolverProcess, SolverProcessError
+
+STEP_WAIT_S = 0.05  # the longest the service's `step` waits: an answer or a new request (`wake`) ends it sooner
 
 
 class SolverPool:
@@ -26,7 +28,7 @@ class SolverPool:
         members: list[SolverProcess] = []
         try:
             for spec in specs:  # started together, then waited for: a node's start-up pays one warm-up, not n
-                members.append(SolverProcess(spec, start_timeout_s, wake=self._wake, wait=False))
+                members.append(SolverProcess(spec, self._wake))
             for member in members:
                 member.wait_ready(start_timeout_s)
         except BaseException:

@@ -34,7 +34,6 @@ from mace_ros.ik.solver import SceneModel, SolveOptions, SolveRequest, SolveResu
 log = logging.getLogger(__name__)
 
 POSTERIORS_KEPT = 64  # tuned models the child keeps (the parent's cache holds fewer)
-STEP_WAIT_S = 0.05  # the longest the parent's `step` waits: an answer or a new request (`wake`) ends it sooner
 AWAKE_S = 0.02  # how long the child polls for the next request before it sleeps
 
 
@@ -108,15 +107,13 @@ class SolverProcessError(MaceError):
 
 
 class SolverProcess:
-    """A `BatchSolver` in a child process: `admit` sends a request, `step` waits briefly for answers,
-    which arrive through `on_done` in a reader thread; scene edits go through `apply`, `clear` and
-    `set_padding`, in the order they were made."""
+    """A `BatchSolver` in a child process, one member of a `SolverPool` (which the service steps):
+    `admit` sends a request, whose answer arrives through `on_done` in a reader thread; scene edits go
+    through `apply`, `clear` and `set_padding`, in the order they were made."""
 
-    def __init__(self, spec: EngineSpec, start_timeout_s: float = 120.0, wake: threading.Event | None = None,
-                 wait: bool = True):
-        """`wake`: the event answers and failures set (a pool's members share one); `wait=False`
-        returns once the child is started, and `wait_ready` then waits for its engine (a pool starts
-        its members together)."""
+    def __init__(self, spec: EngineSpec, wake: threading.Event):
+        """Start the child; `wait_ready` then waits for its engine (a pool starts its members together).
+        `wake` is set on each answer and failure (the pool's members share one)."""
         context = multiprocessing.get_context("spawn")  # no fork after threads and DDS have started
         self._conn, child = context.Pipe()
         self._process = context.Process(target=_serve, args=(child, spec), name="mace-solver-process", daemon=True)
@@ -127,13 +124,11 @@ class SolverProcess:
         self._ids = itertools.count()
         self._pending: dict[int, Callable[[SolveResult], None]] = {}
         self._pending_lock = threading.Lock()
-        self._wake = wake or threading.Event()  # an answer, a failure or a new request (`wake`)
+        self._wake = wake
         self._tokens: weakref.WeakKeyDictionary[Any, int] = weakref.WeakKeyDictionary()
         self._dead: str = ""  # why the process is gone, for good
         self._failure: str = ""  # a failure the process reported, raised once by the next `step`
         self._reader: threading.Thread | None = None
-        if wait:
-            self.wait_ready(start_timeout_s)
 
     def wait_ready(self, timeout_s: float) -> None:
         """Wait for the child's engine; raise SolverProcessError (the child killed) if it failed."""
@@ -189,20 +184,6 @@ class SolverProcess:
             self._pending[rid] = on_done
         # The deadline travels as a time (CLOCK_MONOTONIC is the machine's, the same in both processes).
         self._send("admit", rid, _numpy_fields(replace(request, model=None), REQUEST_TENSORS), token)
-
-    def wake(self) -> None:
-        """End the current `step`'s wait: a request arrived to be admitted."""
-        self._wake.set()
-
-    def step(self) -> None:
-        """Wait for an answer (handed over by the reader thread) or a `wake`."""
-        if self._dead:
-            raise SolverProcessError(self._dead)
-        self._wake.wait(STEP_WAIT_S)
-        self._wake.clear()
-        failure = self.take_failure()
-        if failure:
-            raise SolverProcessError(failure)
 
     def abandon(self) -> None:
         """Forget every request in flight (after a failure; the caller answers them)."""
