@@ -143,3 +143,34 @@ def test_a_world_that_only_serves_never_connects_pybullet(robot, home):
         assert taken != probe
     finally:
         world.close()
+
+
+def _fit_shapes() -> list:
+    """Random boxes and cylinders, and degenerate ones: a plate 1 mm thick, a needle, a part smaller than one spacing."""
+    import trimesh
+    shapes = [trimesh.creation.box(extents=RNG.uniform(0.01, 0.3, size=3)) for _ in range(6)]
+    shapes += [trimesh.creation.cylinder(radius=RNG.uniform(0.01, 0.08), height=RNG.uniform(0.02, 0.3)) for _ in range(4)]
+    return shapes + [trimesh.creation.box(extents=(0.2, 0.15, 0.001)), trimesh.creation.cylinder(radius=0.002, height=0.3),
+                     trimesh.creation.box(extents=(0.01, 0.01, 0.01))]
+
+
+@pytest.mark.parametrize("index", range(13))
+def test_fitted_spheres_reach_most_of_a_part_and_stay_near_it(index):
+    """The sphere model guides refinement, so it hugs the part: with full coverage it covers every
+    sampled surface point; by default each sphere is no larger than that, and together they still reach
+    at least COVERAGE of points drawn afresh."""
+    import trimesh
+
+    from mace_ros.world.spheres import COVERAGE, fit_spheres
+    mesh = _fit_shapes()[index]
+    full, fitted = fit_spheres(mesh, coverage=1.0), fit_spheres(mesh)
+    points, _ = trimesh.sample.sample_surface(mesh, 4000, seed=index + 100)
+
+    def reached(spheres: np.ndarray) -> np.ndarray:
+        gap = np.linalg.norm(points[:, None, :] - spheres[None, :, :3], axis=2) - spheres[None, :, 3]
+        return gap.min(axis=1) <= 1e-3
+
+    assert np.isfinite(fitted).all() and (fitted[:, 3] >= 0).all()
+    assert np.allclose(full[:, :3], fitted[:, :3]) and (fitted[:, 3] <= full[:, 3] + 1e-12).all()
+    assert reached(full).mean() >= 0.995
+    assert reached(fitted).mean() >= COVERAGE

@@ -3,8 +3,8 @@
 The exact check (FCL on the meshes) decides whether an answer is valid; refinement needs something
 else: a clearance that is cheap for a whole batch and differentiable in the joints, so that a
 candidate can be pushed out of contact (cuRobo does the same). Each link's collision geometry is
-covered by a few spheres (k-means of points on its surface; each sphere reaches its farthest point,
-so the union covers every sampled point), and obstacles become analytic signed distance functions:
+covered by a few spheres (k-means of points on its surface; each sphere reaches most of its
+cluster, `COVERAGE`, not its farthest corner: see `fit_spheres`), and obstacles become analytic signed distance functions:
 boxes, spheres and cylinders exactly, cones and meshes by their bounding box.
 """
 
@@ -24,6 +24,12 @@ from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive, TriangleM
 
 SPHERE_SPACING = 0.035  # m: about one sphere per 3.5 cm of a link's longest extent
 SURFACE_POINTS = 2000
+# Share of its cluster's surface points each sphere reaches. Reaching every one (1.0) made the Panda's
+# spheres 1-2 cm fatter than its links (the hand's 5 cm for a 3 cm half-thickness): in a 14 cm slot
+# every valid answer read as in contact, so none finished early and the checks went by error alone
+# (in-process, slot goals at 0.08 s: 91 % solved with 1.0, 96 % with 0.9; medians in the other
+# scenes 0.2-1.8 ms lower). The model guides refinement; the exact check on the meshes decides.
+COVERAGE = 0.9
 
 
 def _collision_mesh(collision, urdf_dir) -> trimesh.Trimesh | None:
@@ -43,8 +49,9 @@ def _collision_mesh(collision, urdf_dir) -> trimesh.Trimesh | None:
     return mesh.apply_transform(origin)
 
 
-def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, seed: int = 0) -> np.ndarray:
-    """(K, 4) spheres (centre, radius) whose union covers points sampled on the mesh surface."""
+def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, seed: int = 0, coverage: float = COVERAGE) -> np.ndarray:
+    """(K, 4) spheres (centre, radius): each reaches `coverage` of the surface points nearest its centre
+    (1.0: the union covers every sampled point)."""
     points, _ = trimesh.sample.sample_surface(mesh, SURFACE_POINTS, seed=seed)
     points = np.vstack([points, mesh.vertices])
     extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
@@ -57,7 +64,7 @@ def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, seed: in
     for c in range(len(centres)):
         members = points[labels == c]
         if len(members):
-            spheres.append([*centres[c], np.linalg.norm(members - centres[c], axis=1).max()])
+            spheres.append([*centres[c], np.quantile(np.linalg.norm(members - centres[c], axis=1), coverage)])
     return np.asarray(spheres)
 
 
