@@ -142,3 +142,35 @@ def test_a_batch_of_requests_is_solved_together_with_per_request_answers(world, 
         assert len(result.solutions) == n and result.scene_version == world.version
         assert world.verify(result.solutions).all()
         assert ((robot.tip_position(result.solutions) - target).norm(dim=1) <= 1e-3).all()
+
+
+def test_requests_that_finish_together_share_their_exact_checks(world, robot, prior):
+    """Many goals of one batch finish in the same iterations: their candidates go to the exact check
+    together (a call costs more before its first configuration than for each one after), yet each
+    request gets its own verified answer and only the checks it needs."""
+    from mace_ros.ik.solver import BatchSolver, SolveRequest
+
+    gen = torch.Generator().manual_seed(3)
+    targets = robot.tip_position(robot.uniform(24, gen))
+    calls, checked = [], []
+    verify = world.verify
+
+    def counting(q, *args, **kwargs):
+        calls.append(len(q))
+        return verify(q, *args, **kwargs)
+
+    world.verify = counting
+    try:
+        solver = BatchSolver(world, prior, generator=gen, max_rows=24 * 4)
+        jobs = [solver.admit(SolveRequest(t, time.monotonic() + 5.0, rows=4)) for t in targets]
+        while solver.active:
+            solver.step()
+    finally:
+        world.verify = verify
+    assert all(job.result.ok for job in jobs)
+    for job, target in zip(jobs, targets):
+        assert world.verify(job.result.solutions).all()
+        assert (robot.tip_position(job.result.solutions) - target).norm(dim=1).max() <= 1e-3
+        checked.append(job.result.stats.checked)
+    assert len(calls) <= len(jobs) // 2  # one call per request before
+    assert sum(checked) == sum(calls) and max(checked) <= 2  # free space: a clear candidate is checked alone

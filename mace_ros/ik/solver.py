@@ -340,6 +340,34 @@ class _Group:
         self.slot = new_slot[rows]
 
 
+@dataclass
+class _Checks:
+    """One request's refined candidates waiting for their exact check, in the order they are checked."""
+
+    job: _Job
+    q: torch.Tensor
+    error: torch.Tensor  # m
+    angle: torch.Tensor  # rad (zeros for a position request)
+    order: torch.Tensor  # indices into q, the likeliest to pass first
+    clear: int  # the first `clear` of `order` are clear on the sphere model
+    position: int = 0
+
+    def next_chunk(self) -> torch.Tensor | None:
+        """The next candidates to check, or None: none left, enough answers, or out of time (by the clock;
+        a request that has nothing yet checks one chunk even at its deadline, a few ms of its reply
+        reserve: an answer found is worth more than a TIMED_OUT on time). Those clear go in chunks of
+        the answers still missing (they nearly all pass: chunks of four for one answer checked 2.2
+        configurations per goal of a 1,000-goal full-pose batch), the others in larger chunks."""
+        job, start = self.job, self.position
+        if start >= len(self.order) or not job.needs_answers or not (job.still_working() or (not job.found and start == 0)):
+            return None
+        end = min(start + job.n - len(job.found), self.clear) if start < self.clear else start + min(job.checks_wanted, CHECK_CHUNK)
+        chunk = self.order[start:end]
+        self.position = start + len(chunk)
+        job.stats.checked += len(chunk)
+        return chunk
+
+
 class BatchSolver:
     """Continuous batching at the granularity of one refinement iteration, anytime and deadline-aware.
 
@@ -576,6 +604,14 @@ class BatchSolver:
         everything = torch.cat([drawn[id(job)] for _, job, _ in needy])
         tips = robot.tip_pose(everything) if any(g.pose for g, _, _ in needy) else None
         positions = tips[:, :3, 3] if tips is not None else robot.tip_position(everything)
+        # Each draw's distance to its request's goal, for every request at once (per request, the small
+        # rotation ops cost a tenth of a 1,000-goal batch): metres, plus rotation_scale x radians for a full pose.
+        counts = [len(drawn[id(job)]) for _, job, _ in needy]
+        distances = (positions - torch.cat([job.target.expand(n, 3) for (_, job, _), n in zip(needy, counts)])).norm(dim=1)
+        if tips is not None:
+            pose_rows = torch.cat([torch.full((n,), group.pose, dtype=torch.bool, device=everything.device) for (group, _, _), n in zip(needy, counts)])
+            goals = torch.cat([job.rotation.expand(n, 3, 3) for (group, job, _), n in zip(needy, counts) if group.pose])
+            distances[pose_rows] += scale * rotation_error(goals, tips[pose_rows, :3, :3]).norm(dim=1)
         self.costs.sample.observe(sampled, time.monotonic() - started)
         offset = 0
         for group, job, picks in needy:
@@ -585,9 +621,7 @@ class BatchSolver:
             first_round = job.stats.rounds == 0
             job.stats.rounds += 1
             job.stats.sampled += len(candidates)
-            error = (positions[span] - job.target).norm(dim=1)
-            if group.pose:  # the pose distance refinement descends: metres plus rotation_scale x radians
-                error = error + scale * rotation_error(job.rotation, tips[span, :3, :3]).norm(dim=1)
+            error = distances[span]
             # The closer half, best first: refined now and, once these run low, next (the reserve).
             picks = min(picks, len(error))
             ranked = torch.topk(error, min(2 * picks, len(error)), largest=False).indices
@@ -665,21 +699,27 @@ class BatchSolver:
             everyone = torch.ones(int(rows.sum()), dtype=torch.bool, device=rows.device)
             p = probe(robot, group.q[rows], group.task(rows), group.options, scene.spheres if group.aware else None,
                       scene.field if group.aware else None, everyone if group.aware else None)
-            self._check(job, group, group.q[rows], p.residual, p.converged, p.contact, group.raw[rows], group.seed[rows])
+            checks = self._check(job, group, group.q[rows], p.residual, p.converged, p.contact, group.raw[rows], group.seed[rows])
+            self._run_checks([checks] if checks is not None else [], group)
         job.final_answer(robot.dof, robot.device)
 
     def _check_rows(self, group: _Group, done: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
                     contact: torch.Tensor, q: torch.Tensor) -> None:
         """Exact checks of the `done` rows, split by request; `converged` rows are the candidates."""
+        pending = []
         for index in torch.unique(group.slot[done]).tolist():
             rows = done & (group.slot == index)
-            self._check(group.jobs[index], group, q[rows], residual[rows], converged[rows], contact[rows], group.raw[rows], group.seed[rows])
+            checks = self._check(group.jobs[index], group, q[rows], residual[rows], converged[rows], contact[rows], group.raw[rows],
+                                 group.seed[rows])
+            if checks is not None:
+                pending.append(checks)
+        self._run_checks(pending, group)
 
     def _check(self, job: _Job, group: _Group, q: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
-               contact: torch.Tensor, raw: torch.Tensor, seed: torch.Tensor) -> None:
-        """Exact checks for one request's finished candidates (`residual`: the task's, at `q`): its seed's,
-        its raw draws all (they measure the model), the others lazily, best-ranked first, in chunks that
-        read the clock, until it has its answers."""
+               contact: torch.Tensor, raw: torch.Tensor, seed: torch.Tensor) -> "_Checks | None":
+        """Exact checks for one request's finished candidates (`residual`: the task's, at `q`): its seed's
+        and its raw draws (they measure the model) now; the others are returned, best-ranked first, for
+        `_run_checks` to check lazily until it has its answers."""
         distinct, scene, avoid = self.options.distinct_threshold, group.scene, group.avoid
         error = residual[:, :3].norm(dim=1)
         angle = residual[:, 3:].norm(dim=1) / group.options.rotation_scale if group.pose else torch.zeros_like(error)
@@ -706,7 +746,7 @@ class BatchSolver:
         q, error, angle, contact = q[converged], error[converged], angle[converged], contact[converged]
         job.stats.clear += int((contact == 0).sum())
         if len(q) == 0:
-            return
+            return None
         seed = job.request.seed_q
         rank = (q - seed).norm(dim=1) if seed is not None else error + job.rotation_scale * angle
         # Candidates the sphere model sees clear go first, by rank; then those in contact, least first: in
@@ -714,18 +754,26 @@ class BatchSolver:
         clear = contact <= 0
         order = torch.cat([torch.nonzero(clear).flatten()[torch.argsort(rank[clear])],
                            torch.nonzero(~clear).flatten()[torch.argsort(contact[~clear])]])
-        position = 0
-        # By the clock; a request that has nothing yet checks one chunk even at its deadline (a few ms
-        # of its reply reserve): an answer found is worth more than a TIMED_OUT on time.
-        while position < len(order) and job.needs_answers and (job.still_working() or (not job.found and position == 0)):
-            chunk = order[position : position + min(job.checks_wanted, CHECK_CHUNK)]
-            position += len(chunk)
-            job.stats.checked += len(chunk)
-            valid = self._verify(q[chunk], avoid, scene)
-            for i in chunk[torch.from_numpy(valid).to(chunk.device)].tolist():
-                job.add(q[i], float(error[i]), distinct, float(angle[i]))
-                if len(job.found) >= job.n:
-                    break
+        return _Checks(job, q, error, angle, order, int(clear.sum()))
+
+    def _run_checks(self, checks: list["_Checks"], group: _Group) -> None:
+        """The lazy exact checks of several requests of one group, a chunk of each per call: one call
+        checks them all (a call costs ~0.1 ms before its first configuration; a 1,000-goal batch made one
+        per goal)."""
+        distinct = self.options.distinct_threshold
+        while checks:
+            chunks = [(c, chunk) for c in checks if (chunk := c.next_chunk()) is not None]
+            if not chunks:
+                return
+            valid = torch.from_numpy(self._verify(torch.cat([c.q[chunk] for c, chunk in chunks]), group.avoid, group.scene))
+            offset = 0
+            for c, chunk in chunks:
+                passed, offset = valid[offset : offset + len(chunk)].to(chunk.device), offset + len(chunk)
+                for i in chunk[passed].tolist():
+                    c.job.add(c.q[i], float(c.error[i]), distinct, float(c.angle[i]))
+                    if len(c.job.found) >= c.job.n:
+                        break
+            checks = [c for c, _ in chunks]
 
     def _verify(self, q: torch.Tensor, avoid: bool, scene: Scene):
         started = time.monotonic()
