@@ -10,6 +10,7 @@ change them live and refused with the reason otherwise.
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import sys
@@ -231,7 +232,7 @@ class IKServerNode(Node):
                     codes[i] = error.as_code()
                 except MaceError as error:
                     codes[i] = error_code(MoveItErrorCodes.FAILURE, str(error))
-        solutions = [RobotState() for _ in goals]
+        solutions: list[RobotState | None] = [None] * len(goals)
         position_errors, orientation_errors = [math.nan] * len(goals), [math.nan] * len(goals)
         stamp, names = self.get_clock().now().to_msg(), self.robot.spec.joint_names
         versions = []
@@ -241,12 +242,13 @@ class IKServerNode(Node):
             codes[i] = answer_code(answer)
             if answer.ok:
                 result = answer.result
-                solutions[i].joint_state = joint_state(names, result.solutions[0], stamp)
+                solutions[i] = RobotState(joint_state=joint_state(names, result.solutions[0], stamp))
                 position_errors[i] = float(result.errors[0])
                 if result.orientation_errors is not None:
                     orientation_errors[i] = float(result.orientation_errors[0])
                 versions.append(answer.scene_version)
-        response.solutions, response.error_codes = solutions, codes
+        response.solutions = [solution or RobotState() for solution in solutions]
+        response.error_codes = codes
         response.position_errors, response.orientation_errors = position_errors, orientation_errors
         response.scene_version = max(versions, default=self.service.scene_version)
         self._batch_reply.observe(len(goals), time.monotonic() - building)
@@ -308,6 +310,10 @@ def main(args: list[str] | None = None) -> int:
         print(f"ik_server: {error}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
+    # Start-up leaves ~480,000 objects (torch, the descriptions, the meshes, ROS types) that live as
+    # long as the node; a full collection walked them all: 200-225 ms pauses, one every few batches of
+    # 1,000 goals. Frozen, that collection takes ~8 ms.
+    gc.freeze()
     # The solver thread computes while executor threads take requests and send answers: with the
     # default 5 ms switch interval each hand-over of the interpreter lock can cost an answer 5 ms.
     sys.setswitchinterval(0.001)

@@ -32,10 +32,12 @@ class PosteriorCache:
 
     def _key(self, target: torch.Tensor, version: int, rotation: torch.Tensor | None) -> tuple:
         r = self.resolution
-        turn = () if rotation is None else tuple(round(float(v) / r) for v in rotation.reshape(-1))
-        return (version, *(round(float(v) / r) for v in target), *turn)
+        turn = () if rotation is None else tuple(round(v / r) for v in rotation.reshape(-1).tolist())
+        return (version, *(round(v / r) for v in target.tolist()), *turn)
 
     def get(self, target: torch.Tensor, version: int, rotation: torch.Tensor | None = None) -> Posterior | None:
+        if not self._entries:  # the usual case, and every goal of a batch asks: no key to build
+            return None
         key = self._key(target, version, rotation)
         with self._lock:
             post = self._entries.get(key)

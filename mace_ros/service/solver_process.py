@@ -11,6 +11,7 @@ Messages are pickled with the standard pickle (tensors by value, no shared-memor
 
 from __future__ import annotations
 
+import gc
 import itertools
 import logging
 import multiprocessing
@@ -281,6 +282,7 @@ def _serve(conn, spec: EngineSpec) -> None:
             while solver.active:
                 solver.step()
         solver.costs = StageCosts.defaults()  # the first calls' one-off costs are not what a stage, or a solve, costs
+        gc.freeze()  # what start-up built lives as long as the process: a full collection no longer walks it (see node.main)
     except Exception as error:
         conn.send_bytes(pickle.dumps(("failed", f"{type(error).__name__}: {error}")))
         return
