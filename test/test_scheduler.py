@@ -195,3 +195,20 @@ def test_requests_join_a_solve_in_progress_between_steps():
         assert ["long", "short"] in steps  # both in one step: the short one joined mid-solve
     finally:
         s.close()
+
+
+def test_entries_queued_together_start_together_in_deadline_order(recorder):
+    """A batch's goals queued in one call reach the solver in one step (up to max_batch), earliest
+    deadline first, each with its own ticket; one queued after a close is answered at once."""
+    s = make(recorder, max_batch=8)
+    try:
+        now = time.monotonic()
+        tickets = s.submit_many([(k, now + 5 - 0.1 * k) for k in range(12)])
+        for t in tickets:
+            assert t.wait(5)[0] == "done"
+        assert recorder.batches == [list(range(11, 3, -1)), [3, 2, 1, 0]]
+        assert [t.outcome[1] for t in tickets] == list(range(12))
+    finally:
+        s.close()
+    late = s.submit_many([("after", time.monotonic() + 5)])
+    assert late[0].done() and late[0].outcome[0] == "expired"

@@ -221,10 +221,10 @@ def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_sce
     pool = SolverPool([spec, spec])
     admitted = [0, 0]
     for i, member in enumerate(pool.members):
-        def counting(request, on_done, i=i, admit=member.admit):
-            admitted[i] += 1
-            admit(request, on_done)
-        member.admit = counting
+        def counting(requests, i=i, admit=member.admit_many):
+            admitted[i] += len(requests)
+            admit(requests)
+        member.admit_many = counting
     s = IKService(world, prior, CONFIG, solver_process=pool)
     wall = box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2))
     try:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
@@ -385,12 +385,15 @@ class BatchSolver:
 
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, options: SolveOptions = SolveOptions(),
                  generator: torch.Generator | None = None, max_rows: int = 128, pose_prior: AutoregressiveGMM | None = None,
-                 costs: StageCosts | None = None):
+                 costs: StageCosts | None = None, answered: Callable[[], None] | None = None):
+        """`answered()` is called after each round of answers (each request's `on_done` first): a
+        caller that sends answers elsewhere sends that round's together."""
         options.validate()
         self.world, self.prior, self.options, self.generator = world, prior, options, generator
         self.pose_prior = pose_prior  # draws full-pose requests' candidates; None: the position prior does
         self.max_rows = max_rows  # candidates in refinement, over all requests: bounds a step's time
         self.costs = costs or StageCosts.defaults()  # what each stage, and a request's solve, takes here: measured as it runs
+        self._answered = answered
         self._jobs: list[tuple[_Job, Callable[[SolveResult], None] | None]] = []
         self._groups: dict[tuple, _Group] = {}
         self.scene_models: dict[bool, SceneModel] = {}  # by full_pose
@@ -441,6 +444,10 @@ class BatchSolver:
                 self._groups[key] = _Group(scene, request.avoid_collisions, pose, refine_options, robot.spec.tip_link)
             self._groups[key].jobs.append(job)
         return job
+
+    def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None] | None]]) -> list[_Job]:
+        """`admit` each (request, on_done), in order."""
+        return [self.admit(request, on_done) for request, on_done in requests]
 
     def step(self) -> None:
         """One refinement iteration over every open request; answer each that is done or out of time."""
@@ -794,6 +801,8 @@ class BatchSolver:
                 job.solve_s = math.nan
             if on_done is not None:
                 on_done(result)
+        if self._answered is not None and len(keep) < len(self._jobs):
+            self._answered()
         self._jobs = keep
         for key in list(self._groups):
             group = self._groups[key]

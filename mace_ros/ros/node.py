@@ -213,6 +213,7 @@ class IKServerNode(Node):
         sampling and refinement passes among them); each gets its own answer or error code."""
         received, goals, reader = request_arrival(), request.ik_requests, self.reader
         codes: list[MoveItErrorCodes | None] = [None] * len(goals)
+        queries: list[tuple[int, IKQuery]] = []  # (goal, its query)
         waiting: list[tuple[int, IKQuery, Any]] = []  # (goal, query, its ticket)
         try:
             timeout = reader.timeout(request.timeout)
@@ -225,13 +226,14 @@ class IKServerNode(Node):
             for i, ik in enumerate(goals):
                 try:
                     fields = reader.position_ik(ik)
-                    query = self._query(fields.pop("target"), 1, timeout, received, rows=BATCH_GOAL_ROWS, reply_reserve_s=reserve,
-                                        **fields)
-                    waiting.append((i, query, self.service.submit_query(query)))
+                    queries.append((i, self._query(fields.pop("target"), 1, timeout, received, rows=BATCH_GOAL_ROWS,
+                                                   reply_reserve_s=reserve, **fields)))
                 except RequestError as error:
                     codes[i] = error.as_code()
                 except MaceError as error:
                     codes[i] = error_code(MoveItErrorCodes.FAILURE, str(error))
+            tickets = self.service.submit_queries([query for _, query in queries])  # queued together: the solver takes them at once
+            waiting = [(i, query, ticket) for (i, query), ticket in zip(queries, tickets)]
         solutions: list[RobotState | None] = [None] * len(goals)
         position_errors, orientation_errors = [math.nan] * len(goals), [math.nan] * len(goals)
         stamp, names = self.get_clock().now().to_msg(), self.robot.spec.joint_names

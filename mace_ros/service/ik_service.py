@@ -198,6 +198,10 @@ class IKService:
         """Queue a request; its ticket's outcome is an `Answer`, there by the query's deadline."""
         return self.scheduler.submit(query, query.budget.deadline)
 
+    def submit_queries(self, queries: Sequence[IKQuery]) -> list[Ticket]:
+        """Queue many requests at once (a batch's goals): their tickets, in order."""
+        return self.scheduler.submit_many([(query, query.budget.deadline) for query in queries])
+
     def submit_solve(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, **fields) -> Ticket:
         """`query` and `submit_query` in one, for callers without a ROS edge (tests, benchmarks, job hooks)."""
         return self.submit_query(self.query(target, n_solutions, timeout_s, **fields))
@@ -214,6 +218,7 @@ class IKService:
         """The solver worker's step: admit the requests that arrived (each with its deadline and the best
         model for its target), run one round over every open request, and answer each the moment it is
         done. Returns how many are still being solved."""
+        admitted: list[tuple[SolveRequest, Callable[[SolveResult], None]]] = []
         for ticket in arrived:
             q: IKQuery = ticket.payload
             post = self.posterior_for(q.target, rotation=q.rotation) if q.use_tuned and q.avoid_collisions else None
@@ -223,12 +228,15 @@ class IKService:
             request = SolveRequest(q.target, q.budget.deadline, q.n_solutions, q.seed_q, post.model if post is not None else None,
                                    q.avoid_collisions, q.raw_check, q.rotation, q.position_tolerance, q.orientation_tolerance, q.rows,
                                    scene_model=q.use_tuned)
+            admitted.append((request, lambda result, t=ticket, src=source: t.finish(Answer(result, src or result.served_by,
+                                                                                        result.scene_version))))
+        if admitted:
             try:
-                self._solver.admit(request, on_done=lambda result, t=ticket, src=source: t.finish(Answer(result, src or result.served_by,
-                                                                                                 result.scene_version)))
-            except Exception as error:  # a bug must cost this answer, not the worker
-                log.exception("admitting a request failed")
-                ticket.finish(Answer(None, "", self.scene.version, error=f"{type(error).__name__}: {error}"))
+                self._solver.admit_many(admitted)  # one message to each solver process for all that arrived
+            except Exception as error:  # a bug must cost these answers, not the worker
+                log.exception("admitting requests failed")
+                for ticket in arrived:
+                    ticket.finish(Answer(None, "", self.scene.version, error=f"{type(error).__name__}: {error}"))
         try:
             self._solver.step()
         except Exception as error:

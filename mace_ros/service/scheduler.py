@@ -106,16 +106,24 @@ class DeadlineScheduler:
             thread.start()
 
     def submit(self, payload: Any, deadline: float) -> Ticket:
-        ticket = Ticket(payload, deadline)
+        return self.submit_many([(payload, deadline)])[0]
+
+    def submit_many(self, entries: Sequence[tuple[Any, float]]) -> list[Ticket]:
+        """Queue (payload, deadline) pairs together: the worker wakes once and takes them in one
+        step, not once per entry (a 1,000-goal batch queued one by one woke it a thousand times)."""
+        tickets = [Ticket(payload, deadline) for payload, deadline in entries]
         with self._cv:
-            if self._closed:
+            closed = self._closed
+            if not closed:
+                for ticket in tickets:
+                    heapq.heappush(self._heap, (ticket.deadline, next(self._order), ticket))
+                self._cv.notify_all()
+        if closed:
+            for ticket in tickets:
                 ticket.finish(self._expire(ticket, "the server is shutting down"))
-                return ticket
-            heapq.heappush(self._heap, (deadline, next(self._order), ticket))
-            self._cv.notify_all()
-        if self._on_submit is not None:
+        elif self._on_submit is not None:
             self._on_submit()
-        return ticket
+        return tickets
 
     @property
     def busy(self) -> bool:

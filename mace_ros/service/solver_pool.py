@@ -60,6 +60,22 @@ class SolverPool:
             raise SolverProcessError(self.members[0].dead or "no solver process is running")
         min(live, key=lambda member: member.active).admit(request, on_done)
 
+    def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None]]]) -> None:
+        """Each to the live member with the fewest in flight, counting those this call gave it; one
+        message to each member for all of its share."""
+        live = self._live()
+        if not live:
+            raise SolverProcessError(self.members[0].dead or "no solver process is running")
+        load = {id(member): member.active for member in live}
+        shares: dict[int, list] = {id(member): [] for member in live}
+        for entry in requests:
+            member = min(live, key=lambda m: load[id(m)])
+            load[id(member)] += 1
+            shares[id(member)].append(entry)
+        for member in live:
+            if shares[id(member)]:
+                member.admit_many(shares[id(member)])
+
     def wake(self) -> None:
         self._wake.set()
 

@@ -171,20 +171,27 @@ class SolverProcess:
         self._send("options", options)
 
     def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None]) -> None:
+        self.admit_many([(request, on_done)])
+
+    def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None]]]) -> None:
+        """Send the requests in one message (their tuned posteriors first, once each)."""
         if self._dead:
             raise SolverProcessError(self._dead)
-        token = None
-        if request.model is not None:
-            token = self._tokens.get(request.model)
-            if token is None:
-                token = next(self._ids)
-                self._send("posterior", token, request.model)
-                self._tokens[request.model] = token
-        rid = next(self._ids)
-        with self._pending_lock:
-            self._pending[rid] = on_done
-        # The deadline travels as a time (CLOCK_MONOTONIC is the machine's, the same in both processes).
-        self._send("admit", rid, _numpy_fields(replace(request, model=None), REQUEST_TENSORS), token)
+        sent = []
+        for request, on_done in requests:
+            token = None
+            if request.model is not None:
+                token = self._tokens.get(request.model)
+                if token is None:
+                    token = next(self._ids)
+                    self._send("posterior", token, request.model)
+                    self._tokens[request.model] = token
+            rid = next(self._ids)
+            with self._pending_lock:
+                self._pending[rid] = on_done
+            # The deadline travels as a time (CLOCK_MONOTONIC is the machine's, the same in both processes).
+            sent.append((rid, _numpy_fields(replace(request, model=None), REQUEST_TENSORS), token))
+        self._send("admit", sent)
 
     def abandon(self) -> None:
         """Forget every request in flight (after a failure; the caller answers them)."""
@@ -237,21 +244,28 @@ class SolverProcess:
     def _read(self) -> None:
         while True:
             try:
-                kind, rid, payload = pickle.loads(self._conn.recv_bytes())
+                kind, payload = pickle.loads(self._conn.recv_bytes())
             except (EOFError, OSError):
                 self._dead = self._dead or "the solver process exited"
                 self._wake.set()
                 return
-            with self._pending_lock:
-                on_done = self._pending.pop(rid, None)
-            if kind == "done" and on_done is not None:
-                try:
-                    on_done(_tensor_fields(payload, RESULT_TENSORS))
-                except Exception:  # the reader must live on
-                    log.exception("a solve's done callback failed")
+            if kind == "done":  # one round of answers: [(rid, result), ...]
+                with self._pending_lock:
+                    callbacks = [(self._pending.pop(rid, None), result) for rid, result in payload]
+                for on_done, result in callbacks:
+                    if on_done is None:
+                        continue
+                    try:
+                        on_done(_tensor_fields(result, RESULT_TENSORS))
+                    except Exception:  # the reader must live on
+                        log.exception("a solve's done callback failed")
             elif kind == "error":
-                log.error("the solver process failed: %s", payload)
-                self._failure = f"the solver process failed: {payload}"
+                rids, why = payload
+                with self._pending_lock:
+                    for rid in rids:
+                        self._pending.pop(rid, None)
+                log.error("the solver process failed: %s", why)
+                self._failure = f"the solver process failed: {why}"
             self._wake.set()
 
 
@@ -275,7 +289,15 @@ def _serve(conn, spec: EngineSpec) -> None:
         pose_prior = (load_prior(spec.pose_prior, robot.spec, device=spec.device).set_precision(spec.precision).set_compiled(compiled)
                       if spec.pose_prior else None)
         world = CollisionWorld(robot, padding=spec.padding)
-        solver = BatchSolver(world, prior, spec.options, pose_prior=pose_prior)
+        answers: list[tuple[int, SolveResult]] = []  # one round's, sent together (`flush`)
+
+        def flush() -> None:
+            if answers:
+                conn.send_bytes(pickle.dumps(("done", [(rid, _numpy_fields(result, RESULT_TENSORS)) for rid, result in answers]),
+                                             protocol=pickle.HIGHEST_PROTOCOL))
+                answers.clear()
+
+        solver = BatchSolver(world, prior, spec.options, pose_prior=pose_prior, answered=flush)
         home = robot.tip_pose(torch.tensor([robot.spec.ready]))[0]
         for rotation in (None, home[:3, :3]):  # pay the one-off costs before the first request
             solver.admit(SolveRequest(home[:3, 3], time.monotonic() + 0.3, rotation=rotation))
@@ -290,8 +312,7 @@ def _serve(conn, spec: EngineSpec) -> None:
     posteriors: OrderedDict[int, Any] = OrderedDict()
 
     def answer(rid: int) -> Callable[[SolveResult], None]:
-        return lambda result: conn.send_bytes(pickle.dumps(("done", rid, _numpy_fields(result, RESULT_TENSORS)),
-                                                           protocol=pickle.HIGHEST_PROTOCOL))
+        return lambda result: answers.append((rid, result))
 
     last_busy = time.monotonic()
     while True:
@@ -311,9 +332,9 @@ def _serve(conn, spec: EngineSpec) -> None:
                 return
             try:
                 if kind == "admit":
-                    rid, request, token = args
-                    request = _tensor_fields(request, REQUEST_TENSORS)
-                    solver.admit(replace(request, model=posteriors.get(token)), on_done=answer(rid))
+                    for rid, request, token in args[0]:
+                        request = _tensor_fields(request, REQUEST_TENSORS)
+                        solver.admit(replace(request, model=posteriors.get(token)), on_done=answer(rid))
                 elif kind == "posterior":
                     token, model = args
                     posteriors[token] = model
@@ -336,11 +357,11 @@ def _serve(conn, spec: EngineSpec) -> None:
                     world.close()
                     return
             except Exception as error:  # report it; the parent answers the request with the error
-                rid = args[0] if kind == "admit" else -1
-                conn.send_bytes(pickle.dumps(("error", rid, f"{kind}: {type(error).__name__}: {error}")))
+                rids = [entry[0] for entry in args[0]] if kind == "admit" else []
+                conn.send_bytes(pickle.dumps(("error", (rids, f"{kind}: {type(error).__name__}: {error}"))))
         if solver.active:
             try:
                 solver.step()
             except Exception as error:  # the parent answers what was in flight with the error
                 solver.abandon()
-                conn.send_bytes(pickle.dumps(("error", -1, f"step: {type(error).__name__}: {error}")))
+                conn.send_bytes(pickle.dumps(("error", ([], f"step: {type(error).__name__}: {error}"))))
