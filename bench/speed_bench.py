@@ -6,8 +6,9 @@ damped least squares and the null-space step) with the kernel and with torch, at
 in free space and in every scene; a sampling pass of the position prior, both ways, at 16 and 128 rows.
 Solves: `solve()` in process (no ROS) on each scene's certified goals with a 0.1 s budget, the sampling
 and refinement kernels on and off (the compiled forward kinematics, which screens draws and places the
-meshes for the exact check, runs in both), every answer judged by the independent oracle. Node round
-trips come from `bench scenes`.
+meshes for the exact check, runs in both), every answer judged by the independent oracle. Then
+the node itself beside the peers (`speed_node.py`): round trips per scene, position and full pose,
+the batch service at 10, 100 and 1,000 goals, closed-loop clients, and the floor of a round trip.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import torch
 from bench import median_ms, publish
 from bench.oracle import Oracle
 from bench.scenes import SCENE_NAMES, load_scene
+from bench.speed_node import IDLE_S, NodeSpeedSettings, run_node
 from mace_ros.ik.refine import RefineOptions, position_task, probe
 from mace_ros.ik.solver import SolveOptions, solve
 from mace_ros.prior.checkpoint import load_prior
@@ -98,7 +100,12 @@ def solve_times(robot: RobotModel, world: CollisionWorld, prior, scene, goals: i
     return out
 
 
-def run(report_dir: str = "bench/reports", scenes: tuple[str, ...] = SCENE_NAMES, goals: int = GOALS) -> dict:
+def run(report_dir: str = "bench/reports", scenes: tuple[str, ...] = SCENE_NAMES, goals: int = GOALS,
+        node: NodeSpeedSettings | None | bool = True) -> dict:
+    """Stages and in-process solves on `scenes`; then (unless `node` is None or False) the node and the
+    peers, with `node` settings or, for True, the defaults on the same scenes."""
+    if node is True:
+        node = NodeSpeedSettings(scenes=scenes)
     torch.set_num_threads(1)  # as the solver process runs
     started = time.perf_counter()
     robot = RobotModel.from_config()
@@ -118,6 +125,8 @@ def run(report_dir: str = "bench/reports", scenes: tuple[str, ...] = SCENE_NAMES
                   f"{row['solve']['torch']['median_ms']:.1f} ms", flush=True)
     finally:
         world.close()
+    if node:
+        results["node"] = run_node(node)
     return publish(report_dir, "speed", results, started, tables)
 
 
@@ -144,4 +153,50 @@ def tables(results: dict) -> str:
     lines += ["", "Sampling pass of the position prior, kernel / torch: "
               + ", ".join(f"{rows} rows {us['kernel'] * rows / 1e3:.1f} / {us['torch'] * rows / 1e3:.1f} ms "
                           f"({us['kernel']:.0f} / {us['torch']:.0f} µs/row)" for rows, us in sampling.items()), ""]
+    if "node" in results:
+        lines += node_tables(results["node"])
     return "\n".join(lines)
+
+
+def _p(row: dict) -> str:
+    ms = row["round_trip_ms"]
+    return f"{ms['p50']:.1f} / {ms['p90']:.1f}"
+
+
+def node_tables(node: dict) -> list[str]:
+    lines = [
+        "## Through the node, beside the peers",
+        "",
+        "`ik_server` as a subprocess, each call a round trip through rclpy from this process, back to back; 0.1 s timeouts.",
+        "Success: an oracle-valid answer (Pinocchio + Coal, zero padding; full pose: 1 mm and 0.01 rad) within 0.1 s;",
+        "ms: median / p90 round trip of those. Peers in this process on the same goals, to their first valid answer:",
+        "random-restart DLS in torch with the node's exact check, and random-restart DLS on Pinocchio's kinematics with",
+        "Coal (the certifier's method: KDL's and TRAC-IK's restarts on native kinematics; no native IK solver installs from PyPI here).",
+        "",
+        "Floor (no solve): " + "; ".join(f"{label} {ms['p50']:.1f} ms median" for label, ms in node["floor"].items()) + ".",
+        "",
+        "| scene | compute_ik position: success, ms | peer torch DLS | peer Pinocchio DLS |",
+        "|---|---|---|---|",
+    ]
+    for name, row in node["position"].items():
+        peer = node["peers"]["position"].get(name, {})
+        cells = [f"{r['success']:.0%}, {_p(r)}" for r in (row, peer.get("torch DLS"), peer.get("Pinocchio DLS")) if r is not None]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if "idle_free" in node:
+        r = node["idle_free"]
+        lines += ["", f"free, after {IDLE_S:g} s idle before each call: {r['success']:.0%}, {_p(r)} ms (a caller that asks now and then)."]
+    lines += ["", "| scene | compute_ik full pose: success, ms | peer torch 6-D DLS |", "|---|---|---|"]
+    for name, row in node["pose"].items():
+        peer = node["peers"]["pose"].get(name, {}).get("torch 6-D DLS")
+        lines.append(f"| {name} | {row['success']:.0%}, {_p(row)} | " + (f"{peer['success']:.0%}, {_p(peer)}" if peer else "-") + " |")
+    lines += ["", "`~/compute_ik_batch`, free space, goals = tips of uniform collision-free configurations, 5 s budget:", "",
+              "| goals | kind | seconds | valid | ms per goal |", "|---|---|---|---|---|"]
+    for r in node["batch"]:
+        lines.append(f"| {r['goals']} | {'full pose' if r['full_pose'] else 'position'} | {r['seconds']:.2f} | {r['valid']}/{r['goals']} | "
+                     f"{r['seconds'] / r['goals'] * 1e3:.2f} |")
+    lines += ["", "Closed loop, free space, position-only compute_ik at 0.1 s:", "", "| clients | requests | valid answers/s | success |",
+              "|---|---|---|---|"]
+    for r in node["closed_loop"]:
+        lines.append(f"| {r['clients']} | {r['requests']} | {r['valid_per_s']:.0f} | {r['success']:.1%} |")
+    lines.append("")
+    return lines

@@ -11,7 +11,7 @@ from bench import speed_bench
 
 def test_the_speed_bench_reports_kernel_and_torch_for_a_scene(tmp_path, monkeypatch):
     monkeypatch.setattr(speed_bench, "REPEATS", 3)
-    results = speed_bench.run(str(tmp_path), scenes=("wall",), goals=3)
+    results = speed_bench.run(str(tmp_path), scenes=("wall",), goals=3, node=None)
     row = results["scenes"]["wall"]
     for rows in speed_bench.ROWS:
         assert row["iteration_us_per_row"][rows]["kernel"] > 0 and row["iteration_us_per_row"][rows]["torch"] > 0
