@@ -17,7 +17,7 @@ import torch
 from bench.oracle import Oracle
 from pace import one_answer_s
 from mace_ros.ik.budget import MAX_OVERRUN_S, OVERRUN_HALF_LIFE_S, REPLY_RESERVE_S, LinearCost, ReplyCost, SolveTime, StageCosts, TimeBudget
-from mace_ros.ik.solver import DRAW_SHARE, MIN_ROWS, SPLIT_MARGIN, BatchSolver, SolveRequest, Status, solve
+from mace_ros.ik.solver import DRAW_SHARE, MIN_ROWS, SPLIT_MARGIN, BatchSolver, SolveOptions, SolveRequest, Status, solve
 from mace_ros.world.shapes import box
 
 FREE_TARGET = torch.tensor([0.5, 0.1, 0.4])
@@ -242,7 +242,8 @@ def test_a_request_that_arrives_while_others_refine_gets_a_round_cut_to_the_time
 
 def test_requests_get_rows_earliest_deadline_first(world, prior):
     """With rows for only one request at a time, the one due first is refined first."""
-    solver = BatchSolver(world, prior, max_rows=32, generator=torch.Generator().manual_seed(0))
+    rows = SolveOptions().free_space_rows  # a one-answer request's in free space
+    solver = BatchSolver(world, prior, max_rows=rows, generator=torch.Generator().manual_seed(0))
     now = time.monotonic()
     late = solver.admit(SolveRequest(FREE_TARGET, now + 5.0))
     soon = solver.admit(SolveRequest(FREE_TARGET + torch.tensor([0.0, 0.05, 0.0]), now + 2.0))
@@ -263,3 +264,34 @@ def test_a_many_goal_reply_keeps_a_reserve_that_grows_with_its_goals_and_its_mea
     assert cost.per_goal_s == pytest.approx(5e-5, rel=1e-3) and cost.reserve_s(1000, 0.02) == pytest.approx(0.12, rel=1e-2)
     budget = TimeBudget.starting(0.5, reply_reserve_s=cost.reserve_s(1000, 0.02))
     assert budget.reply_reserve_s == pytest.approx(0.1)  # never more than a fifth of the timeout
+
+
+def test_a_one_answer_request_where_no_obstacle_matters_takes_fewer_rows(world, prior):
+    """Without obstacles (or ignoring them) nearly every converged candidate is valid: a one-answer request
+    refines `free_space_rows`; among obstacles it keeps the larger round; each is answered."""
+    options = SolveOptions()
+    solver = BatchSolver(world, prior, options, generator=torch.Generator().manual_seed(0))
+    now = time.monotonic()
+    free = solver.admit(SolveRequest(FREE_TARGET, now + 2.0))
+    world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
+    near_wall = solver.admit(SolveRequest(torch.tensor([0.55, 0.0, 0.38]), now + 2.0))
+    ignoring = solver.admit(SolveRequest(torch.tensor([0.55, 0.0, 0.38]), now + 2.0, avoid_collisions=False))
+    many = solver.admit(SolveRequest(FREE_TARGET, now + 2.0, n_solutions=4, avoid_collisions=False))
+    assert (free.top_k, free.batch) == (options.free_space_rows, 2 * options.free_space_rows) == (ignoring.top_k, ignoring.batch)
+    assert (near_wall.top_k, near_wall.batch) == (options.refine_top_k // 2, options.batch_size // 4)
+    assert (many.top_k, many.batch) == (options.refine_top_k, options.batch_size)
+    while solver.active:
+        solver.step()
+    assert all(job.result.ok for job in (free, near_wall, ignoring, many))
+
+
+def test_a_cancelled_request_is_answered_at_once_and_only_once(world, prior):
+    """Another solver answered it: it stops, is answered TIMED_OUT ("cancelled") with nothing, and leaves the solver."""
+    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0))
+    answers = []
+    job = solver.admit(SolveRequest(FREE_TARGET, time.monotonic() + 5.0, n_solutions=256), on_done=answers.append)
+    solver.step()
+    solver.cancel(job)
+    solver.cancel(job)
+    assert len(answers) == 1 and answers[0].status is Status.TIMED_OUT and "cancelled" in answers[0].message
+    assert answers[0].stopped == "cancelled" and not solver.active

@@ -16,7 +16,7 @@ import torch
 from bench.oracle import Oracle
 from pace import StallProbe, one_answer_s
 from mace_ros.errors import InvalidInputError, MaceError
-from mace_ros.ik.solver import SolveOptions, Status
+from mace_ros.ik.solver import SolveOptions, SolveResult, Status
 from mace_ros.mace import TunerConfig
 from mace_ros.service.ik_service import IKService, ServiceConfig, UnreachableTargetError
 from mace_ros.service.tune_queue import JobState, TuneJob, TuneQueueFullError
@@ -212,7 +212,7 @@ def test_a_dead_solver_process_costs_answers_not_the_service(robot, prior):
 
 
 def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_scene_and_outlives_a_member(robot, prior):
-    """Two solver processes: a request alone goes to the first; concurrent ones go to both, each
+    """Two solver processes: a request alone is raced on both; concurrent ones are spread, each
     answer valid in the scene every member was given; when one member dies, what it held is answered
     with the error once and the other goes on serving."""
     world = CollisionWorld(robot)
@@ -223,7 +223,7 @@ def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_sce
     for i, member in enumerate(pool.members):
         def counting(requests, i=i, admit=member.admit_many):
             admitted[i] += len(requests)
-            admit(requests)
+            return admit(requests)
         member.admit_many = counting
     s = IKService(world, prior, CONFIG, solver_process=pool)
     wall = box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2))
@@ -232,7 +232,9 @@ def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_sce
         oracle = Oracle([wall])
         for _ in range(3):
             assert s.solve(TARGET, 1, 0.5).ok
-        assert admitted == [3, 0], "one request at a time: the first member, on its own core"
+        # One request at a time: raced on both members when the other is idle (not when a cancelled copy's
+        # answer is still on its way back).
+        assert min(admitted) >= 2 and sum(admitted) >= 5, admitted
         targets = [torch.tensor([0.55, -0.15 + 0.04 * k, 0.38]) for k in range(8)]
         answers = [t.wait(10) for t in [s.submit_solve(target, 4, 1.0) for target in targets]]
         assert admitted[1] >= 1, admitted
@@ -372,3 +374,42 @@ def test_solver_cpus_split_the_cpus_between_solver_and_node(setting, available, 
 def test_solver_cpus_that_leave_the_node_nothing_or_do_not_exist_are_refused(setting):
     with pytest.raises(MaceError, match="solver_cpus"):
         split_cpus(setting, {0, 1})
+
+
+class _Entrant:
+    """A stand-in pool member for `_Race`: records the requests it is told to stop."""
+
+    def __init__(self):
+        self.cancelled: list[int] = []
+
+    def cancel(self, rid: int) -> None:
+        self.cancelled.append(rid)
+
+
+def _result(ok: bool) -> SolveResult:
+    return SolveResult(Status.SUCCESS if ok else Status.TIMED_OUT, "", torch.zeros(int(ok), 7), torch.zeros(int(ok)))
+
+
+@pytest.mark.parametrize("first_ok", [True, False])
+def test_a_raced_request_is_answered_once_by_the_first_success_and_the_other_copy_is_stopped(first_ok):
+    from mace_ros.service.solver_pool import _Race
+    delivered = []
+    race, a, b = _Race(delivered.append), _Entrant(), _Entrant()
+    race.entrants((a, 1), (b, 2))
+    early, late = _result(first_ok), _result(True)
+    race.entrant(0)(early)
+    if first_ok:  # answered now; the copy still running is told to stop, and its answer is ignored
+        assert delivered == [early] and b.cancelled == [2] and a.cancelled == []
+    else:  # a miss waits for the other copy
+        assert delivered == [] and b.cancelled == []
+    race.entrant(1)(late)
+    assert delivered == [early if first_ok else late] and a.cancelled == []
+
+
+def test_a_race_answered_before_its_copies_were_named_still_stops_the_other():
+    from mace_ros.service.solver_pool import _Race
+    delivered = []
+    race, a, b = _Race(delivered.append), _Entrant(), _Entrant()
+    race.entrant(1)(_result(True))
+    race.entrants((a, 7), (b, 8))
+    assert len(delivered) == 1 and a.cancelled == [7] and b.cancelled == []

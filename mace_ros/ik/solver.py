@@ -65,10 +65,15 @@ class SolveOptions:
     refine: RefineOptions = RefineOptions()
     distinct_threshold: float = 0.1  # rad, joint-space L2 distance between returned solutions
     fallback_fraction: float = 0.25  # share of each batch drawn from the fallback model (the prior), if given
+    # Rows (draws: twice as many) of a one-answer request where no obstacle matters (none in the scene, or
+    # collisions ignored): nearly every candidate that converges is valid there, and a quarter of the
+    # draws and half the rows of `batch_size` and `refine_top_k` cost a free-space answer ~3 ms of a
+    # core (8 closed-loop clients: 560 answers/s on two cores). Later rounds follow if these all fail.
+    free_space_rows: int = 8
 
     def validate(self) -> None:
-        if self.batch_size < 1 or self.refine_top_k < 1 or self.refine.iterations < 0:
-            raise InvalidInputError("batch_size and refine_top_k must be positive")
+        if self.batch_size < 1 or self.refine_top_k < 1 or self.free_space_rows < 1 or self.refine.iterations < 0:
+            raise InvalidInputError("batch_size, refine_top_k and free_space_rows must be positive")
         if not 0 <= self.fallback_fraction < 1:
             raise InvalidInputError("fallback_fraction must be in [0, 1)")
         if not self.position_tolerance > 0 or not self.orientation_tolerance > 0 or not self.distinct_threshold >= 0:
@@ -442,7 +447,10 @@ class BatchSolver:
             if key not in self._groups:
                 refine_options = self.options.refine_options(job.position_tolerance, job.orientation_tolerance)
                 self._groups[key] = _Group(scene, request.avoid_collisions, pose, refine_options, robot.spec.tip_link)
-            self._groups[key].jobs.append(job)
+            group = self._groups[key]
+            group.jobs.append(job)
+            if job.n == 1 and request.rows is None and not group.aware:
+                job.batch, job.top_k = 2 * self.options.free_space_rows, self.options.free_space_rows
         return job
 
     def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None] | None]]) -> list[_Job]:
@@ -481,6 +489,13 @@ class BatchSolver:
             if group.rows:
                 self._iterate(group)
         self._retire()
+
+    def cancel(self, job: _Job) -> None:
+        """Stop solving `job` (another solver answered it): it is answered now, with what it found."""
+        if job.result is None:
+            robot = self.world.robot
+            job.answer(Status.TIMED_OUT, "cancelled: answered by another solver", "cancelled", robot.dof, robot.device)
+            self._retire()
 
     def abandon(self) -> None:
         """Drop every request unanswered (after a failure; the caller answers them)."""

@@ -62,19 +62,29 @@ class SolverPool:
 
     def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None]]]) -> None:
         """Each to the live member with the fewest in flight, counting those this call gave it; one
-        message to each member for all of its share."""
+        message to each member for all of its share. A one-answer request that leaves a member idle is
+        also raced on it (`_Race`)."""
         live = self._live()
         if not live:
             raise SolverProcessError(self.members[0].dead or "no solver process is running")
         load = {id(member): member.active for member in live}
         shares: dict[int, list] = {id(member): [] for member in live}
-        for entry in requests:
+        races: list[tuple[_Race, SolverProcess, int, SolverProcess, int]] = []  # (race, member, index in its share, ...)
+        for request, on_done in requests:
             member = min(live, key=lambda m: load[id(m)])
             load[id(member)] += 1
-            shares[id(member)].append(entry)
-        for member in live:
-            if shares[id(member)]:
-                member.admit_many(shares[id(member)])
+            spare = next((m for m in live if m is not member and load[id(m)] == 0), None)
+            if request.n_solutions == 1 and spare is not None:
+                load[id(spare)] += 1
+                race = _Race(on_done)
+                races.append((race, member, len(shares[id(member)]), spare, len(shares[id(spare)])))
+                shares[id(member)].append((request, race.entrant(0)))
+                shares[id(spare)].append((request, race.entrant(1)))
+            else:
+                shares[id(member)].append((request, on_done))
+        rids = {id(member): member.admit_many(shares[id(member)]) for member in live if shares[id(member)]}
+        for race, first, i, second, j in races:
+            race.entrants((first, rids[id(first)][i]), (second, rids[id(second)][j]))
 
     def wake(self) -> None:
         self._wake.set()
@@ -122,3 +132,40 @@ class SolverPool:
 
     def _live(self) -> list[SolverProcess]:
         return [member for member in self.members if not member.dead]
+
+
+class _Race:
+    """One request solved by two members at once, for a core that would otherwise idle: the first
+    SUCCESS answers it (else the later answer, the more complete one), and the other member is told
+    to stop. Why: a request in a tight scene is won by the first of its candidates to pass, so two
+    independent searches find one sooner (the slot beside a CPU-bound process: more of its goals
+    within 0.1 s); a core given to other work is not taken from it (only idle members race)."""
+
+    def __init__(self, on_done: Callable[[SolveResult], None]):
+        self._on_done = on_done
+        self._lock = threading.Lock()
+        self._answered = False
+        self._results: list[SolveResult | None] = [None, None]
+        self._entrants: list[tuple[SolverProcess, int]] = []
+
+    def entrant(self, index: int) -> Callable[[SolveResult], None]:
+        return lambda result: self._finished(index, result)
+
+    def entrants(self, first: tuple[SolverProcess, int], second: tuple[SolverProcess, int]) -> None:
+        """The (member, request id) of each copy, once sent; an answer that came first cancels the other now."""
+        with self._lock:
+            self._entrants = [first, second]
+            cancel = [self._entrants[k] for k in range(2) if self._answered and self._results[k] is None]
+        for member, rid in cancel:
+            member.cancel(rid)
+
+    def _finished(self, index: int, result: SolveResult) -> None:
+        with self._lock:
+            self._results[index] = result
+            if self._answered or not (result.ok or all(r is not None for r in self._results)):
+                return
+            self._answered = True
+            other = self._entrants[1 - index] if self._entrants and self._results[1 - index] is None else None
+        if other is not None:
+            other[0].cancel(other[1])
+        self._on_done(result)

@@ -173,8 +173,8 @@ class SolverProcess:
     def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None]) -> None:
         self.admit_many([(request, on_done)])
 
-    def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None]]]) -> None:
-        """Send the requests in one message (their tuned posteriors first, once each)."""
+    def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None]]]) -> list[int]:
+        """Send the requests in one message (their tuned posteriors first, once each); their ids, for `cancel`."""
         if self._dead:
             raise SolverProcessError(self._dead)
         sent = []
@@ -192,6 +192,15 @@ class SolverProcess:
             # The deadline travels as a time (CLOCK_MONOTONIC is the machine's, the same in both processes).
             sent.append((rid, _numpy_fields(replace(request, model=None), REQUEST_TENSORS), token))
         self._send("admit", sent)
+        return [rid for rid, _, _ in sent]
+
+    def cancel(self, rid: int) -> None:
+        """Stop solving a request another member answered (its answer then comes back, and is ignored)."""
+        if not self._dead:
+            try:
+                self._send("cancel", rid)
+            except SolverProcessError:
+                pass
 
     def abandon(self) -> None:
         """Forget every request in flight (after a failure; the caller answers them)."""
@@ -311,8 +320,13 @@ def _serve(conn, spec: EngineSpec) -> None:
     conn.send_bytes(pickle.dumps(("ready",)))
     posteriors: OrderedDict[int, Any] = OrderedDict()
 
+    jobs: dict[int, Any] = {}  # the requests being solved, by id (for "cancel")
+
     def answer(rid: int) -> Callable[[SolveResult], None]:
-        return lambda result: answers.append((rid, result))
+        def done(result: SolveResult) -> None:
+            jobs.pop(rid, None)
+            answers.append((rid, result))
+        return done
 
     last_busy = time.monotonic()
     while True:
@@ -334,7 +348,12 @@ def _serve(conn, spec: EngineSpec) -> None:
                 if kind == "admit":
                     for rid, request, token in args[0]:
                         request = _tensor_fields(request, REQUEST_TENSORS)
-                        solver.admit(replace(request, model=posteriors.get(token)), on_done=answer(rid))
+                        job = solver.admit(replace(request, model=posteriors.get(token)), on_done=answer(rid))
+                        if job.result is None:
+                            jobs[rid] = job
+                elif kind == "cancel":
+                    if args[0] in jobs:
+                        solver.cancel(jobs[args[0]])
                 elif kind == "posterior":
                     token, model = args
                     posteriors[token] = model
