@@ -211,8 +211,8 @@ def test_a_dead_solver_process_costs_answers_not_the_service(robot, prior):
         world.close()
 
 
-def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_scene_and_outlives_a_member(robot, prior):
-    """Two solver processes: a request alone is raced on both; concurrent ones are spread, each
+def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_scene_and_outlives_a_member(robot, prior, monkeypatch):
+    """Two solver processes: a request alone goes to the first; concurrent ones are spread, each
     answer valid in the scene every member was given; when one member dies, what it held is answered
     with the error once and the other goes on serving."""
     world = CollisionWorld(robot)
@@ -232,9 +232,13 @@ def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_sce
         oracle = Oracle([wall])
         for _ in range(3):
             assert s.solve(TARGET, 1, 0.5).ok
-        # One request at a time: raced on both members when the other is idle (not when a cancelled copy's
-        # answer is still on its way back).
-        assert min(admitted) >= 2 and sum(admitted) >= 5, admitted
+        assert admitted[0] == 3, "one request at a time: the first member, on its own core (the second may get hedges)"
+        from mace_ros.service import solver_pool
+        monkeypatch.setattr(solver_pool, "HEDGE_AFTER_S", 0.0)  # every one-answer request hedged at once
+        before = admitted[1]
+        answer = s.solve(TARGET, 1, 0.5)
+        assert answer.ok and admitted[1] == before + 1 and oracle.valid(answer.result.solutions[0].double().numpy(), TARGET.tolist())
+        monkeypatch.undo()
         targets = [torch.tensor([0.55, -0.15 + 0.04 * k, 0.38]) for k in range(8)]
         answers = [t.wait(10) for t in [s.submit_solve(target, 4, 1.0) for target in targets]]
         assert admitted[1] >= 1, admitted
@@ -391,11 +395,13 @@ def _result(ok: bool) -> SolveResult:
 
 
 @pytest.mark.parametrize("first_ok", [True, False])
-def test_a_raced_request_is_answered_once_by_the_first_success_and_the_other_copy_is_stopped(first_ok):
+def test_a_hedged_request_is_answered_once_by_the_first_success_and_the_other_copy_is_stopped(first_ok):
     from mace_ros.service.solver_pool import _Race
     delivered = []
     race, a, b = _Race(delivered.append), _Entrant(), _Entrant()
-    race.entrants((a, 1), (b, 2))
+    race.entered(0, a, 1)
+    assert race.hedge()
+    race.entered(1, b, 2)
     early, late = _result(first_ok), _result(True)
     race.entrant(0)(early)
     if first_ok:  # answered now; the copy still running is told to stop, and its answer is ignored
@@ -406,10 +412,17 @@ def test_a_raced_request_is_answered_once_by_the_first_success_and_the_other_cop
     assert delivered == [early if first_ok else late] and a.cancelled == []
 
 
-def test_a_race_answered_before_its_copies_were_named_still_stops_the_other():
+def test_an_unhedged_request_is_answered_by_its_one_copy_and_a_late_hedge_is_not_sent_or_is_stopped():
     from mace_ros.service.solver_pool import _Race
     delivered = []
     race, a, b = _Race(delivered.append), _Entrant(), _Entrant()
-    race.entrant(1)(_result(True))
-    race.entrants((a, 7), (b, 8))
-    assert len(delivered) == 1 and a.cancelled == [7] and b.cancelled == []
+    race.entered(0, a, 1)
+    miss = _result(False)
+    race.entrant(0)(miss)  # no hedge went out: its one answer, a miss, is the answer
+    assert delivered == [miss] and not race.hedge()
+    other, c, d = _Race(delivered.append), _Entrant(), _Entrant()
+    other.entered(0, c, 3)
+    assert other.hedge()
+    other.entrant(0)(_result(True))  # won before the copy was named: the copy is stopped once it is
+    other.entered(1, d, 4)
+    assert len(delivered) == 2 and d.cancelled == [4] and c.cancelled == []

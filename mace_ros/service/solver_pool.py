@@ -5,18 +5,27 @@ Why: one solver process is one core. Under load it is the bottleneck while the n
 (eight closed-loop clients on two cores: the solver at 100 % of its core, the node and the clients at
 0.2 each), so batching more requests into it could not raise goodput to twice one client's. A
 request alone still goes to the first process (on a core of its own), so a light load is served as
-before; the others take the overflow, each with its own batch.
+before; the others take the overflow, each with its own batch, and a copy of a one-answer request
+that is slow to answer (a hedge).
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 from mace_ros.ik.solver import SceneModel, SolveOptions, SolveRequest, SolveResult
 from mace_ros.service.solver_process import EngineSpec, SolverProcess, SolverProcessError
 
 STEP_WAIT_S = 0.05  # the longest the service's `step` waits: an answer or a new request (`wake`) ends it sooner
+# A one-answer request not answered after this long gets a copy on an idle member (a hedged request):
+# most are answered sooner (medians 4-9 ms) and cost nothing more; a slow one, in a tight scene, gets a
+# second independent search. Racing every request from the start took the node's own core from its
+# replies (position medians 1-2 ms higher).
+HEDGE_AFTER_S = 0.01
+HEDGE_MIN_LEFT_S = 0.02  # a copy that would have less time than this is not sent
 
 
 class SolverPool:
@@ -37,6 +46,7 @@ class SolverPool:
             raise
         self.members = members
         self._reported: set[int] = set()  # members whose death a `step` has raised already
+        self._hedges: list[_Hedge] = []  # one-answer requests that get a copy if they are not answered soon
 
     # ---- the BatchSolver interface ------------------------------------------------------------
     @property
@@ -62,29 +72,43 @@ class SolverPool:
 
     def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None]]]) -> None:
         """Each to the live member with the fewest in flight, counting those this call gave it; one
-        message to each member for all of its share. A one-answer request that leaves a member idle is
-        also raced on it (`_Race`)."""
+        message to each member for all of its share. A one-answer request with time to spare gets a
+        hedge (`_Race`): a copy for an idle member if it is not answered within HEDGE_AFTER_S."""
         live = self._live()
         if not live:
             raise SolverProcessError(self.members[0].dead or "no solver process is running")
         load = {id(member): member.active for member in live}
         shares: dict[int, list] = {id(member): [] for member in live}
-        races: list[tuple[_Race, SolverProcess, int, SolverProcess, int]] = []  # (race, member, index in its share, ...)
+        hedged: list[tuple[_Hedge, int]] = []  # (hedge, its index in its member's share)
+        due = time.monotonic() + HEDGE_AFTER_S
         for request, on_done in requests:
             member = min(live, key=lambda m: load[id(m)])
             load[id(member)] += 1
-            spare = next((m for m in live if m is not member and load[id(m)] == 0), None)
-            if request.n_solutions == 1 and spare is not None:
-                load[id(spare)] += 1
+            if len(live) > 1 and request.n_solutions == 1 and request.deadline - due >= HEDGE_MIN_LEFT_S:
                 race = _Race(on_done)
-                races.append((race, member, len(shares[id(member)]), spare, len(shares[id(spare)])))
-                shares[id(member)].append((request, race.entrant(0)))
-                shares[id(spare)].append((request, race.entrant(1)))
-            else:
-                shares[id(member)].append((request, on_done))
+                hedged.append((_Hedge(request, race, member, due), len(shares[id(member)])))
+                on_done = race.entrant(0)
+            shares[id(member)].append((request, on_done))
         rids = {id(member): member.admit_many(shares[id(member)]) for member in live if shares[id(member)]}
-        for race, first, i, second, j in races:
-            race.entrants((first, rids[id(first)][i]), (second, rids[id(second)][j]))
+        for hedge, i in hedged:
+            hedge.race.entered(0, hedge.member, rids[id(hedge.member)][i])
+            self._hedges.append(hedge)
+
+    def _send_hedges(self, now: float) -> float | None:
+        """Send the hedges that are due to an idle member (dropped if none is idle, or the request was
+        answered); the time until the next is due (None: none pending)."""
+        waiting = []
+        for hedge in self._hedges:
+            if hedge.race.answered:
+                continue
+            if hedge.due > now:
+                waiting.append(hedge)
+                continue
+            idle = next((m for m in self._live() if m is not hedge.member and m.active == 0), None)
+            if idle is not None and hedge.race.hedge():
+                hedge.race.entered(1, idle, idle.admit_many([(hedge.request, hedge.race.entrant(1))])[0])
+        self._hedges = waiting
+        return min((hedge.due for hedge in waiting), default=None)
 
     def wake(self) -> None:
         self._wake.set()
@@ -98,14 +122,18 @@ class SolverPool:
                 raise SolverProcessError(member.dead)
         if not self._live():
             raise SolverProcessError(self.members[0].dead)
-        self._wake.wait(STEP_WAIT_S)
+        now = time.monotonic()
+        due = self._send_hedges(now)
+        self._wake.wait(STEP_WAIT_S if due is None else min(STEP_WAIT_S, max(0.0, due - now)))
         self._wake.clear()
+        self._send_hedges(time.monotonic())
         for member in self.members:
             failure = member.take_failure()
             if failure:
                 raise SolverProcessError(failure)
 
     def abandon(self) -> None:
+        self._hedges = []
         for member in self.members:
             member.abandon()
 
@@ -134,38 +162,56 @@ class SolverPool:
         return [member for member in self.members if not member.dead]
 
 
+@dataclass
+class _Hedge:
+    request: SolveRequest
+    race: "_Race"
+    member: SolverProcess  # the one solving the first copy
+    due: float  # time.monotonic() when the copy is sent, unless answered by then
+
+
 class _Race:
-    """One request solved by two members at once, for a core that would otherwise idle: the first
-    SUCCESS answers it (else the later answer, the more complete one), and the other member is told
-    to stop. Why: a request in a tight scene is won by the first of its candidates to pass, so two
-    independent searches find one sooner (the slot beside a CPU-bound process: more of its goals
-    within 0.1 s); a core given to other work is not taken from it (only idle members race)."""
+    """One request solved by one member, and by a second if it is hedged (`hedge`): the first SUCCESS
+    answers it (else the last answer of those sent, the more complete one), and a copy still running
+    is told to stop. Why: a request in a tight scene is won by the first of its candidates to pass, so
+    a second independent search finds one sooner (the slot: more goals within 0.1 s, quiet and beside
+    a CPU-bound process); only an idle member takes a copy."""
 
     def __init__(self, on_done: Callable[[SolveResult], None]):
         self._on_done = on_done
         self._lock = threading.Lock()
-        self._answered = False
+        self.answered = False
+        self._sent = 1
         self._results: list[SolveResult | None] = [None, None]
-        self._entrants: list[tuple[SolverProcess, int]] = []
+        self._entrants: dict[int, tuple[SolverProcess, int]] = {}
 
     def entrant(self, index: int) -> Callable[[SolveResult], None]:
         return lambda result: self._finished(index, result)
 
-    def entrants(self, first: tuple[SolverProcess, int], second: tuple[SolverProcess, int]) -> None:
-        """The (member, request id) of each copy, once sent; an answer that came first cancels the other now."""
+    def hedge(self) -> bool:
+        """A second copy is about to be sent (False: answered already, send none)."""
         with self._lock:
-            self._entrants = [first, second]
-            cancel = [self._entrants[k] for k in range(2) if self._answered and self._results[k] is None]
-        for member, rid in cancel:
+            if self.answered:
+                return False
+            self._sent = 2
+            return True
+
+    def entered(self, index: int, member: SolverProcess, rid: int) -> None:
+        """Copy `index` runs on `member` as `rid`; if the race was won meanwhile, it stops now."""
+        with self._lock:
+            self._entrants[index] = (member, rid)
+            stop = self.answered and self._results[index] is None
+        if stop:
             member.cancel(rid)
 
     def _finished(self, index: int, result: SolveResult) -> None:
         with self._lock:
             self._results[index] = result
-            if self._answered or not (result.ok or all(r is not None for r in self._results)):
+            done = sum(r is not None for r in self._results)
+            if self.answered or not (result.ok or done >= self._sent):
                 return
-            self._answered = True
-            other = self._entrants[1 - index] if self._entrants and self._results[1 - index] is None else None
-        if other is not None:
-            other[0].cancel(other[1])
+            self.answered = True
+            others = [self._entrants[k] for k in self._entrants if k != index and self._results[k] is None]
+        for member, rid in others:
+            member.cancel(rid)
         self._on_done(result)
