@@ -415,7 +415,7 @@ def test_a_hedged_request_is_answered_once_by_the_first_success_and_the_other_co
 def test_an_unhedged_request_is_answered_by_its_one_copy_and_a_late_hedge_is_not_sent_or_is_stopped():
     from mace_ros.service.solver_pool import _Race
     delivered = []
-    race, a, b = _Race(delivered.append), _Entrant(), _Entrant()
+    race, a = _Race(delivered.append), _Entrant()
     race.entered(0, a, 1)
     miss = _result(False)
     race.entrant(0)(miss)  # no hedge went out: its one answer, a miss, is the answer
