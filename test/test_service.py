@@ -238,6 +238,7 @@ def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_sce
         before = admitted[1]
         answer = s.solve(TARGET, 1, 0.5)
         assert answer.ok and admitted[1] == before + 1 and oracle.valid(answer.result.solutions[0].double().numpy(), TARGET.tolist())
+        assert s.solve(TARGET, 1, 0.5, rows=8).ok and admitted[1] == before + 1  # a batch's goal: never hedged
         monkeypatch.undo()
         targets = [torch.tensor([0.55, -0.15 + 0.04 * k, 0.38]) for k in range(8)]
         answers = [t.wait(10) for t in [s.submit_solve(target, 4, 1.0) for target in targets]]

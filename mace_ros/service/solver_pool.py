@@ -84,7 +84,8 @@ class SolverPool:
         for request, on_done in requests:
             member = min(live, key=lambda m: load[id(m)])
             load[id(member)] += 1
-            if len(live) > 1 and request.n_solutions == 1 and request.deadline - due >= HEDGE_MIN_LEFT_S:
+            # Not a batch's goals (`rows` set): they are throughput, and there is no idle member to take a copy.
+            if len(live) > 1 and request.n_solutions == 1 and request.rows is None and request.deadline - due >= HEDGE_MIN_LEFT_S:
                 race = _Race(on_done)
                 hedged.append((_Hedge(request, race, member, due), len(shares[id(member)])))
                 on_done = race.entrant(0)
@@ -95,16 +96,18 @@ class SolverPool:
             self._hedges.append(hedge)
 
     def _send_hedges(self, now: float) -> float | None:
-        """Send the hedges that are due to an idle member (dropped if none is idle, or the request was
-        answered); the time until the next is due (None: none pending)."""
+        """Send the hedges that are due to an idle member while the request is the only one in flight
+        (else dropped: under load a copy would take a core from other requests, and a member is idle
+        only for a moment); the time until the next is due (None: none pending)."""
         waiting = []
+        alone = self.active <= 1
         for hedge in self._hedges:
             if hedge.race.answered:
                 continue
             if hedge.due > now:
                 waiting.append(hedge)
                 continue
-            idle = next((m for m in self._live() if m is not hedge.member and m.active == 0), None)
+            idle = next((m for m in self._live() if m is not hedge.member and m.active == 0), None) if alone else None
             if idle is not None and hedge.race.hedge():
                 hedge.race.entered(1, idle, idle.admit_many([(hedge.request, hedge.race.entrant(1))])[0])
         self._hedges = waiting
