@@ -16,7 +16,7 @@ import torch
 from bench.oracle import Oracle
 from pace import StallProbe, one_answer_s
 from mace_ros.errors import InvalidInputError, MaceError
-from mace_ros.ik.solver import SolveOptions, SolveResult, Status
+from mace_ros.ik.solver import SolveOptions, SolveRequest, SolveResult, Status
 from mace_ros.mace import TunerConfig
 from mace_ros.service.ik_service import IKService, ServiceConfig, UnreachableTargetError
 from mace_ros.service.tune_queue import JobState, TuneJob, TuneQueueFullError
@@ -232,13 +232,13 @@ def test_a_solver_pool_spreads_concurrent_requests_keeps_every_member_in_the_sce
         oracle = Oracle([wall])
         for _ in range(3):
             assert s.solve(TARGET, 1, 0.5).ok
-        assert admitted[0] == 3, "one request at a time: the first member, on its own core (the second may get hedges)"
+        # One request at a time: the first member, on its own core (unless it is still finishing a copy a
+        # hedge won: then the second); hedges may add copies on the second.
+        assert admitted[0] >= 2, admitted
         from mace_ros.service import solver_pool
-        monkeypatch.setattr(solver_pool, "HEDGE_AFTER_S", 0.0)  # every one-answer request hedged at once
-        before = admitted[1]
+        monkeypatch.setattr(solver_pool, "HEDGE_AFTER_S", 0.0)  # a one-answer request hedged at the next step
         answer = s.solve(TARGET, 1, 0.5)
-        assert answer.ok and admitted[1] == before + 1 and oracle.valid(answer.result.solutions[0].double().numpy(), TARGET.tolist())
-        assert s.solve(TARGET, 1, 0.5, rows=8).ok and admitted[1] == before + 1  # a batch's goal: never hedged
+        assert answer.ok and oracle.valid(answer.result.solutions[0].double().numpy(), TARGET.tolist())
         monkeypatch.undo()
         targets = [torch.tensor([0.55, -0.15 + 0.04 * k, 0.38]) for k in range(8)]
         answers = [t.wait(10) for t in [s.submit_solve(target, 4, 1.0) for target in targets]]
@@ -427,3 +427,71 @@ def test_an_unhedged_request_is_answered_by_its_one_copy_and_a_late_hedge_is_not
     other.entrant(0)(_result(True))  # won before the copy was named: the copy is stopped once it is
     other.entered(1, d, 4)
     assert len(delivered) == 2 and d.cancelled == [4] and c.cancelled == []
+
+
+class _Member:
+    """A stand-in solver process for the pool's hedging: records what it is sent, answers when told."""
+
+    def __init__(self):
+        self.sent: list[tuple[int, SolveRequest]] = []
+        self.callbacks: dict[int, object] = {}
+        self.cancelled: list[int] = []
+        self.dead = ""
+        self._ids = iter(range(1000))
+
+    @property
+    def active(self) -> int:
+        return len(self.callbacks)
+
+    def admit_many(self, requests):
+        rids = []
+        for request, on_done in requests:
+            rid = next(self._ids)
+            self.sent.append((rid, request))
+            self.callbacks[rid] = on_done
+            rids.append(rid)
+        return rids
+
+    def cancel(self, rid: int) -> None:
+        self.cancelled.append(rid)
+
+    def answer(self, rid: int, result: SolveResult) -> None:
+        self.callbacks.pop(rid)(result)
+
+
+def _pool_of(members):
+    pool = SolverPool.__new__(SolverPool)  # its members stand-ins: no processes
+    pool.members, pool._wake, pool._reported, pool._hedges = members, threading.Event(), set(), []
+    return pool
+
+
+def test_a_lone_slow_request_is_hedged_on_the_idle_member_and_answered_once():
+    from mace_ros.service.solver_pool import HEDGE_AFTER_S
+    first, second = _Member(), _Member()
+    pool, delivered = _pool_of([first, second]), []
+    request = SolveRequest(TARGET, time.monotonic() + 1.0)
+    pool.admit_many([(request, delivered.append)])
+    assert [r for _, r in first.sent] == [request] and not second.sent
+    assert pool._send_hedges(time.monotonic()) is not None and not second.sent  # not due yet
+    pool._send_hedges(time.monotonic() + HEDGE_AFTER_S)
+    assert [r for _, r in second.sent] == [request]
+    won = _result(True)
+    second.answer(0, won)
+    assert delivered == [won] and first.cancelled == [0]
+    first.answer(0, _result(False))  # the cancelled copy's answer: ignored
+    assert delivered == [won]
+
+
+def test_no_hedge_for_a_batch_goal_a_busy_pool_or_a_short_deadline():
+    from mace_ros.service.solver_pool import HEDGE_AFTER_S, HEDGE_MIN_LEFT_S
+    first, second = _Member(), _Member()
+    pool, delivered = _pool_of([first, second]), []
+    now = time.monotonic()
+    batch_goal = SolveRequest(TARGET, now + 1.0, rows=8)
+    short = SolveRequest(TARGET, now + HEDGE_AFTER_S + HEDGE_MIN_LEFT_S / 2)
+    pool.admit_many([(batch_goal, delivered.append), (short, delivered.append)])
+    assert pool._hedges == []
+    lone = SolveRequest(TARGET, now + 1.0)
+    pool.admit_many([(lone, delivered.append)])  # hedged, but the pool is busy when it is due
+    pool._send_hedges(now + 1.0)
+    assert len(first.sent) + len(second.sent) == 3 and pool._hedges == []
