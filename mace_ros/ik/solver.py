@@ -628,11 +628,12 @@ class BatchSolver:
         positions = tips[:, :3, 3] if tips is not None else robot.tip_position(everything)
         # Each draw's distance to its request's goal, for every request at once (per request, the small
         # rotation ops cost a tenth of a 1,000-goal batch): metres, plus rotation_scale x radians for a full pose.
-        counts = [len(drawn[id(job)]) for _, job, _ in needy]
-        distances = (positions - torch.cat([job.target.expand(n, 3) for (_, job, _), n in zip(needy, counts)])).norm(dim=1)
+        counts = torch.tensor([len(drawn[id(job)]) for _, job, _ in needy], device=everything.device)
+        distances = (positions - torch.stack([job.target for _, job, _ in needy]).repeat_interleave(counts, dim=0)).norm(dim=1)
         if tips is not None:
-            pose_rows = torch.cat([torch.full((n,), group.pose, dtype=torch.bool, device=everything.device) for (group, _, _), n in zip(needy, counts)])
-            goals = torch.cat([job.rotation.expand(n, 3, 3) for (group, job, _), n in zip(needy, counts) if group.pose])
+            is_pose = torch.tensor([group.pose for group, _, _ in needy], device=everything.device)
+            pose_rows = is_pose.repeat_interleave(counts)
+            goals = torch.stack([job.rotation for group, job, _ in needy if group.pose]).repeat_interleave(counts[is_pose], dim=0)
             distances[pose_rows] += scale * rotation_error(goals, tips[pose_rows, :3, :3]).norm(dim=1)
         self.costs.sample.observe(sampled, time.monotonic() - started)
         offset = 0
