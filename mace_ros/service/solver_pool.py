@@ -62,14 +62,6 @@ class SolverPool:
         for member in self._live():
             member.options = options
 
-    def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None]) -> None:
-        """To the live member with the fewest requests in flight (the first of equals: a request
-        alone always goes to the first, which has a core of its own)."""
-        live = self._live()
-        if not live:
-            raise SolverProcessError(self.members[0].dead or "no solver process is running")
-        min(live, key=lambda member: member.active).admit(request, on_done)
-
     def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None]]]) -> None:
         """Each to the live member with the fewest in flight, counting those this call gave it; one
         message to each member for all of its share. A one-answer request with time to spare gets a
@@ -100,14 +92,14 @@ class SolverPool:
         (else dropped: under load a copy would take a core from other requests, and a member is idle
         only for a moment); the time until the next is due (None: none pending)."""
         waiting = []
-        alone = self.active <= 1
+        idle_members = [m for m in self._live() if m.active == 0] if self.active <= 1 else []
         for hedge in self._hedges:
             if hedge.race.answered:
                 continue
             if hedge.due > now:
                 waiting.append(hedge)
                 continue
-            idle = next((m for m in self._live() if m is not hedge.member and m.active == 0), None) if alone else None
+            idle = next((m for m in idle_members if m is not hedge.member), None)
             if idle is not None and hedge.race.hedge():
                 hedge.race.entered(1, idle, idle.admit_many([(hedge.request, hedge.race.entrant(1))])[0])
         self._hedges = waiting

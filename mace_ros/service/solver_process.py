@@ -109,7 +109,7 @@ class SolverProcessError(MaceError):
 
 class SolverProcess:
     """A `BatchSolver` in a child process, one member of a `SolverPool` (which the service steps):
-    `admit` sends a request, whose answer arrives through `on_done` in a reader thread; scene edits go
+    `admit_many` sends requests, whose answers arrive through `on_done` in a reader thread; scene edits go
     through `apply`, `clear` and `set_padding`, in the order they were made."""
 
     def __init__(self, spec: EngineSpec, wake: threading.Event):
@@ -169,9 +169,6 @@ class SolverProcess:
     def options(self, options: SolveOptions) -> None:
         self._options = options
         self._send("options", options)
-
-    def admit(self, request: SolveRequest, on_done: Callable[[SolveResult], None]) -> None:
-        self.admit_many([(request, on_done)])
 
     def admit_many(self, requests: Sequence[tuple[SolveRequest, Callable[[SolveResult], None]]]) -> list[int]:
         """Send the requests in one message (their tuned posteriors first, once each); their ids, for `cancel`."""
