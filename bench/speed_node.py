@@ -15,7 +15,6 @@ native kinematics), each to its first valid answer. Every answer is judged by th
 
 from __future__ import annotations
 
-import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,13 +25,14 @@ from moveit_msgs.msg import MoveItErrorCodes
 from scipy.spatial.transform import Rotation
 
 from bench.certify import CertifyConfig, certify
-from bench.contention_bench import ClosedLoopClients
+from bench.contention_bench import ClosedLoopClients, _install
+from bench.load_bench import _percentile
 from bench.oracle import Oracle, arm_config
 from bench.peers import DLSPeer, PoseDLSPeer
 from bench.pose_bench import judge, load_goals
 from bench.scenes import arm_world, load_scene
 from bench.server import POSITION_ONLY, running_server
-from mace_ros.ros.client import IKClient, scene_objects
+from mace_ros.ros.client import IKClient
 
 SUCCESS = MoveItErrorCodes.SUCCESS
 TIMEOUT_S = 0.1
@@ -54,20 +54,11 @@ class NodeSpeedSettings:
 
 
 def _ms(seconds: Sequence[float]) -> dict:
-    if not seconds:
-        return {"p50": float("nan"), "p90": float("nan")}
-    ordered = sorted(seconds)
-    return {"p50": statistics.median(ordered) * 1e3, "p90": ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))] * 1e3}
+    return {f"p{q}": _percentile(seconds, q) * 1e3 for q in (50, 90)}
 
 
 def _row(valid_times: list[float], calls: int) -> dict:
     return {"calls": calls, "success": len(valid_times) / max(calls, 1), "round_trip_ms": _ms(valid_times)}
-
-
-def _install(client: IKClient, obstacles) -> None:
-    client.clear()
-    if obstacles:
-        client.apply(scene_objects(obstacles))
 
 
 def floor(client: IKClient) -> dict:
@@ -87,7 +78,7 @@ def floor(client: IKClient) -> dict:
 
 def position_round_trips(client: IKClient, name: str, goals: int, idle_s: float = 0.0) -> dict:
     scene = load_scene(name)
-    _install(client, scene.obstacles)
+    _install(client, scene)
     oracle, targets = Oracle(scene.obstacles), scene.targets.double().numpy()[:goals]
     for goal in targets[:3]:  # warm-up: the node's cost model learns this scene
         client.compute_ik(goal.tolist(), TIMEOUT_S)
@@ -105,7 +96,7 @@ def position_round_trips(client: IKClient, name: str, goals: int, idle_s: float 
 
 def pose_round_trips(client: IKClient, name: str, goals: int) -> dict:
     scene, pose = load_scene(name), load_goals(name)
-    _install(client, scene.obstacles)
+    _install(client, scene)
     oracle = Oracle(scene.obstacles)
     positions, orientations = pose.positions[:goals], pose.orientations[:goals]
     for p, o in list(zip(positions, orientations))[:3]:
@@ -137,7 +128,7 @@ def free_space_poses(n: int, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
 
 def batch(client: IKClient, sizes: Sequence[int], timeout_s: float, full_pose: bool) -> list[dict]:
     """One `compute_ik_batch` call per size on free-space poses: its round trip and the oracle-valid share."""
-    _install(client, [])
+    _install(client, load_scene("free"))
     positions, quaternions = free_space_poses(max(sizes))
     oracle, rows = Oracle([]), []
     client.compute_ik_batch(positions[:50].tolist(), timeout=timeout_s, orientations=quaternions[:50].tolist())  # warm-up
