@@ -8,7 +8,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from mace_ros.errors import InvalidInputError
-from mace_ros.world.rotation import as_quaternion, as_rotation_matrix, rotation_error, six_d, so3_log
+from mace_ros.world.rotation import as_quaternion, as_rotation_matrix, quaternion_matrices, rotation_error, six_d, so3_log
 
 
 def _axes(n: int, seed: int) -> np.ndarray:
@@ -97,3 +97,32 @@ def test_six_d_is_the_first_two_columns():
     torch.testing.assert_close(s[:, 3:], r[:, :, 1])
     # The third column follows: the representation loses nothing.
     torch.testing.assert_close(torch.linalg.cross(s[:, :3], s[:, 3:], dim=1), r[:, :, 2])
+
+
+def test_quaternions_parsed_together_match_one_by_one_and_name_each_bad_row():
+    """A batch's orientations in one call: each good row SciPy's matrix of its normalised quaternion
+    (random, non-unit and degenerate-looking ones: a half turn, w = 0), each bad row (NaN, inf, zero)
+    its own reason (the one `as_rotation_matrix` raises) and the identity, the others unaffected; no
+    rows, no matrices."""
+    rng = np.random.default_rng(11)
+    good = np.concatenate([Rotation.random(20, random_state=1).as_quat() * rng.uniform(0.1, 5.0, (20, 1)),
+                           [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1e-6, 0.0]]])
+    bad = np.array([[math.nan, 0, 0, 1], [0, math.inf, 0, 1], [0.0, 0.0, 0.0, 0.0]])
+    rows = np.concatenate([good[:5], bad[:1], good[5:], bad[1:]])
+    matrices, why = quaternion_matrices(rows)
+    assert matrices.shape == (len(rows), 3, 3)
+    reasons = dict(enumerate(why))
+    bad_rows = [5, len(rows) - 2, len(rows) - 1]
+    for k in range(len(rows)):
+        if k in bad_rows:
+            assert reasons[k] and torch.equal(matrices[k], torch.eye(3))
+            with pytest.raises(InvalidInputError) as raised:
+                as_rotation_matrix(rows[k])
+            assert str(raised.value) == reasons[k]
+        else:
+            assert reasons[k] == ""
+            expected = Rotation.from_quat(rows[k] / np.linalg.norm(rows[k])).as_matrix()
+            torch.testing.assert_close(matrices[k], torch.as_tensor(expected, dtype=torch.float32))
+    assert "NaN or inf" in why[5] and "zero length" in why[-1]
+    empty, none = quaternion_matrices(np.empty((0, 4)))
+    assert empty.shape == (0, 3, 3) and none == []

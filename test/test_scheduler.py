@@ -212,3 +212,19 @@ def test_entries_queued_together_start_together_in_deadline_order(recorder):
         s.close()
     late = s.submit_many([("after", time.monotonic() + 5)])
     assert late[0].done() and late[0].outcome[0] == "expired"
+
+
+def test_light_entries_take_a_share_of_a_place(recorder):
+    """Entries queued with a weight of a quarter (a batch's goals) fill `max_batch` places four to a
+    place; a weight that is not positive is refused."""
+    s = make(recorder, max_batch=8)
+    try:
+        now = time.monotonic()
+        tickets = s.submit_many([(k, now + 5 - 0.01 * k) for k in range(40)], weight=0.25)
+        for t in tickets:
+            assert t.wait(5)[0] == "done"
+        assert [len(batch) for batch in recorder.batches] == [32, 8]
+        with pytest.raises(ValueError):
+            s.submit_many([("none", now + 5)], weight=0.0)
+    finally:
+        s.close()

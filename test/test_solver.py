@@ -174,3 +174,40 @@ def test_requests_that_finish_together_share_their_exact_checks(world, robot, pr
         checked.append(job.result.stats.checked)
     assert len(calls) <= len(jobs) // 2  # one call per request before
     assert sum(checked) == sum(calls) and max(checked) <= 2  # free space: a clear candidate is checked alone
+
+
+def test_batch_goals_waiting_for_rows_are_drawn_for_in_the_pass_made_anyway(world, robot, prior):
+    """With rows for only four of 32 batch goals at once, the others' candidates come from the
+    sampling passes made for the first ones (a pass costs more before its first row than for each
+    after): far fewer passes than goals, and every goal still its own valid answer. A seeded goal
+    is not drawn ahead (its seed goes in with its first draws)."""
+    from mace_ros.ik.solver import BatchSolver, SolveRequest
+
+    gen = torch.Generator().manual_seed(5)
+    targets = robot.tip_position(robot.uniform(32, gen))
+    seed = robot.uniform(1, gen)[0]
+    passes = []
+    sample = prior.sample
+
+    def counting(*args, **kwargs):
+        passes.append(args[1] if len(args) > 1 else kwargs["n"])
+        return sample(*args, **kwargs)
+
+    prior.sample = counting
+    try:
+        solver = BatchSolver(world, prior, generator=gen, max_rows=4 * 4)
+        jobs = [solver.admit(SolveRequest(t, time.monotonic() + 10.0, rows=4)) for t in targets]
+        seeded = solver.admit(SolveRequest(robot.tip_position(seed[None])[0], time.monotonic() + 10.0, seed_q=seed, rows=4))
+        solver.step()
+        assert not len(seeded.reserve) and seeded.stats.sampled == 0  # waits for its rows undrawn
+        drawn_ahead = sum(1 for job in jobs if job.stats.sampled and not job.stats.rounds)
+        assert drawn_ahead >= 8
+        while solver.active:
+            solver.step()
+    finally:
+        prior.sample = sample
+    for job, target in zip(jobs, targets):
+        assert job.result.ok and world.verify(job.result.solutions).all()
+        assert (robot.tip_position(job.result.solutions) - target).norm(dim=1).max() <= 1e-3
+    assert seeded.result.ok and seeded.result.stats.rounds >= 1
+    assert len(passes) <= len(jobs) // 3

@@ -44,6 +44,7 @@ MIN_STEPS = 4  # refinement iterations a new round of candidates needs at the le
 MIN_ROWS = 4  # candidate rows a request's first round needs at the least
 EVIDENCE_CHECKS = 16  # converged candidates that all collide: enough to answer "no collision-free solution", not "timed out"
 DRAW_SHARE = 0.3  # of the time left, at most, for one sampling pass
+PREFETCH_DRAWS = 1024  # draws one sampling pass may make in all, batch goals waiting for rows included (see `_draw`)
 SPLIT_MARGIN = 3.0  # a pass drawn in one call must be predicted to fit this many times in its time (else it is split)
 
 
@@ -574,13 +575,16 @@ class BatchSolver:
             if not job.stats.rounds:
                 job.rows_at = now
             if len(job.reserve):  # screened last time, not refined yet: no sampling pass needed
+                picks = min(picks, len(job.reserve))
                 group.add(job, job.reserve[:picks], 0)
                 job.reserve = job.reserve[picks:]
+                job.stats.rounds = max(job.stats.rounds, 1)  # a goal drawn ahead starts its first round here
             else:
                 needy.append((group, job, picks))
         self._retire()  # those shed or answered above leave now, not after the pass drawn for the others
         if not needy:
             return
+        ahead = self._ahead(waiting, needy)
         # One sampling pass draws for every needy request, and every open request waits for it: the pass
         # is what must fit, a share of the soonest deadline's time left among all of them. The pass draws
         # as many for each target as for the largest, so the draws are split evenly (a request with a
@@ -593,6 +597,15 @@ class BatchSolver:
         even = total // len(needy)
         sizes = {id(j): max(floors[id(j)], min(j.batch, even)) for _, j, _ in needy}
         needy = [(group, j, min(picks, sizes[id(j)])) for group, j, picks in needy]
+        # Batch goals still waiting for rows draw in this pass too, where its time holds them: a pass
+        # costs ~1.7 ms before its first row and ~10 µs a row after (the pose prior, 1 thread), and a
+        # 1,000-goal batch otherwise drew for a few goals at a time, as rows came free.
+        spare = min(PREFETCH_DRAWS, self.costs.draw_size(DRAW_SHARE * soonest, 0, PREFETCH_DRAWS)) - sum(sizes.values())
+        for group, job in ahead:
+            if job.batch > spare:
+                break
+            sizes[id(job)], spare = job.batch, spare - job.batch
+            needy.append((group, job, 0))
         drawn: dict[int, torch.Tensor] = {}
         by_model: dict[int, tuple[AutoregressiveGMM, list[tuple[_Job, int]]]] = {}  # model -> (model, [(request, draws)])
         shares: dict[int, list[AutoregressiveGMM]] = {}  # per request: the conditional models it draws from, in order
@@ -613,7 +626,7 @@ class BatchSolver:
         picks_of = {id(j): picks for _, j, picks in needy}
         until = started + DRAW_SHARE * soonest
         for key, (model, wants) in by_model.items():  # a model batches over targets: one pass for every request it serves
-            least = max(min(n, picks_of[id(job)]) for job, n in wants)
+            least = max(max(min(n, picks_of[id(job)]) for job, n in wants), 1)
             samples = self._sample_until(model, torch.stack([job.condition for job, _ in wants]),
                                          max(n for _, n in wants), least, until)
             sampled += samples.shape[0] * samples.shape[1]
@@ -641,6 +654,10 @@ class BatchSolver:
             candidates = drawn[id(job)]
             span = slice(offset, offset + len(candidates))
             offset += len(candidates)
+            if not picks:  # drawn ahead: ranked, waiting in its reserve for rows
+                job.stats.sampled += len(candidates)
+                job.reserve = candidates[torch.argsort(distances[span])]
+                continue
             first_round = job.stats.rounds == 0
             job.stats.rounds += 1
             job.stats.sampled += len(candidates)
@@ -662,6 +679,15 @@ class BatchSolver:
                 # state gets the answer nearest to it, not the nearest of random ones.
                 rows, seed_row, job.seed_pending = torch.cat([rows[:raw], job.request.seed_q.unsqueeze(0), rows[raw:]]), raw, True
             group.add(job, rows, raw, seed_row)
+
+    def _ahead(self, waiting: list[tuple[_Job, _Group, int]], needy: list[tuple[_Group, _Job, int]]) -> list[tuple[_Group, _Job]]:
+        """Batch goals (rows set by the caller) that wait for their first rows with nothing drawn,
+        earliest deadline first: the coming pass may draw for them too. Not a seeded goal (its seed
+        goes in with its first draws), nor one whose raw draws are measured or a posterior draws."""
+        drawing = {id(job) for _, job, _ in needy}
+        return [(group, job) for job, group, live in waiting
+                if job.request.rows is not None and not job.stats.rounds and not len(job.reserve) and id(job) not in drawing
+                and job.request.seed_q is None and not job.request.raw_check and job.sampler is None and job.still_working()]
 
     def _sample_until(self, model: AutoregressiveGMM, conditions: torch.Tensor, batch: int, least: int,
                       until: float) -> torch.Tensor:

@@ -56,7 +56,7 @@ DESCRIPTION_DISCOVERY_S = 3.5
 DESCRIPTION_LOG_EVERY_S = 5.0
 OTHER_THREADS = 4  # the executor of everything but the IK services (see `main`)
 MAX_BATCH_GOALS = 4096  # goals in one compute_ik_batch call; more are refused (FAILURE), not queued
-BATCH_GOAL_ROWS = 8  # candidate rows per goal of a batch: sixteen goals share the solver's rows at once
+BATCH_GOAL_ROWS = 4  # candidate rows per goal of a batch (draws: twice that): 1,000 full-pose goals 0.60-0.70 s against 0.77-0.84 with 8, 300 shelf goals 0.25 against 0.30 s, all valid
 SAMPLE_RAW_CHECKS = 16  # sample_ik's first draws followed unscreened: how many become answers measures the model
 
 
@@ -223,9 +223,11 @@ class IKServerNode(Node):
             codes = [error.as_code()] * len(goals)
         else:
             reserve = self._batch_reply.reserve_s(len(goals), self.service.config.reply_reserve_s)
-            for i, ik in enumerate(goals):
+            for i, fields in enumerate(reader.position_iks(goals)):
+                if isinstance(fields, RequestError):
+                    codes[i] = fields.as_code()
+                    continue
                 try:
-                    fields = reader.position_ik(ik)
                     queries.append((i, self._query(fields.pop("target"), 1, timeout, received, rows=BATCH_GOAL_ROWS,
                                                    reply_reserve_s=reserve, **fields)))
                 except RequestError as error:

@@ -8,9 +8,11 @@ is a `RequestError` carrying the MoveIt code to answer.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from geometry_msgs.msg import Point, Quaternion
 from moveit_msgs.msg import MoveItErrorCodes
@@ -21,6 +23,7 @@ from mace_ros.ros.conversions import duration_to_seconds, rotation_from_msg, see
 from mace_ros.service.ik_service import Answer
 from mace_ros.service.query import InvalidQueryError
 from mace_ros.world.robot import RobotSpec
+from mace_ros.world.rotation import quaternion_matrices
 
 SOURCE = "mace_ik_server"
 
@@ -101,6 +104,36 @@ class RequestReader:
 
     def position_ik(self, ik) -> dict[str, Any]:
         """A PositionIKRequest as the query's fields (target, rotation, seed_q, avoid_collisions), or a RequestError."""
+        fields = self.position_iks([ik])[0]
+        if isinstance(fields, RequestError):
+            raise fields
+        return fields
+
+    def position_iks(self, goals: Sequence[Any]) -> list[dict[str, Any] | RequestError]:
+        """Each PositionIKRequest as `position_ik` reads it, or its RequestError; the orientations are
+        turned into rotations together (one SciPy call for a batch's goals)."""
+        read: list[dict[str, Any] | RequestError] = []
+        orientations: list[tuple[int, Quaternion]] = []
+        for k, ik in enumerate(goals):
+            try:
+                fields, orientation = self._goal(ik)
+            except RequestError as error:
+                read.append(error)
+                continue
+            read.append(fields)
+            if orientation is not None:
+                orientations.append((k, orientation))
+        if orientations:
+            matrices, why = quaternion_matrices(np.array([[o.x, o.y, o.z, o.w] for _, o in orientations]))
+            for (k, _), rotation, reason in zip(orientations, matrices, why):
+                if reason:
+                    read[k] = RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, f"target {reason}")
+                else:
+                    read[k]["rotation"] = rotation
+        return read
+
+    def _goal(self, ik) -> tuple[dict[str, Any], Quaternion | None]:
+        """One goal's fields but its rotation, and the orientation to read (None: position only)."""
         if ik.group_name not in ("", self.group_name):
             raise RequestError(MoveItErrorCodes.INVALID_GROUP_NAME, f"unknown group {ik.group_name!r}; this server solves {self.group_name!r}")
         tip = self.robot.tip_link
@@ -111,7 +144,6 @@ class RequestReader:
             raise RequestError(MoveItErrorCodes.INVALID_LINK_NAME, "only one IK link (the tip) is supported")
         pose = ik.pose_stamped_vector[0] if ik.pose_stamped_vector else ik.pose_stamped
         target = self.target(pose.header.frame_id, pose.pose.position)
-        rotation = None if self.position_only_ik else self.rotation(pose.pose.orientation)
         c = ik.constraints
         if c.joint_constraints or c.position_constraints or c.orientation_constraints or c.visibility_constraints:
             raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, "ik_request.constraints are not supported: this server "
@@ -119,8 +151,9 @@ class RequestReader:
         if ik.robot_state.attached_collision_objects:
             raise RequestError(MoveItErrorCodes.INVALID_ROBOT_STATE, "robot_state.attached_collision_objects are not taken per "
                                "request: attach objects through planning_scene, attached_collision_object or apply_planning_scene")
-        return {"target": target, "rotation": rotation, "seed_q": self.seed(ik.robot_state.joint_state),
-                "avoid_collisions": ik.avoid_collisions, "use_tuned": True}
+        fields = {"target": target, "rotation": None, "seed_q": self.seed(ik.robot_state.joint_state),
+                  "avoid_collisions": ik.avoid_collisions, "use_tuned": True}
+        return fields, None if self.position_only_ik else pose.pose.orientation
 
 
 def answer_code(answer: Answer) -> MoveItErrorCodes:

@@ -43,6 +43,10 @@ log = logging.getLogger(__name__)
 
 
 TUNING_NICE = 10  # the tuning thread's nice value (the node's threads run at 0)
+# A batch's goal takes a quarter of a place in the solver (`max_batch`): its rows are few, and the
+# solver draws for the goals waiting for rows in the pass it makes anyway (1,000 full-pose goals, one
+# solver in process: 1.25 s with 32 goals in it at once, 0.80 s with 64).
+BATCH_GOAL_WEIGHT = 0.25
 
 
 class UnreachableTargetError(MaceError):
@@ -200,7 +204,7 @@ class IKService:
 
     def submit_queries(self, queries: Sequence[IKQuery]) -> list[Ticket]:
         """Queue many requests at once (a batch's goals): their tickets, in order."""
-        return self.scheduler.submit_many([(query, query.budget.deadline) for query in queries])
+        return self.scheduler.submit_many([(query, query.budget.deadline) for query in queries], weight=BATCH_GOAL_WEIGHT)
 
     def submit_solve(self, target: torch.Tensor, n_solutions: int = 1, timeout_s: float = 0.0, **fields) -> Ticket:
         """`query` and `submit_query` in one, for callers without a ROS edge (tests, benchmarks, job hooks)."""

@@ -25,9 +25,10 @@ log = logging.getLogger(__name__)
 class Ticket:
     """One request in the queue: its payload, absolute deadline (`time.monotonic()`) and, once done, its outcome."""
 
-    def __init__(self, payload: Any, deadline: float):
+    def __init__(self, payload: Any, deadline: float, weight: float = 1.0):
         self.payload = payload
         self.deadline = deadline
+        self.weight = weight  # of a place in the solver (see `DeadlineScheduler.submit_many`)
         self.submitted = time.monotonic()
         self.outcome: Any = None
         self._done = threading.Event()
@@ -108,10 +109,14 @@ class DeadlineScheduler:
     def submit(self, payload: Any, deadline: float) -> Ticket:
         return self.submit_many([(payload, deadline)])[0]
 
-    def submit_many(self, entries: Sequence[tuple[Any, float]]) -> list[Ticket]:
+    def submit_many(self, entries: Sequence[tuple[Any, float]], weight: float = 1.0) -> list[Ticket]:
         """Queue (payload, deadline) pairs together: the worker wakes once and takes them in one
-        step, not once per entry (a 1,000-goal batch queued one by one woke it a thousand times)."""
-        tickets = [Ticket(payload, deadline) for payload, deadline in entries]
+        step, not once per entry (a 1,000-goal batch queued one by one woke it a thousand times).
+        Each takes `weight` of one of the `max_batch` places: less for small entries (a batch's goals,
+        whose candidates the solver draws many at a time while they wait for rows)."""
+        if not weight > 0:
+            raise ValueError("weight must be positive")
+        tickets = [Ticket(payload, deadline, weight) for payload, deadline in entries]
         with self._cv:
             closed = self._closed
             if not closed:
@@ -150,6 +155,7 @@ class DeadlineScheduler:
 
     def _work(self) -> None:
         in_progress = 0
+        started: list[Ticket] = []  # handed to the step, not yet finished: the places they hold
         while True:
             with self._cv:
                 while not self._heap and not in_progress and not self._closed:
@@ -158,9 +164,16 @@ class DeadlineScheduler:
                     return
                 now = time.monotonic()
                 arrived, late = [], []
-                while self._heap and in_progress + len(arrived) < self.max_batch:
+                started = [t for t in started if not t.done()]
+                load = sum(t.weight for t in started)
+                while self._heap and load < self.max_batch:
                     ticket = heapq.heappop(self._heap)[2]
-                    (late if now >= ticket.deadline else arrived).append(ticket)
+                    if now >= ticket.deadline:
+                        late.append(ticket)
+                    else:
+                        arrived.append(ticket)
+                        load += ticket.weight
+                started += arrived
                 causes = [self._cause(t, now) for t in late]
                 self._running = in_progress + len(arrived)
             for ticket, cause in zip(late, causes):

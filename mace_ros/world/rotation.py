@@ -27,20 +27,37 @@ def as_rotation_matrix(orientation: torch.Tensor | np.ndarray, dtype: torch.dtyp
     matrix that is not a rotation (not orthonormal to 1e-3, or a reflection) raise InvalidInputError.
     """
     value = np.asarray(orientation.detach().cpu() if isinstance(orientation, torch.Tensor) else orientation, dtype=np.float64)
+    if value.shape == (4,):
+        matrices, why = quaternion_matrices(value[None], dtype, device)
+        if why[0]:
+            raise InvalidInputError(why[0])
+        return matrices[0]
     if not np.isfinite(value).all():
         raise InvalidInputError(f"orientation contains NaN or inf: {value.tolist()}")
-    if value.shape == (4,):
-        norm = float(np.linalg.norm(value))
-        if not norm > 1e-9:
-            raise InvalidInputError(f"orientation quaternion {value.tolist()} cannot be normalised (zero length)")
-        matrix = Rotation.from_quat(value / norm).as_matrix()
-    elif value.shape == (3, 3):
+    if value.shape == (3, 3):
         if np.abs(value @ value.T - np.eye(3)).max() > 1e-3 or np.linalg.det(value) < 0:
             raise InvalidInputError(f"orientation matrix is not a rotation: {value.tolist()}")
         matrix = Rotation.from_matrix(value).as_matrix()  # re-orthonormalised
     else:
         raise InvalidInputError(f"orientation must be a quaternion (x, y, z, w) or a 3x3 matrix, got shape {value.shape}")
     return torch.as_tensor(matrix, dtype=dtype, device=device)
+
+
+def quaternion_matrices(quaternions: np.ndarray, dtype: torch.dtype = torch.float32,
+                        device: str | torch.device = "cpu") -> tuple[torch.Tensor, list[str]]:
+    """(N, 4) quaternions (x, y, z, w) → (N, 3, 3) rotations in one SciPy call (one call per quaternion
+    cost ~40 µs, most of reading a 1,000-goal batch), and per row "" or why it is not one (NaN or inf,
+    zero length; that row's matrix is the identity). Non-unit quaternions are normalised, as MoveIt does."""
+    value = np.asarray(quaternions, dtype=np.float64).reshape(-1, 4)
+    finite = np.isfinite(value).all(axis=1)
+    norms = np.linalg.norm(np.where(finite[:, None], value, 0.0), axis=1)
+    usable = finite & (norms > 1e-9)
+    unit = np.where(usable[:, None], value / np.where(usable, norms, 1.0)[:, None], [0.0, 0.0, 0.0, 1.0])
+    why = ["" if ok else f"orientation contains NaN or inf: {row.tolist()}" if not fin else
+           f"orientation quaternion {row.tolist()} cannot be normalised (zero length)"
+           for ok, fin, row in zip(usable, finite, value)]
+    matrices = Rotation.from_quat(unit).as_matrix() if len(unit) else np.empty((0, 3, 3))
+    return torch.as_tensor(matrices, dtype=dtype, device=device), why
 
 
 def as_quaternion(rotation: torch.Tensor) -> torch.Tensor:
