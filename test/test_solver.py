@@ -211,3 +211,42 @@ def test_batch_goals_waiting_for_rows_are_drawn_for_in_the_pass_made_anyway(worl
         assert (robot.tip_position(job.result.solutions) - target).norm(dim=1).max() <= 1e-3
     assert seeded.result.ok and seeded.result.stats.rounds >= 1
     assert len(passes) <= len(jobs) // 3
+
+
+def test_a_scene_models_one_answer_request_draws_its_first_round_from_it_alone(world, robot, prior):
+    """A model's sampling pass costs more before its first row than for each one after: the first
+    round of a one-answer request comes from the scene model alone, the prior's share from the second
+    round on; a request for many answers gets the prior's share in its first round too."""
+    import copy
+
+    from mace_ros.ik.solver import BatchSolver, SceneModel, SolveRequest
+
+    scene_model = copy.deepcopy(prior).eval().requires_grad_(False)
+    drawn = {"prior": 0, "scene": 0}
+
+    def counting(model, key):
+        sample = model.sample
+
+        def wrapped(*args, **kwargs):
+            drawn[key] += 1
+            return sample(*args, **kwargs)
+        model.sample = wrapped
+
+    counting(prior, "prior")
+    counting(scene_model, "scene")
+    try:
+        solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(2))
+        solver.set_scene_model(SceneModel(scene_model, world.version, False, "scene model"))
+        target = robot.tip_position(robot.uniform(1, torch.Generator().manual_seed(4)))[0]
+        one = solver.admit(SolveRequest(target, time.monotonic() + 5.0))
+        solver.step()
+        assert one.served_by == "scene model" and drawn == {"prior": 0, "scene": 1}
+        many = solver.admit(SolveRequest(target, time.monotonic() + 5.0, 8))
+        solver.step()
+        assert drawn["prior"] == 1 and drawn["scene"] == 2
+        while solver.active:
+            solver.step()
+    finally:
+        del prior.sample
+    assert one.result.ok and world.verify(one.result.solutions).all()
+    assert many.result.ok and world.verify(many.result.solutions).all()

@@ -65,7 +65,7 @@ class SolveOptions:
     orientation_tolerance: float = 0.01  # rad, for requests with an orientation
     refine: RefineOptions = RefineOptions()
     distinct_threshold: float = 0.1  # rad, joint-space L2 distance between returned solutions
-    fallback_fraction: float = 0.25  # share of each batch drawn from the fallback model (the prior), if given
+    fallback_fraction: float = 0.25  # share of each batch drawn from the fallback model (the prior), if given; a one-answer request's from its second round
     # Rows (draws: twice as many) of a one-answer request where no obstacle matters (none in the scene, or
     # collisions ignored): nearly every candidate that converges is valid there, and a quarter of the
     # draws and half the rows of `batch_size` and `refine_top_k` cost a free-space answer ~3 ms of a
@@ -613,7 +613,11 @@ class BatchSolver:
         started, sampled = time.monotonic(), 0
         for _, job, _ in needy:
             size = sizes[id(job)]
-            n_fallback = round(size * self.options.fallback_fraction) if job.fallback is not None else 0
+            # The prior's share comes from the second round on where one answer is wanted: a model's pass
+            # costs ~1 ms before its first row, and a second model's pass in every first round made a
+            # scene model's answers 2 ms slower than the prior's (shelf, in process, with the prior's copy).
+            first_of_one = job.n == 1 and not job.stats.rounds
+            n_fallback = round(size * self.options.fallback_fraction) if job.fallback is not None and not first_of_one else 0
             if job.sampler is not None:
                 own[id(job)] = job.sampler.sample(size - n_fallback, generator=self.generator)
                 sampled += size - n_fallback
