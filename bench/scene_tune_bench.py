@@ -25,7 +25,11 @@ from mace_ros.ros.client import IKClient, scene_objects
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
 
-SCENES = ("slot", "side_box", "shelf")  # two where the prior misses goals in 0.1 s, one where it does not
+# The hardest scenes whose goals the independent certifier certifies (tunnel and back_cubby: a few
+# hundred to a few thousand random restarts a goal, half the drawn goals not within 3,000), then two
+# of moderate clearance and an easy one: the scene model must not make those worse.
+SCENES = ("tunnel", "back_cubby", "slot", "side_box", "shelf")
+HARD_BELOW = 0.60  # a scene is hard where compute_ik with the prior solves less than this within 0.1 s
 STAGES_S = (10.0, 30.0, 120.0)  # cumulative tuning time at each evaluation
 TIMEOUT_S = 0.1
 SAMPLES = 16
@@ -70,7 +74,8 @@ def _scene_row(client: IKClient, world: CollisionWorld, name: str) -> dict:
     for goal in scene.targets[:5].tolist():  # warm-up: the node's cost model learns this machine
         client.compute_ik(goal, timeout=TIMEOUT_S)
     row = {"scene": name, "goals": len(scene.targets), "peer_success": _peer(world, scene, oracle),
-           "stages": [{"tuned_s": 0.0, **_evaluate(client, scene, oracle)}]}
+           "stages": [{"tuned_s": 0.0, **_evaluate(client, scene, oracle)}],
+           "prior_again": _evaluate(client, scene, oracle)}  # the same measure twice: how far it moves untuned
     print(f"{name}: prior {row['stages'][0]}, peer DLS {row['peer_success']:.0%}", flush=True)
     tuned = 0.0
     for total in STAGES_S:
@@ -118,5 +123,35 @@ def tables(results: dict) -> str:
             validation = f"{s['validation_before']:.2f} -> {s['validation_after']:.2f}" if "validation_after" in s else "-"
             lines.append(f"| {r['scene']} | {s['tuned_s']:.0f} | {s.get('iterations', '-')} | {s['success']:.0%} | {s['median_ms']:.1f} | "
                          f"{s['distinct']:.1f} | {s['scene_model_share']:.0%} | {validation} | {r['peer_success']:.0%} |")
+    lines += ["", "## Against the targets", "",
+              f"Hard (the prior solves < {HARD_BELOW:.0%} within {TIMEOUT_S} s): after 30 s, >= 30 points more and >= the peer + 20;"
+              " after 120 s, >= 90 %. Otherwise: at every stage, success no lower and median no higher than the prior's, beyond"
+              " the difference between two runs of the prior before tuning.", ""]
+    lines += [f"- {r['scene']}: {verdict(r)}" for r in results["rows"]]
     lines.append("")
     return "\n".join(lines)
+
+
+def verdict(row: dict) -> str:
+    """The issue's targets for one scene, as the stages measured them (a stage not run is not judged)."""
+    prior, *tuned = row["stages"]
+    at = {round(s["tuned_s"]): s for s in tuned}
+    if prior["success"] < HARD_BELOW:
+        checks = []
+        if 30 in at:
+            gain, over_peer = at[30]["success"] - prior["success"], at[30]["success"] - row["peer_success"]
+            checks.append(f"30 s: +{gain * 100:.0f} points, {over_peer * 100:+.0f} over the peer "
+                          f"({'met' if gain >= 0.30 and over_peer >= 0.20 else 'missed'})")
+        if 120 in at:
+            checks.append(f"120 s: {at[120]['success']:.0%} ({'met' if at[120]['success'] >= 0.90 else 'missed'})")
+        return f"hard (prior {prior['success']:.0%}); " + "; ".join(checks)
+    # "No lower", "no higher": beyond the difference between the prior's two runs (the measure's own spread).
+    again = row.get("prior_again", prior)
+    success_spread, median_spread = abs(again["success"] - prior["success"]), abs(again["median_ms"] - prior["median_ms"])
+    worse = [f"{round(s['tuned_s'])} s" for s in tuned if s["success"] < prior["success"] - success_spread]
+    slower = [f"{round(s['tuned_s'])} s ({s['median_ms']:.1f} ms)" for s in tuned if s["median_ms"] > prior["median_ms"] + median_spread]
+    parts = [f"not hard (prior {prior['success']:.0%}, {prior['median_ms']:.1f} ms; again {again['success']:.0%}, "
+             f"{again['median_ms']:.1f} ms)",
+             f"success lower at {', '.join(worse)}" if worse else "success no lower",
+             f"median higher at {', '.join(slower)}" if slower else "median no higher"]
+    return "; ".join(parts) + (" (met)" if not worse and not slower else " (missed)")

@@ -28,9 +28,9 @@ from mace_ros.world.robot import RobotModel
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 
 SCENES_DIR = Path(__file__).resolve().parent / "scenes"
-SCENE_NAMES = ("free", "wall", "window", "box", "table", "shelf", "side_box", "low_wall", "shelf3", "slot")
-HARD_SCENES = ("side_box", "low_wall", "shelf3", "slot")
-UR5_SCENES = ("ur5_free", "ur5_table", "ur5_shelf")  # the second arm's (`robot: ur5`)  # mm to few-cm clearance; random restarts miss some in 0.1 s
+SCENE_NAMES = ("free", "wall", "window", "box", "table", "shelf", "side_box", "low_wall", "shelf3", "slot", "tunnel", "back_cubby")
+HARD_SCENES = ("side_box", "low_wall", "shelf3", "slot", "tunnel", "back_cubby")  # mm to few-cm clearance; random restarts miss some in 0.1 s
+UR5_SCENES = ("ur5_free", "ur5_table", "ur5_shelf")  # the second arm's (`robot: ur5`)
 
 Region = tuple[tuple[float, float, float], tuple[float, float, float]]
 

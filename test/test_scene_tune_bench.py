@@ -22,3 +22,21 @@ def test_the_scene_tune_bench_reports_prior_and_tuned_stages(tmp_path, monkeypat
     assert prior["scene_model_share"] == 0 and 0 <= row["peer_success"] <= 1
     assert json.loads((tmp_path / "scene_tune.json").read_text())["rows"]
     assert "| shelf | 1 |" in (tmp_path / "scene_tune.md").read_text()
+    assert "## Against the targets" in (tmp_path / "scene_tune.md").read_text() and "- shelf: " in (tmp_path / "scene_tune.md").read_text()
+
+
+def stage(tuned_s: float, success: float, median_ms: float) -> dict:
+    return {"tuned_s": tuned_s, "success": success, "median_ms": median_ms}
+
+
+def test_the_verdict_applies_the_hard_scene_targets_or_the_no_worse_rule():
+    """A scene the prior solves < 60 % of is judged by the gain at 30 s (and over the peer) and the
+    level at 120 s; another by no loss and no slowdown beyond the prior's own run-to-run spread."""
+    hard = {"peer_success": 0.2, "stages": [stage(0, 0.4, 20), stage(30, 0.75, 20), stage(120, 0.92, 20)]}
+    assert scene_tune_bench.verdict(hard).count("(met)") == 2
+    hard["stages"][1] = stage(30, 0.6, 20)
+    assert "30 s: +20 points, +40 over the peer (missed)" in scene_tune_bench.verdict(hard)
+    easy = {"peer_success": 1.0, "prior_again": stage(0, 0.97, 11.0), "stages": [stage(0, 1.0, 10.0), stage(10, 0.97, 10.9)]}
+    assert scene_tune_bench.verdict(easy).endswith("(met)")  # within the prior's own spread
+    easy["stages"].append(stage(30, 0.9, 12.5))
+    assert "success lower at 30 s" in scene_tune_bench.verdict(easy) and "median higher at 30 s" in scene_tune_bench.verdict(easy)
