@@ -189,7 +189,8 @@ def node_tables(node: dict) -> list[str]:
     for name, row in node["pose"].items():
         peer = node["peers"]["pose"].get(name, {}).get("torch 6-D DLS")
         lines.append(f"| {name} | {row['success']:.0%}, {_p(row)} | " + (f"{peer['success']:.0%}, {_p(peer)}" if peer else "-") + " |")
-    lines += ["", "`~/compute_ik_batch`, free space, goals = tips of uniform collision-free configurations, 5 s budget:", "",
+    lines += ["", "`~/compute_ik_batch`, free space, goals = tips of uniform collision-free configurations, 5 s budget; seconds: "
+              "the round trip of the built request (building 1,000 goals' messages takes the caller ~30 ms more):", "",
               "| goals | kind | seconds | valid | ms per goal |", "|---|---|---|---|---|"]
     for r in node["batch"]:
         lines.append(f"| {r['goals']} | {'full pose' if r['full_pose'] else 'position'} | {r['seconds']:.2f} | {r['valid']}/{r['goals']} | "

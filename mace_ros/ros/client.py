@@ -102,6 +102,20 @@ def compute_ik_request(position: Sequence[float], timeout: float = 0.0, frame_id
     return request
 
 
+def batch_request(positions: Sequence[Sequence[float]], timeout: float = 0.0, frame_id: str = "",
+                  orientations: Sequence[Sequence[float]] | None = None, avoid_collisions: bool = True) -> GetPositionIKBatch.Request:
+    """A `~/compute_ik_batch` request: one PositionIKRequest per position (quaternion x, y, z, w from
+    `orientations`; identity without), one budget for all."""
+    request = GetPositionIKBatch.Request(timeout=duration(timeout))
+    for k, position in enumerate(positions):
+        ik = PositionIKRequest(avoid_collisions=avoid_collisions)
+        ik.pose_stamped.header.frame_id = frame_id
+        ik.pose_stamped.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
+        ik.pose_stamped.pose.orientation = _quaternion(orientations[k] if orientations is not None else (0.0, 0.0, 0.0, 1.0))
+        request.ik_requests.append(ik)
+    return request
+
+
 class IKClient(SpinningNode):
     """The node's services and actions as blocking calls. A `frame_id` of "" is the robot's base
     frame and an empty group name is the server's group, so nothing here names a robot."""
@@ -147,13 +161,10 @@ class IKClient(SpinningNode):
                          call_timeout: float = 60.0) -> GetPositionIKBatch.Response:
         """`~/compute_ik_batch`: one PositionIKRequest per position (with its quaternion x, y, z, w from
         `orientations`; identity without), one budget for all."""
-        request = GetPositionIKBatch.Request(timeout=duration(timeout))
-        for k, position in enumerate(positions):
-            ik = PositionIKRequest(avoid_collisions=avoid_collisions)
-            ik.pose_stamped.header.frame_id = frame_id
-            ik.pose_stamped.pose.position = Point(x=float(position[0]), y=float(position[1]), z=float(position[2]))
-            ik.pose_stamped.pose.orientation = _quaternion(orientations[k] if orientations is not None else (0.0, 0.0, 0.0, 1.0))
-            request.ik_requests.append(ik)
+        return self.call_batch(batch_request(positions, timeout, frame_id, orientations, avoid_collisions), call_timeout)
+
+    def call_batch(self, request: GetPositionIKBatch.Request, call_timeout: float = 60.0) -> GetPositionIKBatch.Response:
+        """`~/compute_ik_batch` with a request built beforehand (`batch_request`): the call alone."""
         return self.call(self.batch_client, request, timeout=call_timeout)
 
     def sample_ik(self, position: Sequence[float], num_solutions: int = 8, timeout: float = 0.0, use_tuned: bool = True,
