@@ -93,3 +93,21 @@ def test_bfloat16_passes_draw_the_mixture_compiled_as_the_torch_path_draws_it(pr
     difference = (compiled - torch_path).abs()
     assert compiled.shape == (2, 48, prior.dof) and difference.median() < 1e-5 and difference.max() < 1e-2
     assert bool(((compiled >= prior.lower) & (compiled <= prior.upper)).all())
+
+
+def test_small_bfloat16_passes_run_the_float32_kernel_whole(prior, robot):
+    """Below FLOAT32_PASS_BELOW rows a bfloat16 model's pass is the float32 kernel's, draw for draw
+    (its torch matmuls cost more than the arithmetic there); from there on its matmuls are bfloat16."""
+    from mace_ros.prior.model import FLOAT32_PASS_BELOW
+
+    conditions = _conditions(prior, robot, 2, seed=5)
+    small, large = (FLOAT32_PASS_BELOW - 1) // 2, FLOAT32_PASS_BELOW // 2
+    try:
+        float32 = [prior.sample(conditions, n, generator=torch.Generator().manual_seed(6)) for n in (small, large)]
+        prior.set_precision("bfloat16")
+        bfloat16 = [prior.sample(conditions, n, generator=torch.Generator().manual_seed(6)) for n in (small, large)]
+    finally:
+        prior.set_precision("float32")
+    assert torch.equal(bfloat16[0], float32[0])
+    assert not torch.equal(bfloat16[1], float32[1])
+    assert (bfloat16[1] - float32[1]).abs().median() < 0.05  # the same draws but for bfloat16's rounding

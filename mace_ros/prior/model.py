@@ -28,6 +28,10 @@ from mace_ros.world.rotation import six_d
 
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 CONDITION_DIMS = {"position": 3, "pose": 9}
+# A compiled pass of fewer rows runs in float32 whatever the precision: bfloat16's matmuls are torch's,
+# ~40 dispatches a pass, and below this many rows they cost more than float32's arithmetic (one
+# thread, 16 rows: 0.97 ms float32 against 1.62 ms bfloat16; 64 rows: even; 256: 6.9 against 3.6).
+FLOAT32_PASS_BELOW = 64
 
 
 @dataclass(frozen=True)
@@ -275,10 +279,11 @@ class AutoregressiveGMM(nn.Module):
         if n < 1:
             raise InvalidInputError(f"number of samples must be positive, got {n}")
         t, c, device, dtype = target.shape[0], self.condition_dim, self.lower.device, self.compute_dtype
-        x = torch.zeros(t * n, c + self.dof - 1, device=device, dtype=dtype)
-        x[:, :c] = self._normalise_condition(target).repeat_interleave(n, dim=0)
         compiled = self._compiled_pass()
-        if compiled and dtype is torch.float32:
+        whole_pass_compiled = compiled and (dtype is torch.float32 or t * n < FLOAT32_PASS_BELOW)
+        x = torch.zeros(t * n, c + self.dof - 1, device=device, dtype=torch.float32 if whole_pass_compiled else dtype)
+        x[:, :c] = self._normalise_condition(target).repeat_interleave(n, dim=0)
+        if whole_pass_compiled:
             uniforms = torch.stack([torch.rand(t * n, 2, generator=generator, dtype=torch.float64) for _ in range(self.dof)])
             q = torch.from_numpy(kernel.sample_rows(self._net_arrays(), x.numpy(), uniforms.numpy())).view(t, n, self.dof)
             return q[0] if single else q
