@@ -14,6 +14,7 @@ import rclpy
 from builtin_interfaces.msg import Duration
 from geometry_msgs.msg import Point, PointStamped, Pose, Quaternion
 from rclpy.context import Context
+from rclpy.exceptions import InvalidHandle
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -63,8 +64,19 @@ class SpinningNode:
         self.node = Node(name, context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
         self.executor.add_node(self.node)
-        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._closing = threading.Event()
+        self._spin = threading.Thread(target=self._spin_until_closed, daemon=True)
         self._spin.start()
+
+    def _spin_until_closed(self) -> None:
+        """`executor.spin()`, except that an entity destroyed from another thread while the executor
+        built its wait set (rclpy raises InvalidHandle there: ros2/rclpy#1142, #1206, #1355) costs that
+        one wait, not the thread: the thread's death had left every later call of this node unanswered."""
+        while not self._closing.is_set() and self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.2)
+            except InvalidHandle:
+                continue
 
     def call(self, client, request, timeout: float = 30.0):
         future = client.call_async(request)
@@ -76,6 +88,7 @@ class SpinningNode:
         return future.result()
 
     def close(self) -> None:
+        self._closing.set()
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
