@@ -104,7 +104,8 @@ def tables(results: dict) -> str:
         "# Many goals in one call: `~/compute_ik_batch` beside N `compute_ik` calls and the DLS peer",
         "",
         f"`mace-ros bench batch` on {results['machine']}; {results['elapsed_s']:.0f} s. `ik_server` as a subprocess (position only),",
-        f"every call a round trip through rclpy. Batch: one call (the request built before the clock starts), {BATCH_TIMEOUT_S:.0f} s for all N. compute_ik: {CALL_TIMEOUT_S} s each, "
+        "every call a round trip through rclpy. Batch: one call (the request built before the clock starts), "
+        f"{BATCH_TIMEOUT_S:.0f} s for all N. compute_ik: {CALL_TIMEOUT_S} s each, "
         f"the first {SINGLE_CALLS} timed and their rate scaled to N.",
         f"Peer: random-restart DLS in process with the node's exact check, {CALL_TIMEOUT_S} s a goal, its first valid answer, on the "
         f"same first {SINGLE_CALLS} goals, scaled to N. Valid: the independent oracle's verdict (Pinocchio + Coal, zero padding).",

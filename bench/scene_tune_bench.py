@@ -146,7 +146,7 @@ def verdict(row: dict) -> str:
             checks.append(f"120 s: {at[120]['success']:.0%} ({'met' if at[120]['success'] >= 0.90 else 'missed'})")
         return f"hard (prior {prior['success']:.0%}); " + "; ".join(checks)
     # "No lower", "no higher": beyond the difference between the prior's two runs (the measure's own spread).
-    again = row.get("prior_again", prior)
+    again = row["prior_again"]
     success_spread, median_spread = abs(again["success"] - prior["success"]), abs(again["median_ms"] - prior["median_ms"])
     worse = [f"{round(s['tuned_s'])} s" for s in tuned if s["success"] < prior["success"] - success_spread]
     slower = [f"{round(s['tuned_s'])} s ({s['median_ms']:.1f} ms)" for s in tuned if s["median_ms"] > prior["median_ms"] + median_spread]

@@ -65,7 +65,9 @@ class SolveOptions:
     orientation_tolerance: float = 0.01  # rad, for requests with an orientation
     refine: RefineOptions = RefineOptions()
     distinct_threshold: float = 0.1  # rad, joint-space L2 distance between returned solutions
-    fallback_fraction: float = 0.25  # share of each batch drawn from the fallback model (the prior), if given; a one-answer request's from its second round
+    # Share of each batch drawn from the fallback model (the prior), if given; for a one-answer request,
+    # from its second round on (see `BatchSolver._draw`).
+    fallback_fraction: float = 0.25
     # Rows (draws: twice as many) of a one-answer request where no obstacle matters (none in the scene, or
     # collisions ignored): nearly every candidate that converges is valid there, and a quarter of the
     # draws and half the rows of `batch_size` and `refine_top_k` cost a free-space answer ~3 ms of a

@@ -14,7 +14,7 @@ from shape_msgs.msg import Mesh, SolidPrimitive
 
 from mace_ros.errors import InvalidInputError
 from mace_ros.world.collision import AddObject, AppendObject, Edit, MoveObject, RemoveObject
-from mace_ros.world.rotation import as_quaternion, as_rotation_matrix
+from mace_ros.world.rotation import as_quaternion
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, TriangleMesh
 from moveit_msgs.msg import CollisionObject
 
@@ -29,12 +29,6 @@ def duration_to_seconds(d: Duration) -> float:
 def pose_from_msg(msg: PoseMsg) -> Pose:
     p, o = msg.position, msg.orientation
     return Pose((p.x, p.y, p.z), (o.x, o.y, o.z, o.w))
-
-
-def rotation_from_msg(msg: Quaternion) -> torch.Tensor:
-    """A target orientation → (3, 3) rotation matrix; a non-unit quaternion is normalised (as MoveIt
-    does), one that cannot be (all zeros, NaN, inf) raises InvalidInputError."""
-    return as_rotation_matrix(np.array([msg.x, msg.y, msg.z, msg.w], dtype=np.float64))
 
 
 def rotation_to_msg(rotation: torch.Tensor) -> Quaternion:

@@ -56,7 +56,9 @@ DESCRIPTION_DISCOVERY_S = 3.5
 DESCRIPTION_LOG_EVERY_S = 5.0
 OTHER_THREADS = 4  # the executor of everything but the IK services (see `main`)
 MAX_BATCH_GOALS = 4096  # goals in one compute_ik_batch call; more are refused (FAILURE), not queued
-BATCH_GOAL_ROWS = 4  # candidate rows per goal of a batch (draws: twice that): 1,000 full-pose goals 0.60-0.70 s against 0.77-0.84 with 8, 300 shelf goals 0.25 against 0.30 s, all valid
+# Candidate rows per goal of a batch (draws: twice that): 1,000 full-pose goals 0.60-0.70 s against
+# 0.77-0.84 s with 8, 300 shelf goals 0.25 against 0.30 s, all valid.
+BATCH_GOAL_ROWS = 4
 SAMPLE_RAW_CHECKS = 16  # sample_ik's first draws followed unscreened: how many become answers measures the model
 
 

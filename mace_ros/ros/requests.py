@@ -19,7 +19,7 @@ from moveit_msgs.msg import MoveItErrorCodes
 
 from mace_ros.errors import InvalidInputError, UnknownFrameError
 from mace_ros.ik.solver import Status
-from mace_ros.ros.conversions import duration_to_seconds, rotation_from_msg, seed_from_joint_state
+from mace_ros.ros.conversions import duration_to_seconds, seed_from_joint_state
 from mace_ros.service.ik_service import Answer
 from mace_ros.service.query import InvalidQueryError
 from mace_ros.world.robot import RobotSpec
@@ -84,10 +84,17 @@ class RequestReader:
     @staticmethod
     def rotation(orientation: Quaternion) -> torch.Tensor:
         """The target orientation in the base frame (static frames are translations)."""
-        try:
-            return rotation_from_msg(orientation)
-        except InvalidInputError as error:
-            raise RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, f"target {error}") from None
+        rotation = RequestReader.rotations([orientation])[0]
+        if isinstance(rotation, RequestError):
+            raise rotation
+        return rotation
+
+    @staticmethod
+    def rotations(orientations: Sequence[Quaternion]) -> list[torch.Tensor | RequestError]:
+        """Each orientation as `rotation` reads it, or its RequestError, all in one `quaternion_matrices` call."""
+        matrices, why = quaternion_matrices(np.array([[o.x, o.y, o.z, o.w] for o in orientations]).reshape(-1, 4))
+        return [RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, f"target {reason}") if reason else matrix
+                for matrix, reason in zip(matrices, why)]
 
     def seed(self, state) -> torch.Tensor | None:
         try:
@@ -123,13 +130,11 @@ class RequestReader:
             read.append(fields)
             if orientation is not None:
                 orientations.append((k, orientation))
-        if orientations:
-            matrices, why = quaternion_matrices(np.array([[o.x, o.y, o.z, o.w] for _, o in orientations]))
-            for (k, _), rotation, reason in zip(orientations, matrices, why):
-                if reason:
-                    read[k] = RequestError(MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS, f"target {reason}")
-                else:
-                    read[k]["rotation"] = rotation
+        for (k, _), rotation in zip(orientations, self.rotations([o for _, o in orientations])):
+            if isinstance(rotation, RequestError):
+                read[k] = rotation
+            else:
+                read[k]["rotation"] = rotation
         return read
 
     def _goal(self, ik) -> tuple[dict[str, Any], Quaternion | None]:
