@@ -9,7 +9,7 @@ from mace_ros.errors import InvalidInputError
 from mace_ros.ik.score import IKScore
 from mace_ros.prior.conditioned import TargetConditioned
 from mace_ros.ik.refine import RefineOptions, contact_cost, refine
-from mace_ros.ik.solver import SolveOptions, Status, solve
+from mace_ros.ik.solver import BatchSolver, SolveOptions, SolveRequest, Status, solve
 from mace_ros.world.shapes import Obstacle, Pose, Primitive, box
 
 
@@ -250,3 +250,34 @@ def test_a_scene_models_one_answer_request_draws_its_first_round_from_it_alone(w
         del prior.sample
     assert one.result.ok and world.verify(one.result.solutions).all()
     assert many.result.ok and world.verify(many.result.solutions).all()
+
+
+def test_finished_rows_of_many_requests_are_ranked_per_request_clear_first(world, prior):
+    """One ranking pass over a group's finished rows gives each request its own converged candidates,
+    in the order they are checked: clear on the sphere model first (smallest error first), then those
+    in contact (least first); random rows of two requests, shuffled together."""
+    solver = BatchSolver(world, prior)
+    deadline = time.monotonic() + 5.0
+    for target in ([0.4, 0.1, 0.5], [0.5, -0.1, 0.4]):
+        solver.admit(SolveRequest(torch.tensor(target), deadline))
+    (group,) = solver._groups.values()
+    gen = torch.Generator().manual_seed(3)
+    for n in (1, 7, 40):
+        slot = torch.randint(0, 2, (n,), generator=gen)
+        q = torch.randn(n, 7, generator=gen)
+        residual = torch.rand(n, 3, generator=gen) * 1e-3
+        converged = torch.rand(n, generator=gen) < 0.8
+        contact = torch.where(torch.rand(n, generator=gen) < 0.5, torch.zeros(n), torch.rand(n, generator=gen))
+        none = torch.zeros(n, dtype=torch.bool)
+        before = [job.stats.converged for job in group.jobs]
+        checks = {id(c.job): c for c in solver._checks(group, slot, q, residual, converged, contact, none, none)}
+        for index, job in enumerate(group.jobs):
+            mine = (converged & (slot == index)).nonzero().flatten().tolist()
+            assert job.stats.converged - before[index] == len(mine)
+            if not mine:
+                assert id(job) not in checks
+                continue
+            expected = sorted(mine, key=lambda i: (bool(contact[i] > 0), float(contact[i]) if contact[i] > 0 else float(residual[i].norm())))
+            c = checks[id(job)]
+            assert torch.equal(c.q[c.order], q[expected])
+            assert c.clear == sum(1 for i in mine if contact[i] <= 0)

@@ -26,6 +26,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import Enum
 
+import numpy as np
 import torch
 
 from mace_ros.errors import InvalidInputError
@@ -202,9 +203,11 @@ class _Job:
     def needs_answers(self) -> bool:
         return len(self.found) < self.n
 
-    def still_working(self) -> bool:
-        """Not answered, something left to find (or its seed's row pending), and before its deadline (reads the clock)."""
-        return self.result is None and (self.needs_answers or self.seed_pending) and time.monotonic() < self.deadline
+    def still_working(self, now: float | None = None) -> bool:
+        """Not answered, something left to find (or its seed's row pending), and before its deadline
+        (`now`, default: the clock read here)."""
+        return (self.result is None and (len(self.found) < self.n or self.seed_pending)
+                and (time.monotonic() if now is None else now) < self.deadline)
 
     def running_low(self, live: int) -> bool:
         """Wants more answers and has few candidate rows left (`live`): it gets new ones in the next pass."""
@@ -309,21 +312,36 @@ class _Group:
             return pose_task(self.tip_link, self.target[rows], self.rotation[rows], self.options)
         return position_task(self.target[rows], self.options)
 
-    def add(self, job: _Job, q: torch.Tensor, raw: int, seed_row: int = -1) -> None:
-        """Append candidates for `job` (the first `raw` of them unscreened draws; row `seed_row` its seed)."""
-        if job not in self.jobs:
-            self.jobs.append(job)
-        n, device = len(q), q.device
-        slot = torch.full((n,), self.jobs.index(job), dtype=torch.long, device=device)
-        zeros = torch.zeros(n, dtype=torch.long, device=device)
-        index = torch.arange(n, device=device)
-        fields = [q, job.target.expand(n, 3), slot, zeros, zeros.clone(), index < raw, index == seed_row]
+    def add(self, entries: Sequence[tuple[_Job, torch.Tensor, int, int]]) -> None:
+        """Append candidates, (request, q, raw, seed_row) each: the first `raw` of q unscreened draws, row
+        `seed_row` its seed (-1: none). All in one concatenation: one per request cost a 1,000-goal batch
+        ~25 µs a goal."""
+        if not entries:
+            return
+        index_of = {id(job): i for i, job in enumerate(self.jobs)}
+        for job, _, _, _ in entries:
+            if id(job) not in index_of:
+                index_of[id(job)] = len(self.jobs)
+                self.jobs.append(job)
+        q = torch.cat([rows for _, rows, _, _ in entries])
+        device = q.device
+        counts = torch.tensor([len(rows) for _, rows, _, _ in entries], device=device)
+
+        def per_row(values: list[int]) -> torch.Tensor:
+            return torch.tensor(values, dtype=torch.long, device=device).repeat_interleave(counts)
+
+        starts = torch.cumsum(counts, 0) - counts
+        index = torch.arange(len(q), device=device) - starts.repeat_interleave(counts)
+        zeros = torch.zeros(len(q), dtype=torch.long, device=device)
+        fields = {"q": q, "target": torch.stack([job.target for job, _, _, _ in entries]).repeat_interleave(counts, dim=0),
+                  "slot": per_row([index_of[id(job)] for job, _, _, _ in entries]), "iterations": zeros, "polished": zeros.clone(),
+                  "raw": index < per_row([raw for _, _, raw, _ in entries]),
+                  "seed": index == per_row([seed_row for _, _, _, seed_row in entries])}
         if self.pose:
-            fields.append(job.rotation.expand(n, 3, 3))
-        names = ["q", "target", "slot", "iterations", "polished", "raw", "seed"] + (["rotation"] if self.pose else [])
-        for name, value in zip(names, fields):
+            fields["rotation"] = torch.stack([job.rotation for job, _, _, _ in entries]).repeat_interleave(counts, dim=0)
+        for name, value in fields.items():
             current = getattr(self, name)
-            setattr(self, name, value.clone() if current is None else torch.cat([current, value]))
+            setattr(self, name, value if current is None else torch.cat([current, value]))
 
     def keep(self, rows: torch.Tensor) -> None:
         """Keep the rows `rows` (bool) selects and the requests still open; renumber the slots."""
@@ -476,15 +494,14 @@ class BatchSolver:
         # solve no longer fits (or here once its deadline passed), not by the cost of a step it is not in:
         # under load that step holds other requests' sampling pass, and it shed new requests on arrival
         # (8 closed-loop clients: most requests shed 1 ms after they reached the solver).
-        reserves = 0.0
-        for job, live in open_jobs:
-            if not job.stats.rounds:
-                if job.deadline <= now:
-                    self._finalise(job)
-                continue
-            reserves += self._final_reserve(job, live)
-            if job.deadline - now <= next_step + min(overrun, OVERRUN_SHARE * (job.deadline - job.start)) + reserves:
-                self._finalise(job)
+        # Over every open request at once (a 1,000-goal batch keeps ~128 in a solver, and this ran each step).
+        deadline = np.array([job.deadline for job, _ in open_jobs])
+        started = np.array([bool(job.stats.rounds) for job, _ in open_jobs], dtype=bool)
+        reserves = np.cumsum(np.where(started, self._final_reserves(open_jobs), 0.0))
+        guard = np.minimum(overrun, OVERRUN_SHARE * (deadline - np.array([job.start for job, _ in open_jobs])))
+        due = np.where(started, deadline - now <= next_step + guard + reserves, deadline <= now)
+        for i in np.flatnonzero(due).tolist():
+            self._finalise(open_jobs[i][0])
         self._retire()
         self._draw(time.monotonic())
         self._retire()
@@ -528,20 +545,33 @@ class BatchSolver:
         """The time kept at the end of a request for its last probe and exact checks."""
         return self.costs.final_reserve(max(rows, 1), min(job.checks_wanted, CHECK_CHUNK))
 
+    def _final_reserves(self, jobs: Sequence[tuple[_Job, int]]) -> np.ndarray:
+        """`_final_reserve` of many (request, rows) at once."""
+        rows = np.maximum(np.array([rows for _, rows in jobs], dtype=float), 1.0)
+        checks = np.minimum(np.array([job.checks_wanted for job, _ in jobs], dtype=float), CHECK_CHUNK)
+        return self.costs.final_reserve(rows, checks)
+
     def _round_time(self, job: _Job, rows: int) -> float:
         """The least time a new round of `job`'s candidates needs: a sampling pass and MIN_STEPS steps."""
         return self.costs.sample(job.top_k) + MIN_STEPS * self.costs.iterate(rows)
 
-    def _too_late(self, job: _Job, now: float) -> str:
+    def _too_late(self, job: _Job, now: float, known: dict[tuple[int, int], float] | None = None) -> str:
         """Why a solve started now could not answer `job` by its deadline ("" if it could): the time left
         against a quick solve and the final checks.
 
         Only that is certain. A request that could finish but must wait for rows waits, in deadline
         order, and is shed once this says so: shedding on a forecast of the queue answered requests that
         would have been served, and closed-loop clients sent them again at once (8 clients: 31 verified
-        answers/s shedding on the forecast, 59/s holding them).
+        answers/s shedding on the forecast, 59/s holding them). `known`: the time needed by (rows,
+        checks), for a caller that asks for many requests at once.
         """
-        needed, left = self.costs.solve.needed_s + self._final_reserve(job, job.top_k), job.deadline - now
+        key = (job.top_k, job.checks_wanted)
+        needed = None if known is None else known.get(key)
+        if needed is None:
+            needed = self.costs.solve.needed_s + self._final_reserve(job, job.top_k)
+            if known is not None:
+                known[key] = needed
+        left = job.deadline - now
         return "" if left >= needed else f"a solve takes about {needed * 1000:.0f} ms of the {left * 1000:.0f} ms left"
 
     # ---- the stages ----------------------------------------------------------------------------
@@ -555,12 +585,14 @@ class BatchSolver:
         needy: list[tuple[_Group, _Job, int]] = []  # (group, job, rows to refine)
         robot = self.world.robot
         unanswered = sum(1 for other, _ in self._jobs if other.result is None and other.needs_answers)
+        needed: dict[tuple[int, int], float] = {}
+        refilled: dict[int, list[tuple[_Job, torch.Tensor, int, int]]] = {}  # by group: rows from requests' reserves
         for job, group, live in waiting:
-            if not (job.still_working() and job.running_low(live)):
+            if not (job.still_working(now) and job.running_low(live)):
                 continue
             picks = min(job.top_k, room)
             if not job.stats.rounds:  # the first round starts when there are rows for it and time to use them (alone: always)
-                late = "" if unanswered <= 1 else self._too_late(job, now)  # alone, a request always starts
+                late = "" if unanswered <= 1 else self._too_late(job, now, needed)  # alone, a request always starts
                 if picks < min(job.top_k, MIN_ROWS) or late:
                     if late:
                         job.answer(Status.OVERLOADED, f"overloaded: waited {(now - job.start) * 1000:.0f} ms for candidate rows "
@@ -578,12 +610,14 @@ class BatchSolver:
                 job.rows_at = now
             if len(job.reserve):  # screened last time, not refined yet: no sampling pass needed
                 picks = min(picks, len(job.reserve))
-                group.add(job, job.reserve[:picks], 0)
+                refilled.setdefault(id(group), []).append((job, job.reserve[:picks], 0, -1))
                 job.reserve = job.reserve[picks:]
                 job.stats.rounds = max(job.stats.rounds, 1)  # a goal drawn ahead starts its first round here
             else:
                 needy.append((group, job, picks))
         self._retire()  # those shed or answered above leave now, not after the pass drawn for the others
+        for group in self._groups.values():
+            group.add(refilled.get(id(group), []))
         if not needy:
             return
         ahead = self._ahead(waiting, needy)
@@ -656,6 +690,7 @@ class BatchSolver:
             distances[pose_rows] += scale * rotation_error(goals, tips[pose_rows, :3, :3]).norm(dim=1)
         self.costs.sample.observe(sampled, time.monotonic() - started)
         offset = 0
+        added: dict[int, list[tuple[_Job, torch.Tensor, int, int]]] = {}  # by group
         for group, job, picks in needy:
             candidates = drawn[id(job)]
             span = slice(offset, offset + len(candidates))
@@ -684,7 +719,9 @@ class BatchSolver:
                 # The seed is the first candidate, as in MoveIt's solvers: a request near the current
                 # state gets the answer nearest to it, not the nearest of random ones.
                 rows, seed_row, job.seed_pending = torch.cat([rows[:raw], job.request.seed_q.unsqueeze(0), rows[raw:]]), raw, True
-            group.add(job, rows, raw, seed_row)
+            added.setdefault(id(group), []).append((job, rows, raw, seed_row))
+        for group in self._groups.values():
+            group.add(added.get(id(group), []))
 
     def _ahead(self, waiting: list[tuple[_Job, _Group, int]], needy: list[tuple[_Group, _Job, int]]) -> list[tuple[_Group, _Job]]:
         """Batch goals (rows set by the caller) that wait for their first rows with nothing drawn,
@@ -724,8 +761,9 @@ class BatchSolver:
         started = time.monotonic()
         # A request near its end stops the contact descent: its polish and its final checks must fit.
         step = self.costs.iterate(group.rows)
-        near_end = torch.tensor([j.deadline - started < self._final_reserve(j, 1) + (MIN_POLISH + 1) * step for j in group.jobs],
-                                dtype=torch.bool, device=group.q.device)
+        time_left = np.array([job.deadline for job in group.jobs]) - started
+        near_end = torch.from_numpy(time_left < self._final_reserves([(job, 1) for job in group.jobs]) + (MIN_POLISH + 1) * step)
+        near_end = near_end.to(group.q.device)
         scene = group.scene
         a = advance(robot, group.q, group.iterations, group.polished, group.task(), group.options,
                     scene.spheres if group.aware else None, scene.field if group.aware else None, stop_descent=near_end[group.slot])
@@ -754,40 +792,74 @@ class BatchSolver:
             everyone = torch.ones(int(rows.sum()), dtype=torch.bool, device=rows.device)
             p = probe(robot, group.q[rows], group.task(rows), group.options, scene.spheres if group.aware else None,
                       scene.field if group.aware else None, everyone if group.aware else None)
-            checks = self._check(job, group, group.q[rows], p.residual, p.converged, p.contact, group.raw[rows], group.seed[rows])
-            self._run_checks([checks] if checks is not None else [], group)
+            self._run_checks(self._checks(group, group.slot[rows], group.q[rows], p.residual, p.converged, p.contact, group.raw[rows],
+                                          group.seed[rows]), group)
         job.final_answer(robot.dof, robot.device)
 
     def _check_rows(self, group: _Group, done: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
                     contact: torch.Tensor, q: torch.Tensor) -> None:
         """Exact checks of the `done` rows, split by request; `converged` rows are the candidates."""
-        pending = []
-        for index in torch.unique(group.slot[done]).tolist():
-            rows = done & (group.slot == index)
-            checks = self._check(group.jobs[index], group, q[rows], residual[rows], converged[rows], contact[rows], group.raw[rows],
-                                 group.seed[rows])
-            if checks is not None:
-                pending.append(checks)
-        self._run_checks(pending, group)
+        self._run_checks(self._checks(group, group.slot[done], q[done], residual[done], converged[done], contact[done],
+                                      group.raw[done], group.seed[done]), group)
 
-    def _check(self, job: _Job, group: _Group, q: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
-               contact: torch.Tensor, raw: torch.Tensor, seed: torch.Tensor) -> "_Checks | None":
-        """Exact checks for one request's finished candidates (`residual`: the task's, at `q`): its seed's
-        and its raw draws (they measure the model) now; the others are returned, best-ranked first, for
-        `_run_checks` to check lazily until it has its answers."""
-        distinct, scene, avoid = self.options.distinct_threshold, group.scene, group.avoid
+    def _checks(self, group: _Group, slot: torch.Tensor, q: torch.Tensor, residual: torch.Tensor, converged: torch.Tensor,
+                contact: torch.Tensor, raw: torch.Tensor, seed: torch.Tensor) -> list[_Checks]:
+        """Exact checks for finished candidates of a group's requests (`slot`: each row's request;
+        `residual`: the task's, at `q`): seeds and raw draws (they measure the model) now; the others
+        are returned per request, best-ranked first, for `_run_checks` to check lazily until each has its
+        answers. Ranked for all requests at once: one request at a time, this cost a 1,000-goal batch
+        ~0.1 ms a goal."""
         error = residual[:, :3].norm(dim=1)
         angle = residual[:, 3:].norm(dim=1) / group.options.rotation_scale if group.pose else torch.zeros_like(error)
+        special = seed | raw
+        if special.any():
+            for index in torch.unique(slot[special]).tolist():
+                rows = slot == index
+                self._check_seed_and_raw(group.jobs[index], group, q[rows], error[rows], angle[rows], converged[rows],
+                                         raw[rows], seed[rows])
+            converged = converged & ~special
+        q, error, angle, contact, slot = q[converged], error[converged], angle[converged], contact[converged], slot[converged]
+        jobs, clear = group.jobs, contact <= 0
+        found = torch.bincount(slot, minlength=len(jobs)).tolist()
+        seen_clear = torch.bincount(slot[contact == 0], minlength=len(jobs)).tolist()
+        for job, n, c in zip(jobs, found, seen_clear):
+            job.stats.converged += n
+            job.stats.clear += c
+        if not len(q):
+            return []
+        # Nearest the seed first where a request has one, else by error; those the sphere model sees clear
+        # go first, then those in contact, least first: in the slot, 86 % of those under 1e-4 m^2 passed,
+        # 0.5 % of those over 1e-3 (the most of them).
+        rank = error + self.options.refine.rotation_scale * angle
+        for index in {i for i in slot.tolist() if jobs[i].request.seed_q is not None}:
+            rows = slot == index
+            rank[rows] = (q[rows] - jobs[index].request.seed_q).norm(dim=1)
+        order = torch.argsort(torch.where(clear, rank, contact), stable=True)
+        order = order[torch.argsort((~clear[order]).to(torch.uint8), stable=True)]
+        order = order[torch.argsort(slot[order], stable=True)]
+        q, error, angle, clear = q[order], error[order], angle[order], clear[order]
+        checks, first = [], 0
+        for index, n in enumerate(found):
+            if n:
+                span = slice(first, first + n)
+                checks.append(_Checks(jobs[index], q[span], error[span], angle[span], torch.arange(n, device=q.device),
+                                      int(clear[span].sum())))
+                first += n
+        return checks
+
+    def _check_seed_and_raw(self, job: _Job, group: _Group, q: torch.Tensor, error: torch.Tensor, angle: torch.Tensor,
+                            converged: torch.Tensor, raw: torch.Tensor, seed: torch.Tensor) -> None:
+        """One request's finished seed row (its answer if valid) and raw draws (each valid one counts)."""
+        distinct, scene, avoid = self.options.distinct_threshold, group.scene, group.avoid
         if seed.any():
             job.seed_pending = False
             picked = seed & converged
             if picked.any() and self._verify(q[picked], avoid, scene).all():
                 i = int(torch.nonzero(picked)[0])
                 job.add(q[i], float(error[i]), distinct, float(angle[i]))
-            converged = converged & ~seed
         if raw.any():
             job.stats.raw_checked += int(raw.sum())
-            picked = raw & converged
+            picked = raw & converged & ~seed
             if picked.any():
                 valid = torch.from_numpy(self._verify(q[picked], avoid, scene)).to(q.device)
                 job.stats.raw_answers += int(valid.sum())
@@ -796,20 +868,6 @@ class BatchSolver:
                 for i in torch.nonzero(picked).flatten()[valid].tolist():
                     if job.needs_answers:
                         job.add(q[i], float(error[i]), distinct, float(angle[i]))
-            converged = converged & ~raw
-        job.stats.converged += int(converged.sum())
-        q, error, angle, contact = q[converged], error[converged], angle[converged], contact[converged]
-        job.stats.clear += int((contact == 0).sum())
-        if len(q) == 0:
-            return None
-        seed = job.request.seed_q
-        rank = (q - seed).norm(dim=1) if seed is not None else error + job.rotation_scale * angle
-        # Candidates the sphere model sees clear go first, by rank; then those in contact, least first: in
-        # the slot, 86 % of those under 1e-4 m^2 passed, 0.5 % of those over 1e-3 (the most of them).
-        clear = contact <= 0
-        order = torch.cat([torch.nonzero(clear).flatten()[torch.argsort(rank[clear])],
-                           torch.nonzero(~clear).flatten()[torch.argsort(contact[~clear])]])
-        return _Checks(job, q, error, angle, order, int(clear.sum()))
 
     def _run_checks(self, checks: list["_Checks"], group: _Group) -> None:
         """The lazy exact checks of several requests of one group, a chunk of each per call: one call
@@ -837,10 +895,10 @@ class BatchSolver:
         return valid
 
     def _retire(self) -> None:
-        robot = self.world.robot
+        robot, now = self.world.robot, time.monotonic()
         keep = []
         for job, on_done in self._jobs:
-            if job.result is None and job.still_working():
+            if job.still_working(now):
                 keep.append((job, on_done))
                 continue
             result = job.result or job.final_answer(robot.dof, robot.device)
@@ -849,7 +907,9 @@ class BatchSolver:
                 job.solve_s = math.nan
             if on_done is not None:
                 on_done(result)
-        if self._answered is not None and len(keep) < len(self._jobs):
+        if len(keep) == len(self._jobs):
+            return  # nobody left: the groups stay as they are
+        if self._answered is not None:
             self._answered()
         self._jobs = keep
         for key in list(self._groups):
