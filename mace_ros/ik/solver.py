@@ -233,7 +233,7 @@ class _Job:
     def answer(self, status: Status, message: str, stopped: str, dof: int, device: torch.device) -> SolveResult:
         """Rank what was found (nearest the seed first, else by error) and make the request's result."""
         order: list[int] = list(range(len(self.found)))
-        if self.found:
+        if len(self.found) > 1:
             seed = self.request.seed_q
             rank = torch.stack(self.found).sub(seed).norm(dim=1) if seed is not None else (
                 torch.tensor(self.errors) + self.rotation_scale * torch.tensor(self.angles))
@@ -439,9 +439,10 @@ class BatchSolver:
         assert request.rotation is None or request.rotation.shape == (3, 3), request.rotation
         # The edge builds requests on the CPU; the solver works on the robot's device (cpu or cuda).
         to = dict(device=robot.device, dtype=robot.dtype)
-        request = replace(request, target=request.target.to(**to),
-                          seed_q=request.seed_q.to(**to) if request.seed_q is not None else None,
-                          rotation=request.rotation.to(**to) if request.rotation is not None else None)
+        if any(t is not None and (t.device != robot.device or t.dtype != robot.dtype) for t in (request.target, request.seed_q, request.rotation)):
+            request = replace(request, target=request.target.to(**to),
+                              seed_q=request.seed_q.to(**to) if request.seed_q is not None else None,
+                              rotation=request.rotation.to(**to) if request.rotation is not None else None)
         scene, now = self.world.scene, time.monotonic()
         scene_model = self.scene_models.get(request.rotation is not None)
         if scene_model is not None and (scene_model.scene_version != scene.version or not request.avoid_collisions

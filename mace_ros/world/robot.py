@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import logging
+import math
 import os
 import tempfile
 import xml.etree.ElementTree as ET
@@ -333,7 +334,7 @@ class RobotModel:
     def beyond_reach(self, target: torch.Tensor) -> str:
         """Why a (3,) target has no answer at any configuration ("" when it is within the arm's reach sphere)."""
         spec = self.spec
-        distance = float((target - torch.tensor(spec.reach_center, dtype=target.dtype, device=target.device)).norm())
+        distance = math.dist(target.tolist(), spec.reach_center)
         if distance <= spec.reach_radius:
             return ""
         return f"target is {distance:.3f} m from the shoulder; the arm reaches {spec.reach_radius:.3f} m"
