@@ -279,5 +279,5 @@ def test_finished_rows_of_many_requests_are_ranked_per_request_clear_first(world
                 continue
             expected = sorted(mine, key=lambda i: (bool(contact[i] > 0), float(contact[i]) if contact[i] > 0 else float(residual[i].norm())))
             c = checks[id(job)]
-            assert torch.equal(c.q[c.order], q[expected])
+            assert torch.equal(c.q, q[expected])
             assert c.clear == sum(1 for i in mine if contact[i] <= 0)

@@ -206,7 +206,7 @@ class _Job:
     def still_working(self, now: float | None = None) -> bool:
         """Not answered, something left to find (or its seed's row pending), and before its deadline
         (`now`, default: the clock read here)."""
-        return (self.result is None and (len(self.found) < self.n or self.seed_pending)
+        return (self.result is None and (self.needs_answers or self.seed_pending)
                 and (time.monotonic() if now is None else now) < self.deadline)
 
     def running_low(self, live: int) -> bool:
@@ -371,11 +371,10 @@ class _Checks:
     """One request's refined candidates waiting for their exact check, in the order they are checked."""
 
     job: _Job
-    q: torch.Tensor
+    q: torch.Tensor  # in the order they are checked, the likeliest to pass first
     error: torch.Tensor  # m
     angle: torch.Tensor  # rad (zeros for a position request)
-    order: torch.Tensor  # indices into q, the likeliest to pass first
-    clear: int  # the first `clear` of `order` are clear on the sphere model
+    clear: int  # the first `clear` of q are clear on the sphere model
     position: int = 0
 
     def next_chunk(self) -> torch.Tensor | None:
@@ -385,10 +384,10 @@ class _Checks:
         the answers still missing (they nearly all pass: chunks of four for one answer checked 2.2
         configurations per goal of a 1,000-goal full-pose batch), the others in larger chunks."""
         job, start = self.job, self.position
-        if start >= len(self.order) or not job.needs_answers or not (job.still_working() or (not job.found and start == 0)):
+        if start >= len(self.q) or not job.needs_answers or not (job.still_working() or (not job.found and start == 0)):
             return None
         end = min(start + job.n - len(job.found), self.clear) if start < self.clear else start + min(job.checks_wanted, CHECK_CHUNK)
-        chunk = self.order[start:end]
+        chunk = torch.arange(start, min(end, len(self.q)), device=self.q.device)
         self.position = start + len(chunk)
         job.stats.checked += len(chunk)
         return chunk
@@ -843,8 +842,7 @@ class BatchSolver:
         for index, n in enumerate(found):
             if n:
                 span = slice(first, first + n)
-                checks.append(_Checks(jobs[index], q[span], error[span], angle[span], torch.arange(n, device=q.device),
-                                      int(clear[span].sum())))
+                checks.append(_Checks(jobs[index], q[span], error[span], angle[span], int(clear[span].sum())))
                 first += n
         return checks
 
