@@ -82,12 +82,14 @@ def test_free_space_answers_are_valid(client):
 def test_timeout_is_honoured(client):
     """More answers than fit in the timeout: SUCCESS with the k found, 1 <= k < 256, each one valid.
 
-    The timeout is three single answers' worth on this machine now: 256 distinct answers take about
-    ten (a fixed 0.04 s held all 256 on a fast quiet machine, and not one on a busy core). When it
-    answers is a latency target (`mace-ros bench contention`), not asserted here; that it stopped at
-    its deadline is: it answers with fewer than it was asked for, and says so."""
+    The timeout lies between what one answer and all 256 take on this machine now (their geometric
+    mean; measured here, not assumed: a fixed 0.04 s held all 256 on a fast quiet machine and not one
+    on a busy core, and three single answers' worth held all 256 once the solver's checks were
+    batched). When it answers is a latency target (`mace-ros bench contention`), not asserted here;
+    that it stopped at its deadline is: it answers with fewer than it was asked for, and says so."""
     one = one_answer_s(lambda: client.sample_ik(FREE_TARGET, num_solutions=1, timeout=1.0))
-    r = client.sample_ik(FREE_TARGET, num_solutions=256, timeout=3 * one)
+    every = one_answer_s(lambda: client.sample_ik(FREE_TARGET, num_solutions=256, timeout=5.0))
+    r = client.sample_ik(FREE_TARGET, num_solutions=256, timeout=math.sqrt(one * every))
     assert r.error_code.val == MoveItErrorCodes.SUCCESS and 1 <= len(r.solutions) < 256, r.error_code.message
     assert "of 256" in r.error_code.message, r.error_code.message
     for js in r.solutions:
