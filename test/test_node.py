@@ -22,6 +22,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from shape_msgs.msg import SolidPrimitive
 
 from bench.oracle import ARM_JOINTS, Oracle
+from mace_ros.mace.scene_tuner import SceneTuneConfig
 from bench.scenes import load_scene
 from mace_ros.paths import executable
 from bench.server import ServerProcess, running_server
@@ -530,7 +531,7 @@ def test_the_solver_process_has_a_cpu_of_its_own(client, server):
 def test_tune_scene_action_serves_the_scene_model(client):
     """~/tune_scene: a bad region is refused, an empty scene has nothing to tune; over the slot's goal
     region it reports feedback and the validation success before and after, and then serves that
-    scene's requests from the scene model (when it validated no worse than the prior), every answer
+    scene's requests from the scene model (when it validated measurably better than the prior), every answer
     valid by the oracle; a running scene tune can be cancelled."""
     accepted, status, result = client.tune_scene((0.5, 0.0, 0.5), (0.4, 0.0, 0.6), time_budget=1.0)
     assert accepted and status == ABORTED and result.error_code.val == MoveItErrorCodes.INVALID_GOAL_CONSTRAINTS
@@ -551,8 +552,10 @@ def test_tune_scene_action_serves_the_scene_model(client):
     answer = client.sample_ik(target, num_solutions=4, timeout=0.5, use_tuned=True)
     assert answer.error_code.val == MoveItErrorCodes.SUCCESS, answer.error_code.message
     assert ("from the scene model (scene" in answer.error_code.message) == serves, (answer.error_code.message, result.error_code.message)
-    if not serves:
-        assert result.success_after < result.success_before
+    if not serves:  # not better than the prior by two standard errors of the validation's difference
+        validation = SceneTuneConfig()
+        a, b, n = result.success_before, result.success_after, validation.validation_targets * validation.validation_samples
+        assert b < a + 2 * math.sqrt((a * (1 - a) + b * (1 - b)) / n), (a, b)
     for js in answer.solutions:
         check_valid(js.name, js.position, target, scene.obstacles)
     plain = client.sample_ik(target, num_solutions=1, timeout=0.5, use_tuned=False)

@@ -58,7 +58,7 @@ def test_scene_model_raises_valid_raw_samples_on_unseen_targets(robot, world, pr
 @pytest.fixture
 def service(world, prior):
     # Tuned only when asked, and every model served: the test is about which version a model serves.
-    config = ServiceConfig(scene_tuning=SceneTuningConfig(enabled=False, publish_tolerance=1.0))
+    config = ServiceConfig(scene_tuning=SceneTuningConfig(enabled=False, publish_margin=-1.0))
     service = IKService(world, prior, config)
     yield service
     service.shutdown()
@@ -100,7 +100,7 @@ def test_scene_model_serves_its_scene_version_only(service, robot):
 
 def test_background_tuning_serves_a_scene_that_stays(world, prior):
     """With scene tuning on, a scene that stays gets its model in the background, without being asked."""
-    config = ServiceConfig(scene_tuning=SceneTuningConfig(enabled=True, settle_s=0.2, slice_s=1.0, budget_s=3.0, publish_tolerance=1.0))
+    config = ServiceConfig(scene_tuning=SceneTuningConfig(enabled=True, settle_s=0.2, slice_s=1.0, budget_s=3.0, publish_margin=-1.0))
     service = IKService(world, prior, config)
     try:
         scene_def = load_scene("shelf")
@@ -110,5 +110,21 @@ def test_background_tuning_serves_a_scene_that_stays(world, prior):
         served = service.scene_models.wait_served(False, timeout=60.0)
         assert served is not None and served.scene_version == version
         assert service.solve(scene_def.targets[5], timeout_s=0.5).source.startswith("scene model")
+    finally:
+        service.shutdown()
+
+
+def test_a_model_not_measurably_better_than_the_prior_does_not_serve(world, prior):
+    """The publish rule: a scene model serves only where its validation success beats the prior's by
+    the margin; short of it the requests keep the prior (an equal model only costs an easy scene time)."""
+    config = ServiceConfig(scene_tuning=SceneTuningConfig(enabled=False, publish_margin=1.0))  # no model can beat it
+    service = IKService(world, prior, config)
+    try:
+        scene_def = load_scene("shelf")
+        version = service.apply([AddObject(o) for o in scene_def.obstacles])
+        outcome = tune_scene(service, 2.0).result
+        assert outcome.scene_version == version and outcome.iterations > 0 and not outcome.published, outcome
+        assert service.scene_models.served(False) is None
+        assert service.solve(scene_def.targets[0], timeout_s=0.5).source == "prior"
     finally:
         service.shutdown()

@@ -2,9 +2,11 @@
 scene stays, warm-started across a small change and published to the solver.
 
 Why here: the service knows when the scene changes and what requests ask; the tuner knows neither.
-A model is published only when it makes at least as many of its validation targets' raw samples
-into valid answers as the prior does, so a scene model never serves worse starting points than the
-prior it replaces, within the validation's noise (the solver still draws a share from the prior).
+A model is published only when it makes measurably more of its validation targets' raw samples into
+valid answers than the prior does (by two standard errors of the difference): where the prior already
+does as well (an easy scene), an equal model would only cost time (the shelf: 0.78 -> 0.85 valid over
+120 s of tuning, medians 5.6-5.8 -> 7.7 ms), so requests keep the prior there. The solver still
+draws a share from the prior.
 """
 
 from __future__ import annotations
@@ -35,9 +37,9 @@ class SceneTuningConfig:
     budget_s: float = 120.0  # background tuning per scene version
     settle_s: float = 3.0  # how long a scene must stay unchanged before background tuning starts
     slice_s: float = 2.0  # tuning between two publishes (and two looks at the tune queue)
-    # How much lower than the prior's a model's validation success may be and the model still serve;
+    # How much higher than the prior's a model's validation success must be for the model to serve;
     # None: two standard errors of the difference (the validation set is small, its figures noisy).
-    publish_tolerance: float | None = None
+    publish_margin: float | None = None
     tuner: SceneTuneConfig = SceneTuneConfig()
 
 
@@ -187,7 +189,7 @@ class SceneModels:
             after = success(model)
             if on_progress is not None:
                 on_progress(SceneProgress(run.iterations, after, time.monotonic() - started))
-            if after >= prior_success - self._tolerance(prior_success, after):
+            if after >= prior_success + self._margin(prior_success, after):
                 published = self._serve(SceneModel(model, scene.version, full_pose,
                                                    f"scene model (scene {scene.version}, {run.iterations} iterations, {run.tuned_s:.0f} s)"))
                 if published:  # what the newly served model makes of each region's targets is known for this one only
@@ -197,9 +199,9 @@ class SceneModels:
                     validation.served_success = after
         return SceneTuneOutcome(before, after, iterations, time.monotonic() - started, scene.version, published)
 
-    def _tolerance(self, a: float, b: float) -> float:
-        if self.config.publish_tolerance is not None:
-            return self.config.publish_tolerance
+    def _margin(self, a: float, b: float) -> float:
+        if self.config.publish_margin is not None:
+            return self.config.publish_margin
         n = self.tuner.config.validation_targets * self.tuner.config.validation_samples
         return 2.0 * math.sqrt((a * (1 - a) + b * (1 - b)) / n)
 
