@@ -107,6 +107,10 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
                 "best256_median_rotation_rad": best_rot_err.median().item(),
                 "best256_p90_rotation_rad": best_rot_err.quantile(0.9).item(),
             }
+        # Where a single sample's error comes from: the held-out configuration's first k joints kept, the rest drawn.
+        truth = robot.spec.one_turn(torch.from_numpy(held_out.q))
+        from_joint = [(robot.tip_position(prior.complete(truth, k, targets, generator=gen)) - positions).norm(dim=1).median().item()
+                      for k in range(robot.dof)]
         # Self-collision on the official meshes, by the exact check (FCL on the triangles, SRDF pairs).
         world = CollisionWorld(robot, padding=0.0)
         checked = prior.sample(targets, 10, generator=gen).reshape(-1, robot.dof)
@@ -143,6 +147,7 @@ def measure(checkpoint: str | os.PathLike = DEFAULT_PRIOR, n_targets: int = 1000
         "single_mean_error_m": single_err.mean().item(),
         "best256_median_error_m": best_err.median().item(),
         "best256_p90_error_m": best_err.quantile(0.9).item(),
+        "single_median_error_m_drawn_from_joint": from_joint,
         **rotation_errors,
         **refinement,
         "self_collision_free": self_free,
@@ -221,6 +226,11 @@ def _spread(result: dict) -> str:
     """The p90 and mean figures beside the table's medians."""
     text = (f"best-of-256 p90 tip error {result['best256_p90_error_m'] * 1000:.2f} mm; single-sample mean tip error "
             f"{result['single_mean_error_m'] * 100:.2f} cm.")
+    if "single_median_error_m_drawn_from_joint" in result:
+        profile = ", ".join(f"{e * 100:.2f}" for e in result["single_median_error_m_drawn_from_joint"])
+        text += (f" Single-sample median tip error (cm) with the held-out configuration's first k joints kept and the rest drawn, "
+                 f"k = 0..{len(result['single_median_error_m_drawn_from_joint']) - 1}: {profile} (a joint whose conditional the "
+                 f"net gets wrong shows as a step).")
     if "refine_steps_median" in result:
         text += (f" Refinement (the node's solver, one answer per target in free space, {result['refine_targets']} targets, "
                  f"{result['refine_answered']} answered): a first verified answer after a median of "
@@ -263,11 +273,14 @@ def write_model_card(checkpoint: str | os.PathLike, result: dict, command: str) 
            "columns of the rotation matrix)" if pose else "the target position of `{tip}` (in\n`{base}`)").format(
         tip=payload["robot"]["tip_link"], base=payload["robot"]["base_link"])
     robot = RobotSpec.from_yaml(robot_config_of(checkpoint))
+    architecture = payload["architecture"]
+    frames = (", and the same target in joint *i*'s own frame (placed by joints 1..i-1: the forward kinematics a plain net "
+              "must learn)" if architecture.get("frame_features") else "")
     card = f"""# {robot.name} IK {'pose ' if pose else ''}prior — model card
 
 The autoregressive IK prior of MACE (Krupnik et al., CoRL 2023, appendix B): joint *i* of the {robot.name}
-from a 2-component 1-D Gaussian mixture, truncated to the official limits, whose parameters come from
-a 5 x 200 LeakyReLU net fed {fed} and joints 1..i-1. {sum(v.numel() for v in load_prior(checkpoint).parameters()):,} parameters.
+from a {architecture['components']}-component 1-D Gaussian mixture, truncated to the official limits, whose parameters come from
+a {architecture['layers']} x {architecture['hidden']} LeakyReLU net fed {fed} and joints 1..i-1{frames}. {sum(v.numel() for v in load_prior(checkpoint).parameters()):,} parameters.
 
 ## How it was made
 ```bash

@@ -44,6 +44,8 @@ def _train_prior(args: argparse.Namespace) -> int:
         robot_config=_robot_config(args),
         condition=args.condition,
         init_from=args.init_from,
+        components=args.components,
+        frame_features=args.frame_features,
     )
     train(config, resume=args.resume)
     return 0
@@ -237,6 +239,11 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                     help="start from this checkpoint's weights (same robot, condition and architecture) under a fresh "
                          "schedule: fine-tuning a shipped prior with a low --lr on more data")
+    tr.add_argument("--components", type=int, default=2,
+                    help="Gaussian mixture components per joint (more where a joint's solutions given the ones before it are several)")
+    tr.add_argument("--frame-features", action="store_true",
+                    help="each joint's net also sees the target in that joint's frame, placed by the joints before it "
+                         "(the forward kinematics a plain net must learn; a UR5's priors need it)")
     tr.add_argument("--condition", choices=["position", "pose"], default="position",
                     help="condition on the tip position (the paper's prior) or the full pose")
     tr.set_defaults(func=_train_prior)

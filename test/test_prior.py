@@ -5,7 +5,7 @@ import torch
 
 from mace_ros.errors import CheckpointMismatchError, InvalidInputError
 from mace_ros.prior.checkpoint import load_prior, save_prior
-from mace_ros.prior.model import AutoregressiveGMM
+from mace_ros.prior.model import AutoregressiveGMM, PriorConfig
 from mace_ros.world.robot import RobotSpec
 
 
@@ -175,3 +175,51 @@ def test_a_frozen_model_samples_its_current_weights_after_training(prior):
     assert not torch.equal(before, after)
     assert torch.equal(after, fresh)
     assert not any(p.requires_grad for p in prior.parameters()), "a loaded prior is served frozen"
+
+
+@pytest.mark.parametrize("first", [0, 3, 6, 7])
+def test_complete_keeps_the_prefix_and_draws_the_rest_as_sample_does(robot, first):
+    """`complete(q, first, ...)`: joints before `first` stay as given, the rest are drawn as `sample`
+    draws them (from one seed, the same numbers where the whole configuration is drawn); nothing is
+    drawn past the last joint."""
+    prior = load_prior(robot=robot.spec).set_precision("float32").set_compiled(False)
+    g = torch.Generator().manual_seed(3)
+    q = robot.uniform(32, generator=g)
+    target = robot.tip_position(q)
+    done = prior.complete(q, first, target, generator=torch.Generator().manual_seed(4))
+    assert done.shape == q.shape and torch.equal(done[:, :first], q[:, :first])
+    assert bool(robot.within_limits(done).all())
+    if first == robot.dof:
+        assert torch.equal(done, q)
+    else:
+        assert not torch.equal(done[:, first:], q[:, first:])
+    if first == 0:  # one row, one seed: the same uniforms in the same order
+        one = prior.complete(q[:1], 0, target[:1], generator=torch.Generator().manual_seed(4))
+        torch.testing.assert_close(one, prior.sample(target[0], 1, generator=torch.Generator().manual_seed(4)), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("condition", ["position", "pose"])
+def test_frame_features_walk_the_robots_joint_frames(robot, condition):
+    """A frame-feature prior places joint i's frame from the joints before it: its origin and axis are
+    the robot's own forward kinematics' (random, zero and limit configurations), and the features are
+    the target in that frame (zero where the target is the frame's origin)."""
+    model = AutoregressiveGMM(robot.lower, robot.upper, torch.tensor([0.0, 0.0, 0.5]), torch.tensor([0.4, 0.4, 0.3]),
+                              PriorConfig(condition=condition, frame_features=True), chain=robot.joint_offsets())
+    g = torch.Generator().manual_seed(2)
+    q = torch.cat([robot.uniform(64, generator=g), torch.zeros(1, robot.dof), robot.lower[None], robot.upper[None]])
+    fk = robot.kinematics(q)
+    frame = model._first_frame(len(q))
+    for i in range(robot.dof):
+        torch.testing.assert_close(frame[:, :3, 3], fk.joint_origins[:, i], atol=1e-5, rtol=0)
+        torch.testing.assert_close(frame[:, :3, :3] @ model.joint_axis[i], fk.joint_axes[:, i], atol=1e-5, rtol=0)
+        torch.testing.assert_close(torch.linalg.det(frame[:, :3, :3]), torch.ones(len(q)), atol=1e-5, rtol=0)
+        at_origin = model.condition(frame[:, :3, 3], frame[:, :3, :3])
+        features = model._features(frame, at_origin)
+        torch.testing.assert_close(features[:, :3], torch.zeros(len(q), 3), atol=1e-5, rtol=0)
+        if condition == "pose":  # the frame's own rotation, seen from itself: the identity's first two columns
+            torch.testing.assert_close(features[:, 3:], torch.tensor([1.0, 0, 0, 0, 1, 0]).expand(len(q), 6), atol=1e-5, rtol=0)
+        if i < robot.dof - 1:
+            frame = model._next_frame(frame, i, q[:, i])
+    with pytest.raises(InvalidInputError, match="joint offsets"):
+        AutoregressiveGMM(robot.lower, robot.upper, torch.zeros(3), torch.ones(3), PriorConfig(frame_features=True),
+                          chain=(torch.eye(4).repeat(3, 1, 1), torch.zeros(3, 3)))

@@ -1,7 +1,10 @@
 """The compiled sampling pass against the prior's torch path: each joint's net and mixture choice to float32 rounding (2e-5)
-on random inputs, and whole samples from the same seed, for the position and the pose prior."""
+on random inputs, and whole samples from the same seed, for the position and the pose prior, a
+three-component mixture and nets with frame features (whose frames the kernel walks as the torch path does)."""
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -10,10 +13,22 @@ import torch
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR
 from mace_ros.prior import kernel
 from mace_ros.prior.checkpoint import load_prior
+from mace_ros.prior.model import AutoregressiveGMM
 
 
-@pytest.fixture(scope="module", params=["position", "pose"])
+FRESH = {"three components": ("position", {"components": 3}), "frame features": ("position", {"frame_features": True}),
+         "pose frame features": ("pose", {"frame_features": True})}
+
+
+@pytest.fixture(scope="module", params=["position", "pose", *FRESH])
 def prior(request, robot):
+    if request.param in FRESH:  # `train-prior --components 3` / `--frame-features`'s architectures, their initial weights
+        condition, change = FRESH[request.param]
+        shipped = load_prior(DEFAULT_PRIOR if condition == "position" else DEFAULT_POSE_PRIOR, robot.spec)
+        torch.manual_seed(0)
+        fresh = AutoregressiveGMM(shipped.lower, shipped.upper, shipped.position_mean, shipped.position_std,
+                                  replace(shipped.config, **change), chain=robot.joint_offsets())
+        return fresh.eval().requires_grad_(False).set_precision("float32")
     path = DEFAULT_PRIOR if request.param == "position" else DEFAULT_POSE_PRIOR
     return load_prior(path, robot.spec).set_precision("float32")
 
@@ -27,7 +42,8 @@ def _conditions(prior, robot, n: int, seed: int) -> torch.Tensor:
 def test_each_joint_net_and_component_match_torch(prior):
     rows, d = 96, prior.dof
     g = torch.Generator().manual_seed(0)
-    x = torch.cat([torch.randn(rows, prior.condition_dim, generator=g), torch.rand(rows, d - 1, generator=g) * 2 - 1], dim=1)
+    x = torch.cat([torch.randn(rows, prior.condition_dim, generator=g), torch.rand(rows, d - 1, generator=g) * 2 - 1,
+                   torch.randn(rows, prior.config.feature_dim, generator=g)], dim=1)
     u = torch.rand(rows, generator=g, dtype=torch.float64)
     u[:8] = torch.tensor([0.0, 1.0, 0.5, 1e-12, 1 - 1e-12, 0.25, 0.75, 0.999])  # degenerate draws
     net = kernel.net_arrays(prior)

@@ -72,3 +72,25 @@ def test_init_from_continues_a_checkpoint_under_a_fresh_schedule_and_refuses_a_m
     assert tuned_training["init_from"]["epochs_done"] == source_training["epochs_done"] and tuned_training["init_from"]["data_n"] == 4000
     with pytest.raises(InvalidInputError, match="architecture"):
         cli([*common, "--out", str(tmp_path / "pose.pt"), "--epochs", "1", "--condition", "pose", "--init-from", str(source)])
+    with pytest.raises(InvalidInputError, match="architecture"):
+        cli([*common, "--out", str(tmp_path / "k3.pt"), "--epochs", "1", "--components", "3", "--init-from", str(source)])
+    with pytest.raises(InvalidInputError, match="components"):
+        cli([*common, "--out", str(tmp_path / "k0.pt"), "--epochs", "1", "--components", "0"])
+
+
+def test_frame_feature_prior_trains_and_carries_its_chain(tmp_path, robot):
+    """`train-prior --frame-features`: the checkpoint records the architecture and the arm's joint
+    frames, loads without the robot's help and learns (its NLL below an untrained twin's)."""
+    data, out = tmp_path / "d.npz", tmp_path / "ff.pt"
+    assert cli(["gen-data", "--n", "3000", "--seed", "1", "--workers", "1", "--out", str(data)]) == 0
+    assert cli(["train-prior", "--data", str(data), "--out", str(out), "--batch-size", "128", "--lr", "3e-3", "--threads", "1",
+                "--epochs", "2", "--frame-features"]) == 0
+    prior = load_prior(out)
+    assert prior.config.frame_features and read_checkpoint(out)["architecture"]["frame_features"]
+    offsets, axes = robot.joint_offsets()
+    torch.testing.assert_close(prior.joint_offset, offsets)
+    torch.testing.assert_close(prior.joint_axis, axes)
+    d = Dataset.load(data)
+    q, tip = torch.from_numpy(d.q[:256]), torch.from_numpy(d.tip[:256])
+    untrained = type(prior)(robot.lower, robot.upper, prior.position_mean, prior.position_std, prior.config, chain=(offsets, axes))
+    assert prior.log_prob(q, tip).mean() > untrained.log_prob(q, tip).mean() + 1.0

@@ -15,7 +15,7 @@ from __future__ import annotations
 import ctypes
 import glob
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numba
 import numpy as np
@@ -57,6 +57,10 @@ class NetArrays:
     min_std: np.float32
     slope: np.float32
     condition_dim: int
+    feature_dim: int  # frame features per net (0: none)
+    joint_offset: np.ndarray  # (dof, 4, 4) float64, for frame features (else empty)
+    joint_axis: np.ndarray  # (dof, 3) float64
+    feature_scale: float
 
 
 def _f32(t: torch.Tensor | np.ndarray) -> np.ndarray:
@@ -73,23 +77,77 @@ def net_arrays(model) -> NetArrays:
         _f32(w_out), _f32(_f32(b_out)[:, 0]), _f32(model.centre), _f32(model.half_range),
         model.lower.detach().cpu().double().numpy(), model.upper.detach().cpu().double().numpy(),
         config.components, np.float32(config.mean_range), np.float32(config.min_std), np.float32(config.leaky_slope),
-        config.condition_dim)
+        config.condition_dim, config.feature_dim,
+        model.joint_offset.detach().cpu().double().numpy() if config.frame_features else np.zeros((0, 4, 4)),
+        model.joint_axis.detach().cpu().double().numpy() if config.frame_features else np.zeros((0, 3)),
+        model.feature_scale if config.frame_features else 1.0)
 
 
-def sample_rows(net: NetArrays, x: np.ndarray, uniforms: np.ndarray) -> np.ndarray:
-    """(R, dof) float32 samples; `x` (R, condition + dof - 1) float32 holds the normalised conditions
-    (its joint columns are overwritten), `uniforms` (dof, R, 2) float64 the draws, per joint.
+def sample_rows(net: NetArrays, x: np.ndarray, uniforms: np.ndarray, targets: np.ndarray | None = None) -> np.ndarray:
+    """(R, dof) float32 samples; `x` (R, condition + dof - 1 + features) float32 holds the normalised
+    conditions (its joint and feature columns are overwritten), `uniforms` (dof, R, 2) float64 the
+    draws, per joint; `targets` (R, condition) the raw conditions, for a model with frame features.
 
     Per joint, the compiled net and mixture pick each row's component; the inverse-CDF draw is
     SciPy's, vectorised over the rows (the kernel cannot call it and still be cached on disk)."""
     dof = net.w_in.shape[0]
     q = np.empty((x.shape[0], dof), dtype=np.float32)
+    features = net.condition_dim + dof - 1
+    frames = np.repeat(net.joint_offset[:1], x.shape[0], axis=0) if net.feature_dim else None
+    raw = targets.astype(np.float64) if frames is not None else None
     for i in range(dof):
+        if frames is not None:
+            _write_features(x, frames, raw, features, net.feature_scale, net.feature_dim > 3)
         out = _net(x, i, net.w_in, net.b_in, net.w_hidden, net.b_hidden, net.w_out, net.b_out, net.slope)
         q[:, i] = draw_joint(net, out, uniforms[i], i)
         if i < dof - 1:
             x[:, net.condition_dim + i] = (q[:, i] - net.centre[i]) / net.half[i]
+            if frames is not None:
+                _advance_frames(frames, net.joint_axis[i], q[:, i].astype(np.float64), net.joint_offset[i + 1])
     return q
+
+
+@numba.njit(cache=True, nogil=True)
+def _write_features(x, frames, targets, column, scale, pose):
+    """Each row's target in its frame (`AutoregressiveGMM._features`) into x's feature columns."""
+    for r in range(x.shape[0]):
+        for a in range(3):
+            d = 0.0
+            for b in range(3):
+                d += frames[r, b, a] * (targets[r, b] - frames[r, b, 3])
+            x[r, column + a] = d / scale
+        if pose:
+            for col in range(2):
+                for a in range(3):
+                    d = 0.0
+                    for b in range(3):
+                        d += frames[r, b, a] * targets[r, 3 + 3 * col + b]
+                    x[r, column + 3 + 3 * col + a] = d
+
+
+@numba.njit(cache=True, nogil=True)
+def _advance_frames(frames, axis, angles, offset):
+    """frames (R, 4, 4) <- frames . rotation(axis, angle) . offset, row by row (Rodrigues)."""
+    kx, ky, kz = axis[0], axis[1], axis[2]
+    turn = np.eye(4)
+    turned = np.empty((4, 4))
+    for r in range(frames.shape[0]):
+        s, c = np.sin(angles[r]), np.cos(angles[r])
+        v = 1.0 - c
+        turn[0, 0], turn[0, 1], turn[0, 2] = c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s
+        turn[1, 0], turn[1, 1], turn[1, 2] = ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s
+        turn[2, 0], turn[2, 1], turn[2, 2] = kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v
+        frame = frames[r]
+        _product4(frame, turn, turned)
+        _product4(turned, offset, frame)
+
+
+@numba.njit(cache=True, nogil=True)
+def _product4(a, b, out):
+    """out = a . b for 4 x 4 transforms, out not a or b (a BLAS call costs more than the sums)."""
+    for i in range(4):
+        for j in range(4):
+            out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j] + a[i, 3] * b[3, j]
 
 
 def draw_joint(net: NetArrays, out: np.ndarray, uniforms: np.ndarray, i: int) -> np.ndarray:
@@ -158,8 +216,11 @@ def _compile() -> None:
     f32 = np.float32
     net = NetArrays(np.zeros((2, 3, 4), f32), np.zeros((2, 4), f32), np.zeros((1, 2, 4, 4), f32), np.zeros((1, 2, 4), f32),
                     np.zeros((2, 4, 6), f32), np.zeros((2, 6), f32), np.zeros(2, f32), np.ones(2, f32), -np.ones(2), np.ones(2),
-                    2, f32(0.9), f32(0.01), f32(0.01), 2)
+                    2, f32(0.9), f32(0.01), f32(0.01), 2, 0, np.zeros((0, 4, 4)), np.zeros((0, 3)), 1.0)
     sample_rows(net, np.zeros((1, 3), f32), np.full((2, 1, 2), 0.5))
+    featured = replace(net, w_in=np.zeros((2, 6, 4), f32), condition_dim=2, feature_dim=3, joint_offset=np.stack([np.eye(4)] * 2),
+                       joint_axis=np.array([[0.0, 0.0, 1.0]] * 2))
+    sample_rows(featured, np.zeros((1, 6), f32), np.full((2, 1, 2), 0.5), np.zeros((1, 3), f32))
 
 
 _compile()

@@ -24,6 +24,7 @@ from torch.nn import functional as F
 
 from mace_ros.errors import InvalidInputError
 from mace_ros.prior import kernel
+from mace_ros.world.robot import axis_rotations, rotation_generators
 from mace_ros.world.rotation import six_d
 
 LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -44,10 +45,21 @@ class PriorConfig:
     mean_range: float = 1.1  # mixture means live within 1.1 x the joint half-range around its centre
     leaky_slope: float = 0.01
     condition: Literal["position", "pose"] = "position"  # what the prior is conditioned on
+    # Each joint's net also sees the target in that joint's frame (before its own rotation), placed by
+    # the joints drawn before it: the forward kinematics a plain net must learn from the raw angles.
+    # A UR5's wrist_2 given the four joints before it has one solution; plain nets drew it with either
+    # sign, 50/50 (its single-sample median tip error 7.5 cm; 0.3 cm with these features).
+    frame_features: bool = False
 
     @property
     def condition_dim(self) -> int:
         return CONDITION_DIMS[self.condition]
+
+    @property
+    def feature_dim(self) -> int:
+        """Inputs of each net beyond the condition and the joints: the target's position (and, for a pose
+        prior, its rotation's first two columns) in the joint's frame."""
+        return 0 if not self.frame_features else CONDITION_DIMS[self.condition]
 
     def to_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -78,7 +90,10 @@ class AutoregressiveGMM(nn.Module):
         position_mean: torch.Tensor,
         position_std: torch.Tensor,
         config: PriorConfig = PriorConfig(),
+        chain: tuple[torch.Tensor, torch.Tensor] | None = None,
     ):
+        """`chain`: the arm's joint offsets and axes (`RobotModel.joint_offsets`), needed by frame
+        features (a loaded checkpoint brings its own)."""
         super().__init__()
         d, h, k = config.dof, config.hidden, config.components
         if lower.shape != (d,) or upper.shape != (d,):
@@ -87,15 +102,22 @@ class AutoregressiveGMM(nn.Module):
             raise InvalidInputError(f"condition must be one of {sorted(CONDITION_DIMS)}, got {config.condition!r}")
         self.config = config
         c = config.condition_dim
-        in_dim = c + d - 1
+        in_dim = c + d - 1 + config.feature_dim
         self.register_buffer("lower", lower.float().clone())
         self.register_buffer("upper", upper.float().clone())
         self.register_buffer("position_mean", position_mean.float().clone())
         self.register_buffer("position_std", position_std.float().clone())
-        # Net i sees the condition and joints 1..i-1 only.
+        if config.frame_features:
+            offsets, axes = chain if chain is not None else (torch.eye(4).repeat(d, 1, 1), torch.zeros(d, 3))
+            if offsets.shape != (d, 4, 4) or axes.shape != (d, 3):
+                raise InvalidInputError(f"frame features need {d} joint offsets (4 x 4) and axes, got {tuple(offsets.shape)}, {tuple(axes.shape)}")
+            self.register_buffer("joint_offset", offsets.float().clone())
+            self.register_buffer("joint_axis", axes.float().clone())
+        # Net i sees the condition, joints 1..i-1 and its own frame features only.
         mask = torch.zeros(d, in_dim, 1)
         for i in range(d):
             mask[i, : c + i] = 1
+            mask[i, c + d - 1 :] = 1
         self.register_buffer("input_mask", mask)
         self.w_in = nn.Parameter(self._init(d, in_dim, h))
         self.b_in = nn.Parameter(torch.zeros(d, 1, h))
@@ -193,6 +215,43 @@ class AutoregressiveGMM(nn.Module):
         joints = (q[:, : self.dof - 1] - self.centre[: self.dof - 1]) / self.half_range[: self.dof - 1]
         return torch.cat([self._normalise_condition(target), joints], dim=1)
 
+    # ---- frame features ----------------------------------------------------------------------
+    @property
+    def feature_scale(self) -> float:
+        return float(self.position_std.mean())
+
+    def _first_frame(self, rows: int) -> torch.Tensor:
+        """(rows, 4, 4) joint 1's frame in the base frame."""
+        return self.joint_offset[0].expand(rows, 4, 4)
+
+    def _next_frame(self, frame: torch.Tensor, i: int, qi: torch.Tensor) -> torch.Tensor:
+        """Joint i+1's frame from joint i's and joint i's angles (rows,): Rodrigues about its axis, as the
+        robot's own forward kinematics turns it."""
+        turn = axis_rotations(rotation_generators(self.joint_axis[i]), qi.float())
+        return frame @ turn @ self.joint_offset[i + 1]
+
+    def _features(self, frame: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """(rows, feature_dim): the target (raw condition vectors (rows, c)) in these frames."""
+        rotation_t = frame[:, :3, :3].transpose(1, 2)
+        position = (rotation_t @ (target[:, :3] - frame[:, :3, 3]).unsqueeze(-1)).squeeze(-1) / self.feature_scale
+        if self.config.condition == "position":
+            return position
+        columns = rotation_t @ target[:, 3:].reshape(-1, 2, 3).transpose(1, 2)  # the rotation's first two columns
+        return torch.cat([position, columns[:, :, 0], columns[:, :, 1]], dim=1)
+
+    def _inputs(self, target: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Every net's input for configurations q (B, dof) of targets (B, c): (dof, B, in)."""
+        x = self._normalise(target, q).unsqueeze(0).expand(self.dof, -1, -1)
+        if not self.config.frame_features:
+            return x
+        with torch.no_grad():  # of the data alone: training's backward need not walk the frames
+            frame, features = self._first_frame(len(q)), []
+            for i in range(self.dof):
+                features.append(self._features(frame, target))
+                if i < self.dof - 1:
+                    frame = self._next_frame(frame, i, q[:, i])
+        return torch.cat([x, torch.stack(features)], dim=2)
+
     def _mixture(self, out: torch.Tensor, joint: slice) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Raw net outputs (J, B, 3K) → log-weights, means, stds (each (J, B, K)) in radians."""
         k = self.config.components
@@ -258,8 +317,7 @@ class AutoregressiveGMM(nn.Module):
         if q.ndim != 2 or q.shape[1] != self.dof:
             raise InvalidInputError(f"configurations must have shape (B, {self.dof}), got {tuple(q.shape)}")
         target = self.check_targets(target).expand(q.shape[0], self.condition_dim)
-        x = self._normalise(target, q).unsqueeze(0).expand(self.dof, -1, -1)
-        out = self._hidden(x, slice(None))
+        out = self._hidden(self._inputs(target, q), slice(None))
         return self._joint_log_prob(out, q.T, slice(None)).sum(dim=0)
 
     def _joint_log_prob(self, out: torch.Tensor, qj: torch.Tensor, joint: slice) -> torch.Tensor:
@@ -281,17 +339,23 @@ class AutoregressiveGMM(nn.Module):
         t, c, device, dtype = target.shape[0], self.condition_dim, self.lower.device, self.compute_dtype
         compiled = self._compiled_pass()
         whole_pass_compiled = compiled and (dtype is torch.float32 or t * n < FLOAT32_PASS_BELOW)
-        x = torch.zeros(t * n, c + self.dof - 1, device=device, dtype=torch.float32 if whole_pass_compiled else dtype)
+        x = torch.zeros(t * n, c + self.dof - 1 + self.config.feature_dim, device=device,
+                        dtype=torch.float32 if whole_pass_compiled else dtype)
         x[:, :c] = self._normalise_condition(target).repeat_interleave(n, dim=0)
+        rows_target = target.repeat_interleave(n, dim=0) if self.config.frame_features else None
         if whole_pass_compiled:
             uniforms = torch.stack([torch.rand(t * n, 2, generator=generator, dtype=torch.float64) for _ in range(self.dof)])
-            q = torch.from_numpy(kernel.sample_rows(self._net_arrays(), x.numpy(), uniforms.numpy())).view(t, n, self.dof)
+            q = torch.from_numpy(kernel.sample_rows(self._net_arrays(), x.numpy(), uniforms.numpy(),
+                                                    None if rows_target is None else rows_target.numpy())).view(t, n, self.dof)
             return q[0] if single else q
         layers = self._weights(dtype)  # cast once, not once per matmul as autocast would
         net = self._net_arrays() if compiled else None  # its cache key reads every parameter: once a pass, not a joint
         q = torch.empty(t * n, self.dof, device=device)
         activation, slope = F.leaky_relu_, self.config.leaky_slope
+        frame = self._first_frame(t * n) if rows_target is not None else None
         for i in range(self.dof):
+            if frame is not None:
+                x[:, c + self.dof - 1 :] = self._features(frame, rows_target)
             # One joint's net as plain 2-D matmuls: for the few hundred rows a request draws they take
             # a fifth less time than the batched form training uses.
             h = x
@@ -306,8 +370,21 @@ class AutoregressiveGMM(nn.Module):
                 q[:, i] = self._sample_joint(h.float().unsqueeze(0), i, generator)
             if i < self.dof - 1:
                 x[:, c + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
+                if frame is not None:
+                    frame = self._next_frame(frame, i, q[:, i])
         q = q.view(t, n, self.dof)
         return q[0] if single else q
+
+    @torch.no_grad()
+    def complete(self, q: torch.Tensor, first: int, target: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """q (B, dof) with joints `first`.. drawn anew given joints ..first-1 and the target (B, c): one
+        sample of each row's remaining conditionals, on the torch path. Which joint's conditional is
+        wrong shows where a prior's single-sample error comes from (`bench prior`)."""
+        target = self.check_targets(target).expand(len(q), self.condition_dim)
+        q = torch.as_tensor(q, dtype=torch.float32, device=self.lower.device).clone()
+        for i in range(first, self.dof):  # net i's input reads joints before i only: those already final
+            q[:, i] = self._sample_joint(self._hidden(self._inputs(target, q)[i : i + 1], slice(i, i + 1)), i, generator)
+        return q
 
     def _compiled_pass(self) -> bool:
         """The compiled pass serves sampling on the CPU of a frozen model (one being tuned changes its

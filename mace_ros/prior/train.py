@@ -16,7 +16,7 @@ from mace_ros.prior.checkpoint import check_robot, load_prior, read_checkpoint, 
 from mace_ros.paths import portable
 from mace_ros.prior.dataset import Dataset
 from mace_ros.prior.model import AutoregressiveGMM, PriorConfig
-from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotSpec
+from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel, RobotSpec
 
 
 @dataclass
@@ -34,6 +34,8 @@ class TrainConfig:
     robot_config: str = str(DEFAULT_ROBOT_CONFIG)
     condition: str = "position"  # "position" (the paper's prior) or "pose" (position + 6-D rotation)
     init_from: str | None = None  # a checkpoint whose weights start this run, under a fresh schedule
+    components: int = PriorConfig.components  # mixture components per joint: more where a joint's solutions are several points
+    frame_features: bool = False  # each joint's net also sees the target in its frame (`PriorConfig.frame_features`)
 
 
 @torch.no_grad()
@@ -61,6 +63,8 @@ def _lineage(model: AutoregressiveGMM) -> dict:
 
 
 def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
+    if config.components < 1:
+        raise InvalidInputError(f"--components must be at least 1, got {config.components}")
     if config.threads:
         torch.set_num_threads(config.threads)
     device = torch.device(config.device)
@@ -75,8 +79,11 @@ def train(config: TrainConfig, resume: bool = False) -> AutoregressiveGMM:
     q_all, tip_all = spec.one_turn(torch.from_numpy(data.q)), torch.from_numpy(data.tip)
     tip_train = tip_all[order[n_val:]]
     torch.manual_seed(config.seed)  # the initial weights too: a run is the same whatever ran before it
+    architecture = PriorConfig(dof=spec.dof, condition=config.condition, components=config.components,
+                               frame_features=config.frame_features)
     model = AutoregressiveGMM(
-        torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0), tip_train.std(0), PriorConfig(dof=spec.dof, condition=config.condition)
+        torch.tensor(spec.lower), torch.tensor(spec.upper), tip_train.mean(0), tip_train.std(0), architecture,
+        chain=RobotModel(spec).joint_offsets() if config.frame_features else None,
     ).to(device)
     initial = _initial_weights(config, spec, model.config)
     if initial is not None:

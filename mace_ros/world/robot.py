@@ -261,7 +261,7 @@ class RobotModel:
             if frame.joint.joint_type == "revolute":
                 axis = frame.joint.axis.to(self.device, self.dtype)
                 frames.append((offset, axis, joint))
-                self._generators.append(_rotation_generators(axis))
+                self._generators.append(rotation_generators(axis))
                 joint += 1
             elif frame.joint.joint_type == "fixed":
                 frames.append((offset, None, -1))
@@ -362,10 +362,23 @@ class RobotModel:
             if axis is not None:
                 axis = axis.to(q.dtype)
                 joints.append((transform[:, :3, 3], transform[:, :3, :3] @ axis))
-                transform = transform @ _rotation(self._generators[j], q[:, j])
+                transform = transform @ axis_rotations(self._generators[j], q[:, j])
             if links is not None:
                 links[link] = transform
         return transform, joints
+
+    def joint_offsets(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each joint's fixed transform from the frame after the joint before it (the base, for the
+        first) to its own frame (dof, 4, 4), and its unit axis there (dof, 3): the chain as a prior's
+        frame features walk it, one drawn joint at a time."""
+        offsets, axes, fixed = [], [], torch.eye(4, dtype=torch.float64)
+        for offset, axis, _ in self._frames:
+            fixed = fixed @ offset.detach().cpu().double()
+            if axis is not None:
+                offsets.append(fixed)
+                axes.append(axis.detach().cpu().double() / axis.norm())
+                fixed = torch.eye(4, dtype=torch.float64)
+        return torch.stack(offsets).float(), torch.stack(axes).float()
 
     def _compiled_frames(self, q: torch.Tensor) -> torch.Tensor | None:
         """(B, F, 4, 4) every frame's pose by the compiled loop, in q's dtype; None where the torch
@@ -420,7 +433,7 @@ class RobotModel:
         return tip, torch.stack(columns, dim=2)
 
 
-def _rotation_generators(axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def rotation_generators(axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(K, K^2) as 4x4 blocks for a unit axis: the constant parts of Rodrigues' formula."""
     x, y, z = axis.tolist()
     k = torch.zeros(4, 4, dtype=axis.dtype, device=axis.device)
@@ -428,7 +441,7 @@ def _rotation_generators(axis: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
     return k, k @ k
 
 
-def _rotation(generators: tuple[torch.Tensor, torch.Tensor], angle: torch.Tensor) -> torch.Tensor:
+def axis_rotations(generators: tuple[torch.Tensor, torch.Tensor], angle: torch.Tensor) -> torch.Tensor:
     """Batched homogeneous rotations: R = I + sin(a) K + (1 - cos(a)) K^2."""
     k, k2 = (g.to(angle.dtype) for g in generators)
     eye = torch.eye(4, dtype=angle.dtype, device=angle.device)
