@@ -36,8 +36,12 @@ SAMPLES = 16
 
 
 def _evaluate(client: IKClient, scene, oracle: Oracle) -> dict:
-    """compute_ik success and median round trip of valid answers; sample_ik(16)'s distinct valid answers per goal."""
+    """compute_ik success and median round trip of valid answers; sample_ik(16)'s distinct valid answers
+    per goal; and one answer each from the prior, the served model and the prior again, called in turn on
+    every goal (`sample_ik(1)`, use_tuned false / true / false): the scene model beside the prior in the
+    same seconds, so that the machine's drift between stages does not read as the model's cost."""
     valid, times, distinct, served = 0, [], [], 0
+    paired = {"prior": [], "tuned": [], "prior_again": []}  # per arm, per goal: the valid answer's round trip, or None
     for goal in scene.targets.tolist():
         start = time.perf_counter()
         answer = client.compute_ik(goal, timeout=TIMEOUT_S)
@@ -49,9 +53,20 @@ def _evaluate(client: IKClient, scene, oracle: Oracle) -> dict:
         served += "scene model" in many.error_code.message
         good = [q for q in (arm_config(js) for js in many.solutions) if bool(oracle.valid(q, goal))]
         distinct.append(count_distinct(good))
+        for arm, use_tuned in (("prior", False), ("tuned", True), ("prior_again", False)):
+            start = time.perf_counter()
+            one = client.sample_ik(goal, num_solutions=1, timeout=TIMEOUT_S, use_tuned=use_tuned)
+            elapsed = time.perf_counter() - start
+            ok = one.error_code.val == 1 and any(bool(oracle.valid(arm_config(js), goal)) for js in one.solutions)
+            paired[arm].append(elapsed * 1e3 if ok else None)
     n = len(scene.targets)
     return {"success": valid / n, "median_ms": statistics.median(times) if times else float("nan"),
-            "distinct": float(np.mean(distinct)), "scene_model_share": served / n}
+            "distinct": float(np.mean(distinct)), "scene_model_share": served / n,
+            "paired": paired}
+
+
+def _summary(stage: dict) -> dict:
+    return {**{k: v for k, v in stage.items() if k != "paired"}, "beside": paired_figures(stage["paired"])}
 
 
 def _peer(world: CollisionWorld, scene, oracle: Oracle) -> float:
@@ -74,9 +89,8 @@ def _scene_row(client: IKClient, world: CollisionWorld, name: str) -> dict:
     for goal in scene.targets[:5].tolist():  # warm-up: the node's cost model learns this machine
         client.compute_ik(goal, timeout=TIMEOUT_S)
     row = {"scene": name, "goals": len(scene.targets), "peer_success": _peer(world, scene, oracle),
-           "stages": [{"tuned_s": 0.0, **_evaluate(client, scene, oracle)}],
-           "prior_again": _evaluate(client, scene, oracle)}  # the same measure twice: how far it moves untuned
-    print(f"{name}: prior {row['stages'][0]}, peer DLS {row['peer_success']:.0%}", flush=True)
+           "stages": [{"tuned_s": 0.0, **_evaluate(client, scene, oracle)}]}
+    print(f"{name}: prior {_summary(row['stages'][0])}, peer DLS {row['peer_success']:.0%}", flush=True)
     tuned = 0.0
     for total in STAGES_S:
         accepted, _, result = client.tune_scene(low, high, time_budget=total - tuned, timeout=total + 300)
@@ -85,7 +99,7 @@ def _scene_row(client: IKClient, world: CollisionWorld, name: str) -> dict:
         stage = {"tuned_s": total, "iterations": result.iterations, "validation_before": result.success_before,
                  "validation_after": result.success_after, "message": result.error_code.message, **_evaluate(client, scene, oracle)}
         row["stages"].append(stage)
-        print(f"{name}: after {total:.0f} s {stage}", flush=True)
+        print(f"{name}: after {total:.0f} s {_summary(stage)}", flush=True)
     return row
 
 
@@ -115,18 +129,21 @@ def tables(results: dict) -> str:
         f"Peer: random-restart DLS in process with the node's exact check, {TIMEOUT_S} s a goal.",
         "",
         "| scene | tuned s | iterations | compute_ik success | median ms | sample_ik(16) distinct valid | sample_ik answers from the scene model | "
-        "validation raw valid (before -> after) | peer DLS |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "validation raw valid (before -> after) | one answer beside it: prior / scene model / prior, success and median ms | peer DLS |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results["rows"]:
         for s in r["stages"]:
             validation = f"{s['validation_before']:.2f} -> {s['validation_after']:.2f}" if "validation_after" in s else "-"
+            beside = " / ".join(f"{ok:.0%} {ms:.1f}" for ok, ms in paired_figures(s["paired"]).values())
             lines.append(f"| {r['scene']} | {s['tuned_s']:.0f} | {s.get('iterations', '-')} | {s['success']:.0%} | {s['median_ms']:.1f} | "
-                         f"{s['distinct']:.1f} | {s['scene_model_share']:.0%} | {validation} | {r['peer_success']:.0%} |")
+                         f"{s['distinct']:.1f} | {s['scene_model_share']:.0%} | {validation} | {beside} | {r['peer_success']:.0%} |")
     lines += ["", "## Against the targets", "",
               f"Hard (the prior solves < {HARD_BELOW:.0%} within {TIMEOUT_S} s): after 30 s, >= 30 points more and >= the peer + 20;"
-              " after 120 s, >= 90 %. Otherwise: at every stage, success no lower and median no higher than the prior's, beyond"
-              " the difference between two runs of the prior before tuning.", ""]
+              " after 120 s, >= 90 %. Otherwise: at every stage, success no lower and median no higher than the prior's, judged on"
+              " the one-answer calls made beside each other on every goal (`sample_ik(1)` with use_tuned false, true, false, in"
+              " turn), so that the machine's drift between stages cancels: lower or higher only where a 95 % bootstrap interval"
+              " over the goals lies wholly beyond zero.", ""]
     lines += [f"- {r['scene']}: {verdict(r)}" for r in results["rows"]]
     lines.append("")
     return "\n".join(lines)
@@ -145,13 +162,49 @@ def verdict(row: dict) -> str:
         if 120 in at:
             checks.append(f"120 s: {at[120]['success']:.0%} ({'met' if at[120]['success'] >= 0.90 else 'missed'})")
         return f"hard (prior {prior['success']:.0%}); " + "; ".join(checks)
-    # "No lower", "no higher": beyond the difference between the prior's two runs (the measure's own spread).
-    again = row["prior_again"]
-    success_spread, median_spread = abs(again["success"] - prior["success"]), abs(again["median_ms"] - prior["median_ms"])
-    worse = [f"{round(s['tuned_s'])} s" for s in tuned if s["success"] < prior["success"] - success_spread]
-    slower = [f"{round(s['tuned_s'])} s ({s['median_ms']:.1f} ms)" for s in tuned if s["median_ms"] > prior["median_ms"] + median_spread]
-    parts = [f"not hard (prior {prior['success']:.0%}, {prior['median_ms']:.1f} ms; again {again['success']:.0%}, "
-             f"{again['median_ms']:.1f} ms)",
+    # "No lower", "no higher": the served model against the prior called beside it on the same goals, beyond
+    # what resampling the goals gives (a 95 % bootstrap interval of the difference).
+    worse, slower = [], []
+    for s in tuned:
+        success, median = _paired_difference(s["paired"])
+        label = f"{round(s['tuned_s'])} s"
+        if success[1] < 0:
+            worse.append(f"{label} ({success[2] * 100:+.0f} points)")
+        if median[0] > 0:
+            slower.append(f"{label} ({median[2]:+.1f} ms)")
+    parts = [f"not hard (prior {prior['success']:.0%}, {prior['median_ms']:.1f} ms)",
              f"success lower at {', '.join(worse)}" if worse else "success no lower",
              f"median higher at {', '.join(slower)}" if slower else "median no higher"]
     return "; ".join(parts) + (" (met)" if not worse and not slower else " (missed)")
+
+
+def paired_figures(paired: dict) -> dict:
+    """Each arm's success share and median valid round trip (ms)."""
+    figures = {}
+    for arm, times in paired.items():
+        ok = [t for t in times if t is not None]
+        figures[arm] = (len(ok) / len(times), statistics.median(ok) if ok else float("nan"))
+    return figures
+
+
+def _paired_difference(paired: dict, resamples: int = 2000) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The scene model's success and median minus the prior's (its two calls pooled), over goals resampled
+    with replacement: (2.5 %, 97.5 %, measured) for each."""
+    tuned = np.array([np.nan if t is None else t for t in paired["tuned"]])
+    prior = np.array([[np.nan if t is None else t for t in paired[arm]] for arm in ("prior", "prior_again")]).T
+
+    def difference(goals: np.ndarray) -> tuple[float, float]:
+        t, p = tuned[goals], prior[goals].ravel()
+        success = np.mean(~np.isnan(t)) - np.mean(~np.isnan(p))
+        if np.isnan(t).all() or np.isnan(p).all():
+            return success, np.nan
+        return success, float(np.nanmedian(t) - np.nanmedian(p))
+
+    g = np.random.default_rng(0)
+    n = len(tuned)
+    draws = np.array([difference(g.integers(0, n, n)) for _ in range(resamples)])
+    measured = difference(np.arange(n))
+    success_ci = tuple(np.quantile(draws[:, 0], [0.025, 0.975]))
+    median_ci = tuple(np.nanquantile(draws[:, 1], [0.025, 0.975]))
+    return ((float(success_ci[0]), float(success_ci[1]), float(measured[0])),
+            (float(median_ci[0]), float(median_ci[1]), float(measured[1])))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from bench import scene_tune_bench
@@ -25,18 +26,29 @@ def test_the_scene_tune_bench_reports_prior_and_tuned_stages(tmp_path, monkeypat
     assert "## Against the targets" in (tmp_path / "scene_tune.md").read_text() and "- shelf: " in (tmp_path / "scene_tune.md").read_text()
 
 
-def stage(tuned_s: float, success: float, median_ms: float) -> dict:
-    return {"tuned_s": tuned_s, "success": success, "median_ms": median_ms}
+def stage(tuned_s: float, success: float, median_ms: float, paired: dict | None = None) -> dict:
+    return {"tuned_s": tuned_s, "success": success, "median_ms": median_ms, "paired": paired}
+
+
+def beside(prior: list, tuned: list) -> dict:
+    """One stage's one-answer calls: the prior twice around the scene model, per goal (None: no valid answer)."""
+    return {"prior": prior, "tuned": tuned, "prior_again": prior[::-1]}
 
 
 def test_the_verdict_applies_the_hard_scene_targets_or_the_no_worse_rule():
     """A scene the prior solves < 60 % of is judged by the gain at 30 s (and over the peer) and the
-    level at 120 s; another by no loss and no slowdown beyond the prior's own run-to-run spread."""
+    level at 120 s; another by no loss and no slowdown of the scene model against the prior called
+    beside it on the same goals, beyond a bootstrap interval over the goals."""
     hard = {"peer_success": 0.2, "stages": [stage(0, 0.4, 20), stage(30, 0.75, 20), stage(120, 0.92, 20)]}
     assert scene_tune_bench.verdict(hard).count("(met)") == 2
     hard["stages"][1] = stage(30, 0.6, 20)
     assert "30 s: +20 points, +40 over the peer (missed)" in scene_tune_bench.verdict(hard)
-    easy = {"peer_success": 1.0, "prior_again": stage(0, 0.97, 11.0), "stages": [stage(0, 1.0, 10.0), stage(10, 0.97, 10.9)]}
-    assert scene_tune_bench.verdict(easy).endswith("(met)")  # within the prior's own spread
-    easy["stages"].append(stage(30, 0.9, 12.5))
-    assert "success lower at 30 s" in scene_tune_bench.verdict(easy) and "median higher at 30 s" in scene_tune_bench.verdict(easy)
+    g = np.random.default_rng(1)
+    prior = list(g.lognormal(np.log(6.0), 0.3, 30))
+    same = list(g.lognormal(np.log(6.0), 0.3, 30))  # another draw from the prior's own distribution
+    easy = {"peer_success": 1.0, "stages": [stage(0, 1.0, 6.0, beside(prior, prior)), stage(10, 1.0, 6.0, beside(prior, same))]}
+    assert scene_tune_bench.verdict(easy).endswith("(met)")  # within what resampling the goals gives
+    slower_and_failing = [None if i % 4 == 0 else t * 1.5 for i, t in enumerate(same)]
+    easy["stages"].append(stage(30, 0.75, 9.0, beside(prior, slower_and_failing)))
+    verdict = scene_tune_bench.verdict(easy)
+    assert "success lower at 30 s" in verdict and "median higher at 30 s" in verdict and "10 s" not in verdict, verdict
