@@ -5,6 +5,8 @@ large one from the prior."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -86,6 +88,11 @@ def test_scene_model_serves_its_scene_version_only(service, robot):
     answer = service.solve(goal, timeout_s=0.5)
     assert answer.ok and answer.source.startswith(f"scene model (scene {version},"), answer.source
     assert service.scene_models.starts_from(False) == "prior"  # the first scene's run
+    assert outcome.serving
+    service.scene_models.config = replace(service.scene_models.config, publish_margin=1.0)  # no run can beat the prior now
+    again = tune_scene(service, 1.0).result
+    assert not again.published and again.serving, again  # this run's model does not serve; the first one still does
+    assert service.solve(goal, timeout_s=0.5).source.startswith(f"scene model (scene {version},")
 
     first = scene_def.obstacles[0]
     moved = service.apply([MoveObject(first.id, Pose((first.pose.position[0], first.pose.position[1], first.pose.position[2] + 0.001),
@@ -123,7 +130,7 @@ def test_a_model_not_measurably_better_than_the_prior_does_not_serve(world, prio
         scene_def = load_scene("shelf")
         version = service.apply([AddObject(o) for o in scene_def.obstacles])
         outcome = tune_scene(service, 2.0).result
-        assert outcome.scene_version == version and outcome.iterations > 0 and not outcome.published, outcome
+        assert outcome.scene_version == version and outcome.iterations > 0 and not outcome.published and not outcome.serving, outcome
         assert service.scene_models.served(False) is None
         assert service.solve(scene_def.targets[0], timeout_s=0.5).source == "prior"
     finally:

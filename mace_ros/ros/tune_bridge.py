@@ -242,9 +242,14 @@ class TuneBridge:
             goal_handle.abort()
             result.error_code = error_code(MoveItErrorCodes.FAILURE, why)
             return result
-        served = ("the scene model serves this scene's requests" if outcome.published else
-                  "the scene model does not serve: it validated no better than the prior (by two standard errors), "
-                  "or the scene changed")
+        if outcome.published:
+            served = "the scene model serves this scene's requests"
+        elif outcome.serving:
+            served = ("this run's model does not serve (it validated no better than the prior by two standard errors); "
+                      "an earlier run's scene model still serves this scene's requests")
+        else:
+            served = ("the scene model does not serve: it validated no better than the prior (by two standard errors), "
+                      "or the scene changed")
         result.error_code = error_code(MoveItErrorCodes.SUCCESS, f"{outcome.iterations} iterations in {outcome.elapsed_s:.1f} s: "
                                        f"valid raw samples {outcome.success_before:.2f} -> {outcome.success_after:.2f}; {served}")
         goal_handle.succeed()

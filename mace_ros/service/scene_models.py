@@ -52,7 +52,8 @@ class SceneTuneOutcome:
     iterations: int
     elapsed_s: float
     scene_version: int
-    published: bool
+    published: bool  # this call's model serves
+    serving: bool  # a scene model (this call's or an earlier one's) serves the scene version when it ends
 
 
 @dataclass
@@ -152,7 +153,7 @@ class SceneModels:
         region = region or region_around(scene)
         near = NEAR_OBSTACLES if default else None
         if region is None:  # no obstacles: nothing in the scene to learn
-            return SceneTuneOutcome(0.0, 0.0, 0, 0.0, scene.version, False)
+            return SceneTuneOutcome(0.0, 0.0, 0, 0.0, scene.version, False, False)
         cfg = self.tuner.config
         run = self._run(full_pose, scene)
         check = self._verify(scene)
@@ -197,7 +198,9 @@ class SceneModels:
                         if other_key[1] == full_pose:
                             other.served_success = None
                     validation.served_success = after
-        return SceneTuneOutcome(before, after, iterations, time.monotonic() - started, scene.version, published)
+        serving = self._served.get(full_pose)
+        return SceneTuneOutcome(before, after, iterations, time.monotonic() - started, scene.version, published,
+                                serving is not None and serving.scene_version == scene.version)
 
     def _margin(self, a: float, b: float) -> float:
         if self.config.publish_margin is not None:
