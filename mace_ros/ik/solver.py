@@ -543,7 +543,7 @@ class BatchSolver:
 
     def _final_reserve(self, job: _Job, rows: int) -> float:
         """The time kept at the end of a request for its last probe and exact checks."""
-        return self.costs.final_reserve(max(rows, 1), min(job.checks_wanted, CHECK_CHUNK))
+        return float(self._final_reserves([(job, rows)])[0])
 
     def _final_reserves(self, jobs: Sequence[tuple[_Job, int]]) -> np.ndarray:
         """`_final_reserve` of many (request, rows) at once."""
