@@ -92,19 +92,37 @@ def sample_rows(net: NetArrays, x: np.ndarray, uniforms: np.ndarray, targets: np
     SciPy's, vectorised over the rows (the kernel cannot call it and still be cached on disk)."""
     dof = net.w_in.shape[0]
     q = np.empty((x.shape[0], dof), dtype=np.float32)
-    features = net.condition_dim + dof - 1
-    frames = np.repeat(net.joint_offset[:1], x.shape[0], axis=0) if net.feature_dim else None
-    raw = targets.astype(np.float64) if frames is not None else None
+    walk = FrameWalk(net, targets) if net.feature_dim else None
     for i in range(dof):
-        if frames is not None:
-            _write_features(x, frames, raw, features, net.feature_scale, net.feature_dim > 3)
+        if walk is not None:
+            walk.write(x, net.condition_dim + dof - 1)
         out = _net(x, i, net.w_in, net.b_in, net.w_hidden, net.b_hidden, net.w_out, net.b_out, net.slope)
         q[:, i] = draw_joint(net, out, uniforms[i], i)
         if i < dof - 1:
             x[:, net.condition_dim + i] = (q[:, i] - net.centre[i]) / net.half[i]
-            if frames is not None:
-                _advance_frames(frames, net.joint_axis[i], q[:, i].astype(np.float64), net.joint_offset[i + 1])
+            if walk is not None:
+                walk.advance(i, q[:, i])
     return q
+
+
+class FrameWalk:
+    """Each row's joint frame, walked one drawn joint at a time, and the target in it: the frame
+    features of a pass, compiled. The bfloat16 pass, whose matmuls are torch's, walks its frames here
+    too: in torch they are some fifteen small operations a joint (64 rows of a UR5's pass: 3.6 ms
+    against 2.4 ms in float32 whole)."""
+
+    def __init__(self, net: NetArrays, targets: np.ndarray):
+        self.net = net
+        self.frames = np.repeat(net.joint_offset[:1], targets.shape[0], axis=0)
+        self.targets = targets.astype(np.float64)
+
+    def write(self, x: np.ndarray, column: int) -> None:
+        """The target in each row's current frame into x[:, column:] (float32)."""
+        _write_features(x, self.frames, self.targets, column, self.net.feature_scale, self.net.feature_dim > 3)
+
+    def advance(self, i: int, angles: np.ndarray) -> None:
+        """From joint i's frames to joint i+1's, by the rows' drawn angles of joint i."""
+        _advance_frames(self.frames, self.net.joint_axis[i], angles.astype(np.float64), self.net.joint_offset[i + 1])
 
 
 @numba.njit(cache=True, nogil=True)

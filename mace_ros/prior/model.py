@@ -352,9 +352,14 @@ class AutoregressiveGMM(nn.Module):
         net = self._net_arrays() if compiled else None  # its cache key reads every parameter: once a pass, not a joint
         q = torch.empty(t * n, self.dof, device=device)
         activation, slope = F.leaky_relu_, self.config.leaky_slope
-        frame = self._first_frame(t * n) if rows_target is not None else None
+        walk = kernel.FrameWalk(net, rows_target.numpy()) if rows_target is not None and net is not None else None
+        frame = self._first_frame(t * n) if rows_target is not None and walk is None else None
+        features = torch.empty(t * n, self.config.feature_dim) if walk is not None else None
         for i in range(self.dof):
-            if frame is not None:
+            if walk is not None:
+                walk.write(features.numpy(), 0)
+                x[:, c + self.dof - 1 :] = features
+            elif frame is not None:
                 x[:, c + self.dof - 1 :] = self._features(frame, rows_target)
             # One joint's net as plain 2-D matmuls: for the few hundred rows a request draws they take
             # a fifth less time than the batched form training uses.
@@ -370,7 +375,9 @@ class AutoregressiveGMM(nn.Module):
                 q[:, i] = self._sample_joint(h.float().unsqueeze(0), i, generator)
             if i < self.dof - 1:
                 x[:, c + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
-                if frame is not None:
+                if walk is not None:
+                    walk.advance(i, q[:, i].numpy())
+                elif frame is not None:
                     frame = self._next_frame(frame, i, q[:, i])
         q = q.view(t, n, self.dof)
         return q[0] if single else q
