@@ -542,8 +542,9 @@ class BatchSolver:
         return min((job.deadline for job, _ in self._jobs if job.result is None), default=now) - now
 
     def _final_reserve(self, job: _Job, rows: int) -> float:
-        """The time kept at the end of a request for its last probe and exact checks."""
-        return float(self._final_reserves([(job, rows)])[0])
+        """The time kept at the end of a request for its last probe and exact checks (scalar: it runs per
+        request in the admission and pick loops, where `_final_reserves`' arrays cost 9 against 1.5 µs)."""
+        return self.costs.final_reserve(max(rows, 1), min(job.checks_wanted, CHECK_CHUNK))
 
     def _final_reserves(self, jobs: Sequence[tuple[_Job, int]]) -> np.ndarray:
         """`_final_reserve` of many (request, rows) at once."""
