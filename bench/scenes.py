@@ -1,10 +1,12 @@
 """Benchmark scenes as data: obstacles, target regions, and goals certified independently.
 
 A scene file (`bench/scenes/<name>.yaml`) holds obstacles (SolidPrimitive semantics), one or more target
-regions and its goals. Goals are drawn uniformly in the regions and kept only when the independent
-certifier (`bench.certify`, Pinocchio + Coal, no code shared with the pipeline) finds a
-witness for them; the file records how many were drawn, so the share that is solvable at all is
-known. `mace-ros scene-targets` (re)writes them.
+regions and its goals, each with a witness found by an independent certifier (`bench.certify`,
+Pinocchio + Coal, no code shared with the pipeline). Goals are drawn uniformly in the regions and kept
+only when random restarts certify them, and the file records how many were drawn, so the share that is
+solvable at all is known; or, in a scene too tight for restarts (`certification: {method: walk}`), they
+are the tips of collision-free configurations a random walk led into the regions. `mace-ros
+scene-targets` (re)writes them.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 import torch
 import yaml
 
-from bench.certify import CertifyConfig, certify
+from bench.certify import CertifyConfig, WalkConfig, certify, walk_into_region
 from bench.oracle import ROBOTS, Oracle
 from mace_ros.errors import InvalidInputError
 from mace_ros.paths import config_path
@@ -46,6 +48,7 @@ class Scene:
     drawn: int | None = None  # goals drawn to find these targets (None: not recorded)
     path: Path | None = None
     robot: str = "panda"  # the arm the goals are certified for (a key of `oracle.ROBOTS`)
+    certified_by: str = "restarts"  # "restarts": goals drawn, then certified; "walk": witnesses first
 
     def oracle(self) -> Oracle:
         """The independent judge of this scene's answers: its arm among its obstacles."""
@@ -104,6 +107,7 @@ def load_scene(name_or_path: str | os.PathLike) -> Scene:
         targets=torch.tensor([t["position"] for t in found], dtype=torch.float32).reshape(-1, 3),
         witnesses=torch.tensor([t["witness"] for t in found], dtype=torch.float32).reshape(len(found), -1) if found else torch.empty(0, 7),
         drawn=(raw.get("certification") or {}).get("drawn"),
+        certified_by=(raw.get("certification") or {}).get("method", "restarts"),
         path=path,
         robot=raw.get("robot", "panda"),
     )
@@ -137,15 +141,51 @@ def certify_goals(scene: Scene, n: int, seed: int = 0, max_draws: int = 200, con
     return np.array(goals).reshape(-1, 3), np.array(witnesses).reshape(len(goals), -1), drawn
 
 
-def write_targets(path: Path, goals: np.ndarray, witnesses: np.ndarray, drawn: int, seed: int, config: CertifyConfig) -> None:
-    """Rewrite the scene file's `certification` and `targets`, keeping everything before them as written."""
+def walk_goals(scene: Scene, n: int, seed: int = 0, walks: int = 6, config: WalkConfig = WalkConfig(),
+               log=print) -> tuple[np.ndarray, np.ndarray]:
+    """`n` goals, witnesses first: independent walks into region `i mod #regions` in turn, each giving
+    its share of goals from configurations picked at random among where it ended: (goals, witnesses)."""
+    oracle = scene.oracle()
+    rng = np.random.default_rng(seed)
+    per_walk = int(np.ceil(n / walks))
+    goals: list[np.ndarray] = []
+    witnesses: list[np.ndarray] = []
+    started, stalled = time.perf_counter(), 0
+    while len(goals) < n:
+        low, high = scene.regions[(len(goals) // per_walk) % len(scene.regions)]
+        ends = walk_into_region(oracle, low, high, rng, config)
+        if ends is None:
+            stalled += 1
+            log(f"  {scene.name}: a walk stalled short of {low}..{high} ({stalled} so far)")
+            if stalled > walks:
+                raise RuntimeError(f"{scene.name}: the walks do not reach the region {low}..{high}")
+            continue
+        for witness in ends[rng.permutation(len(ends))[:per_walk]]:
+            witness = np.round(witness, 9)
+            goal = np.round(oracle.fk(witness), 6)  # rounded as written; the witness must still pass for it
+            if oracle.valid_one(witness, goal, tol=1e-4) and len(goals) < n:
+                goals.append(goal)
+                witnesses.append(witness)
+        log(f"  {scene.name}: {len(goals)}/{n} goals after a walk, {time.perf_counter() - started:.0f} s")
+    return np.array(goals).reshape(-1, 3), np.array(witnesses).reshape(len(goals), -1)
+
+
+def restart_record(drawn: int, certified: int, seed: int, config: CertifyConfig) -> str:
+    return (f"certification: {{drawn: {drawn}, certified: {certified}, seed: {seed}, max_restarts: {config.max_restarts}, "
+            f"budget_s: {config.budget_s}}}  # `mace-ros scene-targets`: random-restart DLS (Pinocchio), oracle-checked")
+
+
+def walk_record(certified: int, seed: int, walks: int, config: WalkConfig) -> str:
+    return (f"certification: {{method: walk, certified: {certified}, seed: {seed}, walks: {walks}, population: {config.population}}}"
+            f"  # `mace-ros scene-targets --walk`: tips of collision-free configurations walked into the region (Pinocchio + Coal)")
+
+
+def write_targets(path: Path, goals: np.ndarray, witnesses: np.ndarray, record: str) -> None:
+    """Rewrite the scene file's `certification` (`record`: one of the `*_record` lines) and `targets`,
+    keeping everything before them as written."""
     text = path.read_text()
     head = text.split("\ncertification:")[0].split("\ntargets:")[0].rstrip() + "\n"
-    lines = [
-        f"certification: {{drawn: {drawn}, certified: {len(goals)}, seed: {seed}, max_restarts: {config.max_restarts}, "
-        f"budget_s: {config.budget_s}}}  # `mace-ros scene-targets`: random-restart DLS (Pinocchio), oracle-checked",
-        "targets:  # witness = a configuration the oracle accepts for this goal",
-    ]
+    lines = [record, "targets:  # witness = a configuration the oracle accepts for this goal"]
     for t, w in zip(goals.tolist(), witnesses.tolist()):
         lines.append(f"  - position: [{', '.join(f'{v:.6f}' for v in t)}]")
         lines.append(f"    witness: [{', '.join(f'{v:.9f}' for v in w)}]")

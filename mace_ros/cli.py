@@ -64,16 +64,21 @@ def _checkout_benchmarks() -> None:
 
 def _scene_targets(args: argparse.Namespace) -> int:
     _checkout_benchmarks()
-    from bench.certify import CertifyConfig
-    from bench.scenes import SCENE_NAMES, certify_goals, load_scene, write_targets
+    from bench.certify import CertifyConfig, WalkConfig
+    from bench.scenes import SCENE_NAMES, certify_goals, load_scene, restart_record, walk_goals, walk_record, write_targets
 
     if args.pose:
         return _pose_targets(args)
     config = CertifyConfig(max_restarts=args.restarts, budget_s=args.budget)
     for name in args.scenes or SCENE_NAMES:
         scene = load_scene(name)
+        if args.walk or scene.certified_by == "walk":
+            goals, witnesses = walk_goals(scene, args.n, seed=args.seed, walks=args.walks)
+            write_targets(scene.path, goals, witnesses, walk_record(len(goals), args.seed, args.walks, WalkConfig()))
+            print(f"{name}: {len(goals)} goals from {args.walks} walks into its regions, written to {scene.path}")
+            continue
         goals, witnesses, drawn = certify_goals(scene, args.n, seed=args.seed, max_draws=args.max_draws, config=config)
-        write_targets(scene.path, goals, witnesses, drawn, args.seed, config)
+        write_targets(scene.path, goals, witnesses, restart_record(drawn, len(goals), args.seed, config))
         print(f"{name}: {len(goals)} of {drawn} drawn goals certified, written to {scene.path}")
     return 0
 
@@ -256,6 +261,10 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--max-draws", type=int, default=200, help="stop drawing goals after this many")
     sc.add_argument("--restarts", type=int, default=3000, help="certifier restarts per goal at most")
     sc.add_argument("--budget", type=float, default=4.0, help="certifier seconds per goal at most")
+    sc.add_argument("--walk", action="store_true",
+                    help="witnesses first: goals are the tips of collision-free configurations random walks led into "
+                         "the regions (for scenes too tight for random restarts; a scene certified so keeps the method)")
+    sc.add_argument("--walks", type=int, default=6, help="with --walk: independent walks to spread the goals over")
     sc.add_argument("--pose", action="store_true",
                     help="full-pose goals instead (default scenes: free table shelf shelf3 side_box): uniform random "
                          "configurations the oracle finds collision-free with the tip in the scene's region; writes "

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from bench.certify import CertifyConfig, certify
+from bench.certify import CertifyConfig, WalkConfig, certify, region_distance, walk_into_region
 from bench.oracle import Oracle
-from bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene, region_contains
+from bench.scenes import HARD_SCENES, SCENE_NAMES, load_scene, region_contains, walk_goals
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.shapes import Obstacle, Pose, Primitive
 
@@ -104,3 +104,49 @@ def test_the_second_arms_witnesses_are_valid_for_its_oracle(name):
     oracle = scene.oracle()
     assert oracle.robot.tip_frame == "tool0" and len(oracle.lower) == 6
     assert all(oracle.valid_one(w, g, tol=1e-4) for w, g in zip(scene.witnesses.double().numpy(), scene.targets.double().numpy()))
+
+
+SMALL_WALK = WalkConfig(population=40, mix_steps=10, stall_levels=4)
+
+
+def test_the_walk_ends_at_valid_configurations_inside_the_region():
+    """Witnesses first, in a scene with an obstacle over the region's approach: every configuration it
+    returns is oracle-valid for its own tip, and the tips lie in the box."""
+    lid = Obstacle("lid", Pose((0.5, 0.0, 0.62)), (Primitive("box", (0.3, 0.4, 0.02)),))
+    oracle = Oracle([lid])
+    low, high = np.array([0.45, -0.1, 0.45]), np.array([0.55, 0.1, 0.55])
+    ends = walk_into_region(oracle, low, high, np.random.default_rng(1), SMALL_WALK)
+    assert ends is not None and ends.shape == (40, 7)
+    tips = oracle.fk(ends)
+    assert np.all(region_distance(tips, low, high) == 0.0)
+    assert all(oracle.valid_one(q, tip, tol=1e-9) for q, tip in zip(ends, tips))
+    assert len(np.unique(np.round(ends, 2), axis=0)) > 10  # spread, not one configuration copied
+
+
+def test_the_walk_gives_up_on_a_region_out_of_reach():
+    oracle = Oracle()
+    assert walk_into_region(oracle, [1.5, -0.1, 0.4], [1.6, 0.1, 0.5], np.random.default_rng(0), SMALL_WALK) is None
+
+
+@pytest.mark.parametrize("distance_to", [np.zeros(3), np.array([1.0, 2.0, 3.0]), np.array([-4.0, 0.5, 0.5])])
+def test_region_distance_is_zero_inside_and_the_euclidean_gap_outside(distance_to):
+    low, high = np.zeros(3), np.ones(3)
+    inside = np.random.default_rng(0).uniform(low, high, size=(50, 3))
+    assert np.all(region_distance(inside, low, high) == 0.0)
+    clamped = np.clip(distance_to, low, high)
+    assert region_distance(distance_to, low, high) == pytest.approx(np.linalg.norm(distance_to - clamped))
+
+
+def test_walk_certified_goals_are_their_witnesses_tips():
+    """The long tunnel's goals (witnesses first: random restarts certify none) are valid by the oracle and
+    lie in its region; a fresh small run of the same method gives goals that are too."""
+    scene = load_scene("long_tunnel")
+    assert scene.certified_by == "walk" and len(scene.targets) >= 30
+    oracle = scene.oracle()
+    goals, witnesses = scene.targets.double().numpy(), scene.witnesses.double().numpy()
+    assert all(oracle.valid_one(w, g, tol=1e-4) for w, g in zip(witnesses, goals))
+    assert region_contains(scene, goals).all()
+    shallow = load_scene("tunnel")
+    fresh, fresh_witnesses = walk_goals(shallow, 4, seed=2, walks=2, config=SMALL_WALK, log=lambda *_: None)
+    assert fresh.shape == (4, 3) and region_contains(shallow, fresh).all()
+    assert all(shallow.oracle().valid_one(w, g, tol=1e-4) for w, g in zip(fresh_witnesses, fresh))
