@@ -138,7 +138,7 @@ def certify_goals(scene: Scene, n: int, seed: int = 0, max_draws: int = 200, con
             witnesses.append(witness)
         log(f"  {scene.name}: goal {drawn} {goal.tolist()} {'certified' if witness is not None else 'not certified'} "
             f"after {found.restarts} restarts, {found.seconds:.2f} s ({len(goals)} certified, {time.perf_counter() - started:.0f} s)")
-    return np.array(goals).reshape(-1, 3), np.array(witnesses).reshape(len(goals), -1), drawn
+    return np.array(goals).reshape(-1, 3), np.array(witnesses).reshape(len(goals), len(oracle.lower)), drawn
 
 
 def walk_goals(scene: Scene, n: int, seed: int = 0, walks: int = 6, config: WalkConfig = WalkConfig(),
@@ -167,7 +167,7 @@ def walk_goals(scene: Scene, n: int, seed: int = 0, walks: int = 6, config: Walk
                 goals.append(goal)
                 witnesses.append(witness)
         log(f"  {scene.name}: {len(goals)}/{n} goals after a walk, {time.perf_counter() - started:.0f} s")
-    return np.array(goals).reshape(-1, 3), np.array(witnesses).reshape(len(goals), -1)
+    return np.array(goals).reshape(-1, 3), np.array(witnesses).reshape(len(goals), len(oracle.lower))
 
 
 def restart_record(drawn: int, certified: int, seed: int, config: CertifyConfig) -> str:

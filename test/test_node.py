@@ -23,6 +23,7 @@ from shape_msgs.msg import SolidPrimitive
 
 from bench.oracle import ARM_JOINTS, Oracle
 from mace_ros.mace.scene_tuner import SceneTuneConfig
+from mace_ros.service.scene_models import serving_margin
 from bench.scenes import load_scene
 from mace_ros.paths import executable
 from bench.server import ServerProcess, running_server
@@ -552,10 +553,10 @@ def test_tune_scene_action_serves_the_scene_model(client):
     answer = client.sample_ik(target, num_solutions=4, timeout=0.5, use_tuned=True)
     assert answer.error_code.val == MoveItErrorCodes.SUCCESS, answer.error_code.message
     assert ("from the scene model (scene" in answer.error_code.message) == serves, (answer.error_code.message, result.error_code.message)
-    if not serves:  # not better than the prior by two standard errors of the validation's difference
-        validation = SceneTuneConfig()
+    if not serves and "on the validation targets" in result.error_code.message:  # not better than the prior by two
+        validation = SceneTuneConfig()  # standard errors of the validation's difference
         a, b, n = result.success_before, result.success_after, validation.validation_targets * validation.validation_samples
-        assert b < a + 2 * math.sqrt((a * (1 - a) + b * (1 - b)) / n), (a, b)
+        assert b < a + serving_margin(a, b, n), (a, b)
     for js in answer.solutions:
         check_valid(js.name, js.position, target, scene.obstacles)
     plain = client.sample_ik(target, num_solutions=1, timeout=0.5, use_tuned=False)

@@ -18,7 +18,7 @@ from mace_ros.ik.solver import SolveOptions
 from mace_ros.mace.scene_tuner import Region, SceneTuneConfig, SceneTuner, mixed_targets
 from mace_ros.service.ik_service import IKService, ServiceConfig
 from mace_ros.service.tune_queue import JobState, SceneTuneGoal, TuneJob
-from mace_ros.service.scene_models import SceneTuningConfig
+from mace_ros.service.scene_models import SceneTuningConfig, serving_margin
 from mace_ros.world.collision import AddObject, MoveObject
 from mace_ros.world.shapes import Pose, box
 
@@ -135,3 +135,54 @@ def test_a_model_not_measurably_better_than_the_prior_does_not_serve(world, prio
         assert service.solve(scene_def.targets[0], timeout_s=0.5).source == "prior"
     finally:
         service.shutdown()
+
+
+@pytest.mark.parametrize("n", [16, 192, 1536])
+def test_the_serving_margin_needs_evidence_even_where_both_shares_are_zero(n):
+    """Two standard errors, smoothed: zero against zero never clears it, a gain of many samples does, and a
+    larger validation sees a smaller gain."""
+    assert 0 < serving_margin(0.0, 0.0, n) < serving_margin(0.0, 0.0, n // 2)
+    assert not 0.0 >= 0.0 + serving_margin(0.0, 0.0, n)
+    assert serving_margin(1.0, 1.0, n) == pytest.approx(serving_margin(0.0, 0.0, n))  # symmetric
+    assert 0.5 >= 0.0 + serving_margin(0.0, 0.5, n)
+    plain = 2 * (0.3 * 0.7 * 2 / n) ** 0.5
+    assert serving_margin(0.3, 0.3, n) == pytest.approx(plain, rel=0.1)
+
+
+def test_each_iteration_counts_its_fresh_draws_before_training_on_them(robot, world, prior):
+    """Half of every iteration's samples from the model, half from the prior, for the same fresh targets:
+    all of them counted, before the step on those targets."""
+    scene_def = load_scene("long_tunnel")
+    scene_def.install(world)
+    scene = world.scene
+    config = SceneTuneConfig()
+    tuner = SceneTuner(robot, SolveOptions().refine_options(), config)
+    run = tuner.start(prior, prior, scene, full_pose=False)
+    checker = world.exact_checker()
+    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, False, [], 0.0)
+    tuner.tune(run, float("inf"), draw, lambda q: world.verify(q, True, scene, checker), stop=lambda: run.iterations >= 6)
+    rows = 6 * config.targets_per_iteration * (config.samples_per_target // 2)
+    assert run.fresh.own_rows == run.fresh.prior_rows == rows
+    assert 0 <= run.fresh.own_valid <= rows and 0 <= run.fresh.prior_valid <= rows
+    mark = run.fresh
+    tuner.tune(run, float("inf"), draw, lambda q: world.verify(q, True, scene, checker), stop=lambda: run.iterations >= 7)
+    assert run.fresh.since(mark).own_rows == rows // 6
+
+
+def test_where_the_validation_is_too_sparse_the_fresh_draws_decide(world, prior):
+    """In the long tunnel the prior's validation samples almost never refine into valid answers, so the
+    validation cannot show a gain; the serving decision compares the tuning's fresh draws there, by the
+    same margin (a margin no model can clear keeps the prior)."""
+    scene_def = load_scene("long_tunnel")
+    for margin, may_serve in ((None, True), (1.0, False)):
+        service = IKService(world, prior, ServiceConfig(scene_tuning=SceneTuningConfig(enabled=False, publish_margin=margin)))
+        try:
+            service.apply([AddObject(o) for o in scene_def.obstacles])
+            outcome = tune_scene(service, 2.0, Region(*scene_def.regions[0])).result
+            rows = SceneTuneConfig().validation_targets * SceneTuneConfig().validation_samples
+            assert outcome.success_before * rows < SceneTuneConfig().rare_successes
+            assert outcome.judged_on == "fresh draws" and outcome.iterations > 0, outcome
+            assert may_serve or not outcome.published
+            assert (service.scene_models.served(False) is not None) == outcome.published
+        finally:
+            service.shutdown()

@@ -115,6 +115,10 @@ class SceneTuneConfig:
     recent_share: float = 0.5  # of each iteration's targets, from recent requests (when there are any)
     validation_targets: int = 24
     validation_samples: int = 8
+    # Where fewer of the prior's validation samples than this refine into valid answers, the validation
+    # set cannot show a gain (the long tunnel: 0 of 192 for the prior, and 0-3 of 1,536 for a model that
+    # raised compute_ik's success by 30 points); a model is judged there on its tuning's fresh draws instead.
+    rare_successes: int = 10
     chunk: int = 64  # rows refined between two pauses
     # What the elite holds: "answers", the valid configurations the samples refined into (the model learns
     # to start on them), or "samples", the raw samples that refined into them (the paper's elite).
@@ -138,6 +142,34 @@ class SceneProgress:
     elapsed_s: float
 
 
+@dataclass(frozen=True)
+class FreshDraws:
+    """How many of the samples each iteration draws (half from the model, half from the prior, for the same
+    fresh targets) refined into valid answers, counted before the model trained on those targets: a paired,
+    held-out comparison of model and prior, thousands of samples deep where a validation set holds hundreds."""
+
+    own_valid: int = 0
+    own_rows: int = 0
+    prior_valid: int = 0
+    prior_rows: int = 0
+
+    def __add__(self, other: FreshDraws) -> FreshDraws:
+        return FreshDraws(self.own_valid + other.own_valid, self.own_rows + other.own_rows,
+                          self.prior_valid + other.prior_valid, self.prior_rows + other.prior_rows)
+
+    def since(self, earlier: FreshDraws) -> FreshDraws:
+        return FreshDraws(self.own_valid - earlier.own_valid, self.own_rows - earlier.own_rows,
+                          self.prior_valid - earlier.prior_valid, self.prior_rows - earlier.prior_rows)
+
+    @property
+    def own_share(self) -> float:
+        return self.own_valid / max(1, self.own_rows)
+
+    @property
+    def prior_share(self) -> float:
+        return self.prior_valid / max(1, self.prior_rows)
+
+
 @dataclass
 class SceneTuneRun:
     """A model being tuned for one scene version, and how far it got (continued across calls)."""
@@ -152,6 +184,7 @@ class SceneTuneRun:
     tuned_s: float = 0.0
     history: list[SceneProgress] = field(default_factory=list)
     start_label: str = "prior"  # what the run started from
+    fresh: FreshDraws = FreshDraws()  # over the whole run; `since` a mark gives a slice's
 
 
 Verify = Callable[[torch.Tensor], np.ndarray]  # (B, dof) -> (B,) bool, exact and collision-free in the run's scene
@@ -198,6 +231,9 @@ class SceneTuner:
             elite = answers if cfg.elite == "answers" else flat
             if stop():
                 break
+            judged = valid.reshape(len(targets), k)
+            run.fresh = run.fresh + FreshDraws(int(judged[:, :half].sum()), half * len(targets),
+                                               int(judged[:, half:].sum()), (k - half) * len(targets))
             if valid.any():
                 owner = torch.arange(len(targets)).repeat_interleave(k)[valid]
                 weight = 1.0 / torch.bincount(owner, minlength=len(targets)).float()[owner]
@@ -222,9 +258,10 @@ class SceneTuner:
         return copy.deepcopy(run.model).eval().requires_grad_(False)
 
     def raw_success(self, model: AutoregressiveGMM, targets: Targets, scene: Scene, verify: Verify, pause: Pause = lambda: None,
-                    generator: torch.Generator | None = None) -> float:
-        """The share of `model`'s raw samples (`validation_samples` per target) that refine into valid answers."""
-        k = self.config.validation_samples
+                    generator: torch.Generator | None = None, samples: int | None = None) -> float:
+        """The share of `model`'s raw samples (`samples` per target, default `validation_samples`) that
+        refine into valid answers."""
+        k = samples or self.config.validation_samples
         with torch.no_grad():
             samples = model.sample(model.condition(targets.positions, targets.rotations), k, generator=generator)
         return float(self._valid(samples.reshape(-1, self.robot.dof), targets, k, scene, verify, pause)[0].float().mean())

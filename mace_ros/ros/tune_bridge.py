@@ -242,13 +242,15 @@ class TuneBridge:
             goal_handle.abort()
             result.error_code = error_code(MoveItErrorCodes.FAILURE, why)
             return result
+        judged = ("on the validation targets" if outcome.judged_on == "validation" else
+                  "on its fresh tuning draws beside the prior's, the validation targets being too rarely solved")
         if outcome.published:
-            served = "the scene model serves this scene's requests"
+            served = f"the scene model serves this scene's requests (it beat the prior {judged})"
         elif outcome.serving:
-            served = ("this run's model does not serve (it validated no better than the prior by two standard errors); "
+            served = (f"this run's model does not serve (it did not beat the prior by two standard errors {judged}); "
                       "an earlier run's scene model still serves this scene's requests")
         else:
-            served = ("the scene model does not serve: it validated no better than the prior (by two standard errors), "
+            served = (f"the scene model does not serve: it did not beat the prior by two standard errors {judged}, "
                       "or the scene changed")
         result.error_code = error_code(MoveItErrorCodes.SUCCESS, f"{outcome.iterations} iterations in {outcome.elapsed_s:.1f} s: "
                                        f"valid raw samples {outcome.success_before:.2f} -> {outcome.success_after:.2f}; {served}")

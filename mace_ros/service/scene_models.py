@@ -3,7 +3,9 @@ scene stays, warm-started across a small change and published to the solver.
 
 Why here: the service knows when the scene changes and what requests ask; the tuner knows neither.
 A model is published only when it makes measurably more of its validation targets' raw samples into
-valid answers than the prior does (by two standard errors of the difference): where the prior already
+valid answers than the prior does (by two standard errors of the difference, `serving_margin`); where the
+prior's validation samples almost never do (a hard scene), on the tuning's own fresh draws, which hold
+thousands of samples of each (`FreshDraws`). Where the prior already
 does as well (an easy scene), an equal model would only cost time (the shelf: 0.78 -> 0.85 valid over
 120 s of tuning, medians 5.6-5.8 -> 7.7 ms), so requests keep the prior there. The solver still
 draws a share from the prior.
@@ -22,8 +24,8 @@ import torch
 
 from mace_ros.ik.refine import RefineOptions
 from mace_ros.ik.solver import SceneModel
-from mace_ros.mace.scene_tuner import (NEAR_OBSTACLES, Region, SceneProgress, SceneTuneConfig, SceneTuner, SceneTuneRun,
-                                       Targets, mixed_targets, region_around, region_targets)
+from mace_ros.mace.scene_tuner import (NEAR_OBSTACLES, FreshDraws, Region, SceneProgress, SceneTuneConfig, SceneTuner,
+                                       SceneTuneRun, Targets, mixed_targets, region_around, region_targets)
 from mace_ros.prior.model import AutoregressiveGMM
 from mace_ros.world.collision import CollisionWorld, Scene
 from mace_ros.world.exact import ExactChecker
@@ -38,7 +40,7 @@ class SceneTuningConfig:
     settle_s: float = 3.0  # how long a scene must stay unchanged before background tuning starts
     slice_s: float = 2.0  # tuning between two publishes (and two looks at the tune queue)
     # How much higher than the prior's a model's validation success must be for the model to serve;
-    # None: two standard errors of the difference (the validation set is small, its figures noisy).
+    # None: `serving_margin`, two standard errors of the difference (the validation set is small, its figures noisy).
     publish_margin: float | None = None
     tuner: SceneTuneConfig = SceneTuneConfig()
 
@@ -54,6 +56,18 @@ class SceneTuneOutcome:
     scene_version: int
     published: bool  # this call's model serves
     serving: bool  # a scene model (this call's or an earlier one's) serves the scene version when it ends
+    judged_on: str = "validation"  # what the serving decision compared: "validation", or "fresh draws" where that is too sparse
+
+
+def serving_margin(a: float, b: float, n: int) -> float:
+    """Two standard errors of the difference of two shares of `n` samples each, with one success and one
+    failure added to each (Agresti-Caffo): where both shares are 0 (or 1) the plain estimate is 0, and a
+    model would serve on no evidence."""
+    spread = 0.0
+    for share in (a, b):
+        p = (share * n + 1) / (n + 2)
+        spread += p * (1 - p) / (n + 2)
+    return 2.0 * math.sqrt(spread)
 
 
 @dataclass
@@ -177,12 +191,15 @@ class SceneModels:
         before = prior_success if served is None else validation.served_success
         draw = mixed_targets(self.robot, scene, region, near, full_pose, list(self._recent) if default else [],
                              cfg.recent_share if default else 0.0)
+        rows = cfg.validation_targets * cfg.validation_samples
+        judged_on = "validation" if prior_success * rows >= cfg.rare_successes else "fresh draws"
         started, iterations, after, published = time.monotonic(), 0, before, False
         changed = lambda: stop() or self.world.version != scene.version  # noqa: E731 (read between iterations)
         for part in range(max(1, slices)):
             left = seconds - (time.monotonic() - started)
             if left <= 0 or changed():
                 break
+            mark = run.fresh
             iterations += self.tuner.tune(run, left / (max(1, slices) - part), draw, check, pause, stop=changed)
             if changed():
                 break
@@ -190,7 +207,7 @@ class SceneModels:
             after = success(model)
             if on_progress is not None:
                 on_progress(SceneProgress(run.iterations, after, time.monotonic() - started))
-            if after >= prior_success + self._margin(prior_success, after):
+            if self._clears(prior_success, after, rows) if judged_on == "validation" else self._fresh_clears(run.fresh.since(mark)):
                 published = self._serve(SceneModel(model, scene.version, full_pose,
                                                    f"scene model (scene {scene.version}, {run.iterations} iterations, {run.tuned_s:.0f} s)"))
                 if published:  # what the newly served model makes of each region's targets is known for this one only
@@ -200,13 +217,16 @@ class SceneModels:
                     validation.served_success = after
         serving = self._served.get(full_pose)
         return SceneTuneOutcome(before, after, iterations, time.monotonic() - started, scene.version, published,
-                                serving is not None and serving.scene_version == scene.version)
+                                serving is not None and serving.scene_version == scene.version, judged_on)
 
-    def _margin(self, a: float, b: float) -> float:
-        if self.config.publish_margin is not None:
-            return self.config.publish_margin
-        n = self.tuner.config.validation_targets * self.tuner.config.validation_samples
-        return 2.0 * math.sqrt((a * (1 - a) + b * (1 - b)) / n)
+    def _clears(self, prior: float, model: float, rows: int) -> bool:
+        margin = self.config.publish_margin if self.config.publish_margin is not None else serving_margin(prior, model, rows)
+        return model >= prior + margin
+
+    def _fresh_clears(self, draws: FreshDraws) -> bool:
+        """The model's fresh draws beat the prior's, of the same slice and targets; a model trained since the
+        first of them is at least as far along as they show."""
+        return draws.own_rows > 0 and self._clears(draws.prior_share, draws.own_share, min(draws.own_rows, draws.prior_rows))
 
     def _run(self, full_pose: bool, scene: Scene) -> SceneTuneRun:
         with self._lock:
