@@ -25,10 +25,11 @@ from mace_ros.ros.client import IKClient, scene_objects
 from mace_ros.world.collision import CollisionWorld
 from mace_ros.world.robot import RobotModel
 
-# The hardest scenes whose goals the independent certifier certifies (tunnel and back_cubby: a few
-# hundred to a few thousand random restarts a goal, half the drawn goals not within 3,000), then two
-# of moderate clearance and an easy one: the scene model must not make those worse.
-SCENES = ("tunnel", "back_cubby", "slot", "side_box", "shelf")
+# The long tunnel, hard by the rule below (its goals certified witnesses first: random restarts certify
+# none), then the hardest scenes random restarts certify (tunnel and back_cubby: a few hundred to a few
+# thousand restarts a goal, half the drawn goals not within 3,000), two of moderate clearance and an easy
+# one: the scene model must not make those worse.
+SCENES = ("long_tunnel", "tunnel", "back_cubby", "slot", "side_box", "shelf")
 HARD_BELOW = 0.60  # a scene is hard where compute_ik with the prior solves less than this within 0.1 s
 STAGES_S = (10.0, 30.0, 120.0)  # cumulative tuning time at each evaluation
 TIMEOUT_S = 0.1

@@ -186,3 +186,19 @@ def test_where_the_validation_is_too_sparse_the_fresh_draws_decide(world, prior)
             assert (service.scene_models.served(False) is not None) == outcome.published
         finally:
             service.shutdown()
+
+
+@pytest.mark.parametrize("elite, learns", [("answers", False), ("best", True)])
+def test_an_iteration_without_a_valid_answer_teaches_only_with_the_nearest_miss(robot, world, prior, elite, learns):
+    """Where no sample refines into a valid answer (every check fails here), the "answers" elite is empty and
+    the model stays as it was; the "best" elite trains on each target's nearest miss."""
+    scene_def = load_scene("long_tunnel")
+    scene_def.install(world)
+    scene = world.scene
+    tuner = SceneTuner(robot, SolveOptions().refine_options(), replace(SceneTuneConfig(), elite=elite))
+    run = tuner.start(prior, prior, scene, full_pose=False)
+    before = [p.detach().clone() for p in run.model.parameters()]
+    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, False, [], 0.0)
+    tuner.tune(run, float("inf"), draw, lambda q: np.zeros(len(q), dtype=bool), stop=lambda: run.iterations >= 2)
+    moved = any(not torch.equal(a, b.detach()) for a, b in zip(before, run.model.parameters()))
+    assert moved == learns and run.fresh.own_valid == 0
