@@ -1,9 +1,10 @@
 name: long_tunnel
 description: >
   The tunnel made longer: 0.32 m wide, 0.18 m tall and 0.36 m long (2 cm walls), its mouth 0.42 m in
-  front of the robot at a height of 0.38-0.56 m; the goals lie 0.16-0.28 m inside, so the hand goes in
-  flat with the forearm inside the tunnel too. Random restarts certify none of them (0 of 34 drawn within
-  3,000 restarts each), so its goals are certified witnesses first (`certification: {method: walk}`).
+  front of the robot at a height of 0.38-0.56 m; the goal region lies 0.16-0.28 m inside, so the hand
+  goes in flat with the forearm inside the tunnel too. Random restarts certify none of its uniform draws
+  (0 of 20 within 3,000 restarts or 4 s each), so its goals are certified witnesses first
+  (`certification: {method: walk}`); they lie where the walks ended, 16-17 cm inside (x 0.580-0.594 m).
 obstacles:
   - id: tunnel
     pose: {position: [0.60, 0.0, 0.47]}
