@@ -291,6 +291,17 @@ def _tune_loop(client: IKClient, target: Sequence[float], budget: float, stop: t
             progress.append((result.iterations, result.success_rate))
 
 
+def _tune_scene_loop(client: IKClient, region, budget: float, stop: threading.Event, outcomes: list[str]) -> None:
+    """`~/tune_scene` goals over the scene's region back to back: each one's status:code in `outcomes`."""
+    while not stop.is_set():
+        try:
+            accepted, status, result = client.tune_scene(*region, time_budget=budget, timeout=budget + 30)
+        except TimeoutError:
+            outcomes.append("no result")
+            continue
+        outcomes.append(f"{status}:{result.error_code.val}" if accepted else "rejected")
+
+
 def _phase(clients: Sequence[IKClient], judge: Judge | None, targets: np.ndarray, s: LoadSettings, seconds: float,
            background: Sequence[Callable[[threading.Event], None]] = ()) -> tuple[list[Call], float]:
     stop, lock, calls = threading.Event(), threading.Lock(), []
@@ -384,6 +395,16 @@ def run(report_dir: str | os.PathLike = "bench/reports", settings: LoadSettings 
         results["tune_progress"] = {"iterations": [i for i, _ in progress], "success_rate": [r for _, r in progress]}
         results["rss"] = rss
 
+        # The same load on the scene standing still while `~/tune_scene` runs back to back over its region
+        # (and the background job with it): requests during scene tuning.
+        requests.clear()
+        log.place_of[requests.apply(scene_objects(scene.obstacles)).scene_version] = -1
+        scene_tunes: list[str] = []
+        calls, elapsed = _phase(pool, judge, targets, s, 2 * side,
+                                [lambda stop: _tune_scene_loop(tuner, scene.regions[0], 2 * s.tune_budget_s, stop, scene_tunes)])
+        results["load, scene tuning"] = _summary(calls, elapsed)
+        results["scene_tunes"] = {outcome: scene_tunes.count(outcome) for outcome in sorted(set(scene_tunes))}
+
         requests.clear()
         free_log = SceneLog(place_of={requests.scene_version(): -1})
         calls, elapsed = _phase(pool, Judge(free.obstacles, free_log), free_targets,
@@ -411,7 +432,9 @@ def _table(r: dict, s: LoadSettings) -> str:
         "answers/s | oracle: judged / false claims |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in ("one client", "load", "free space, closed loop"):
+    for name in ("one client", "load", "load, scene tuning", "free space, closed loop"):
+        if name not in r:  # reports from before the scene-tuning phase
+            continue
         x = r[name]
         lines.append(f"| {name} | {x['requests']} | {x['success']:.1%} | {x['late_or_lost']:.1%} | {x['timed_out_code']:.1%} | "
                      f"{x['p50_ms']:.0f} | {x['p99_ms']:.0f} | {x['throughput_per_s']:.0f} | {x['judged']} / {x['false_claims']} |")
@@ -428,6 +451,9 @@ def _table(r: dict, s: LoadSettings) -> str:
         f"({scene['topic_edits_not_seen']} not seen within 1 s).",
         f"Tune goals back to back ({s.tune_budget_s:g} s budget), status:code counts: {r['tunes']}; "
         f"{_progress_line(r['tune_progress'])}.",
+        *([f"Load, scene tuning: the same load on the scene standing still while `~/tune_scene` goals "
+           f"({2 * s.tune_budget_s:g} s) run back to back over its region, status:code counts: {r['scene_tunes']}; "
+           f"success {r['load, scene tuning']['success'] / one['success']:.0%} of one client's."] if "scene_tunes" in r else []),
         f"Node RSS: {rss['start_mb']:.0f} MB before the load, {rss['end_mb']:.0f} MB after, peak {rss['peak_mb']:.0f} MB.",
     ]
     return "\n".join(lines)
