@@ -202,3 +202,24 @@ def test_an_iteration_without_a_valid_answer_teaches_only_with_the_nearest_miss(
     tuner.tune(run, float("inf"), draw, lambda q: np.zeros(len(q), dtype=bool), stop=lambda: run.iterations >= 2)
     moved = any(not torch.equal(a, b.detach()) for a, b in zip(before, run.model.parameters()))
     assert moved == learns and run.fresh.own_valid == 0
+
+
+def test_full_pose_scene_tuning_trains_on_pose_misses_too(robot, world):
+    """The pose prior over the shelf's region with pose targets: the nearest miss counts the rotation
+    error as well, every iteration takes a step, and its fresh draws are all counted."""
+    from mace_ros.paths import DEFAULT_POSE_PRIOR
+    from mace_ros.prior.checkpoint import load_prior
+
+    pose_prior = load_prior(DEFAULT_POSE_PRIOR, robot.spec)
+    scene_def = load_scene("shelf")
+    scene_def.install(world)
+    scene = world.scene
+    config = SceneTuneConfig()
+    tuner = SceneTuner(robot, SolveOptions().refine_options(), config)
+    run = tuner.start(pose_prior, pose_prior, scene, full_pose=True)
+    before = [p.detach().clone() for p in run.model.parameters()]
+    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, True, [], 0.0)
+    assert draw(4, torch.Generator().manual_seed(0)).rotations.shape == (4, 3, 3)
+    tuner.tune(run, float("inf"), draw, lambda q: np.zeros(len(q), dtype=bool), stop=lambda: run.iterations >= 2)
+    assert any(not torch.equal(a, b.detach()) for a, b in zip(before, run.model.parameters()))
+    assert run.fresh.own_rows == 2 * config.targets_per_iteration * (config.samples_per_target // 2) and run.fresh.own_valid == 0
