@@ -73,7 +73,10 @@ def _scene_targets(args: argparse.Namespace) -> int:
     for name in args.scenes or SCENE_NAMES:
         scene = load_scene(name)
         if args.walk or scene.certified_by == "walk":
-            goals, witnesses = walk_goals(scene, args.n, seed=args.seed, walks=args.walks)
+            try:
+                goals, witnesses = walk_goals(scene, args.n, seed=args.seed, walks=args.walks)
+            except RuntimeError as stalled:
+                raise SystemExit(f"{name}: {stalled}; nothing written") from None
             write_targets(scene.path, goals, witnesses, walk_record(len(goals), args.seed, args.walks, WalkConfig()))
             print(f"{name}: {len(goals)} goals from {args.walks} walks into its regions, written to {scene.path}")
             continue

@@ -3,6 +3,8 @@ goals it certified must be valid by it."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -150,3 +152,22 @@ def test_walk_certified_goals_are_their_witnesses_tips():
     fresh, fresh_witnesses = walk_goals(shallow, 4, seed=2, walks=2, config=SMALL_WALK, log=lambda *_: None)
     assert fresh.shape == (4, 3) and region_contains(shallow, fresh).all()
     assert all(shallow.oracle().valid_one(w, g, tol=1e-4) for w, g in zip(fresh_witnesses, fresh))
+
+
+def test_scene_targets_walk_writes_goals_the_oracle_accepts(tmp_path):
+    """`mace-ros scene-targets FILE --walk` end to end: the file gets the walk's record and goals, each with
+    a witness the oracle accepts, and keeps the method on a rerun."""
+    from mace_ros.cli import main
+
+    text = (Path("bench/scenes/tunnel.yaml")).read_text().split("\ncertification:")[0] + "\n"
+    path = tmp_path / "tunnel_copy.yaml"
+    path.write_text(text)
+    assert main(["scene-targets", str(path), "--walk", "--n", "2", "--walks", "1"]) == 0
+    scene = load_scene(path)
+    assert scene.certified_by == "walk" and len(scene.targets) == 2
+    oracle = scene.oracle()
+    assert all(oracle.valid_one(w, g, tol=1e-4) for w, g in zip(scene.witnesses.double().numpy(), scene.targets.double().numpy()))
+    assert region_contains(scene, scene.targets.numpy()).all()
+    assert main(["scene-targets", str(path), "--n", "2", "--walks", "1", "--seed", "1"]) == 0  # no --walk: the file's method
+    again = load_scene(path)
+    assert again.certified_by == "walk" and len(again.targets) == 2 and not torch.equal(again.targets, scene.targets)
