@@ -147,6 +147,10 @@ def _bench(args: argparse.Namespace) -> int:
         from bench import scene_tune_bench
 
         scene_tune_bench.run(args.report_dir, tuple(args.scenes) or scene_tune_bench.SCENES)
+    if "scene-background" in suites:
+        from bench import scene_background_bench
+
+        scene_background_bench.run(args.report_dir, tuple(args.scenes) or scene_background_bench.SCENES)
     if "speed" in suites:
         from bench import speed_bench
 
@@ -276,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     be = sub.add_parser("bench", help="run benchmarks, print tables and write reports (default suites: prior, ik)")
     be.add_argument("suite", nargs="*", choices=["prior", "ik", "node", "scenes", "pose", "load", "soak", "contention", "speed", "batch",
-                                                    "scene-tune"])
+                                                    "scene-tune", "scene-background"])
     be.add_argument("--duration", type=float, default=None,
                     help="seconds of load: the load suite's (default 60); contention: per closed-loop client count (default 15)")
     be.add_argument("--clients", type=int, default=8, help="client threads for the load suite")
@@ -289,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--goals", type=int, default=None,
                     help="certified goals per scene for the scenes and pose suites (default: all) and, per condition, contention (default: 30)")
     be.add_argument("--scenes", nargs="+", default=[], metavar="SCENE",
-                    help="scenes for the scenes, contention and speed suites (default: all) and the pose suite (default: free table shelf shelf3 side_box)")
+                    help="scenes for the scenes, contention and speed suites (default: all), the pose suite (default: free table shelf shelf3 side_box) "
+                         "and the scene-tune and scene-background suites (default: their own)")
     be.add_argument("--no-node", action="store_true", help="pose suite: the peers only, no ik_server")
     be.add_argument("--model-card", metavar="TRAIN_COMMAND", default="",
                     help="also write <prior>.md from the checkpoint's metadata, this run and the training command given")
