@@ -254,14 +254,15 @@ def test_a_scene_models_one_answer_request_draws_its_first_round_from_it_alone(w
 
 def test_finished_rows_of_many_requests_are_ranked_per_request_clear_first(world, prior):
     """One ranking pass over a group's finished rows gives each request its own converged candidates,
-    in the order they are checked: clear on the sphere model first (smallest error first), then those
-    in contact (least first); random rows of two requests, shuffled together."""
+    in the order they are checked: clear on the sphere model first (smallest error first), then the
+    `checks_wanted` least in contact (least first); random rows of two requests, shuffled together."""
     solver = BatchSolver(world, prior)
     deadline = time.monotonic() + 5.0
     for target in ([0.4, 0.1, 0.5], [0.5, -0.1, 0.4]):
         solver.admit(SolveRequest(torch.tensor(target), deadline))
     (group,) = solver._groups.values()
     gen = torch.Generator().manual_seed(3)
+    capped = False
     for n in (1, 7, 40):
         slot = torch.randint(0, 2, (n,), generator=gen)
         q = torch.randn(n, 7, generator=gen)
@@ -277,7 +278,10 @@ def test_finished_rows_of_many_requests_are_ranked_per_request_clear_first(world
             if not mine:
                 assert id(job) not in checks
                 continue
-            expected = sorted(mine, key=lambda i: (bool(contact[i] > 0), float(contact[i]) if contact[i] > 0 else float(residual[i].norm())))
+            ranked = sorted(mine, key=lambda i: (bool(contact[i] > 0), float(contact[i]) if contact[i] > 0 else float(residual[i].norm())))
+            clear = sum(1 for i in mine if contact[i] <= 0)
+            capped |= len(mine) - clear > job.checks_wanted
             c = checks[id(job)]
-            assert torch.equal(c.q, q[expected])
-            assert c.clear == sum(1 for i in mine if contact[i] <= 0)
+            assert torch.equal(c.q, q[ranked[: clear + job.checks_wanted]])
+            assert c.clear == clear
+    assert capped  # the 40 rows leave some request more candidates in contact than it checks

@@ -842,8 +842,13 @@ class BatchSolver:
         checks, first = [], 0
         for index, n in enumerate(found):
             if n:
-                span = slice(first, first + n)
-                checks.append(_Checks(jobs[index], q[span], error[span], angle[span], int(clear[span].sum())))
+                clear_n = int(clear[first : first + n].sum())
+                # Of those in contact, only the `checks_wanted` least: where a round's candidates hold a
+                # valid one, it is nearly always among the first by contact (first rounds of one answer in
+                # the tunnel, slot, back_cubby and side_box: 88 of 93 the first or second, 92 within four),
+                # and checking all ~30 of a round that held none cost 6-12 ms before its next round began.
+                span = slice(first, first + clear_n + min(n - clear_n, jobs[index].checks_wanted))
+                checks.append(_Checks(jobs[index], q[span], error[span], angle[span], clear_n))
                 first += n
         return checks
 
