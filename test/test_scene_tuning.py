@@ -41,16 +41,23 @@ def oracle_share(model, scene_def, world, robot, k: int = 8) -> float:
     return float(np.mean(valid))
 
 
+def tuning_run(robot, world, model, scene_name: str, config: SceneTuneConfig = SceneTuneConfig(), full_pose: bool = False):
+    """The named scene installed in `world`, a tuner and a fresh run of `model` in it, and a draw of
+    targets in its first region: (scene file, world scene, tuner, run, draw)."""
+    scene_def = load_scene(scene_name)
+    scene_def.install(world)
+    scene = world.scene
+    tuner = SceneTuner(robot, SolveOptions().refine_options(), config)
+    run = tuner.start(model, model, scene, full_pose=full_pose)
+    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, full_pose, [], 0.0)
+    return scene_def, scene, tuner, run, draw
+
+
 def test_scene_model_raises_valid_raw_samples_on_unseen_targets(robot, world, prior):
     """Trained on random targets of the slot's region (never the certified goals), the scene model's
     raw samples for the certified goals refine into oracle-valid answers more often than the prior's."""
-    scene_def = load_scene("slot")
-    scene_def.install(world)
-    scene = world.scene
-    tuner = SceneTuner(robot, SolveOptions().refine_options(), SceneTuneConfig())
-    run = tuner.start(prior, prior, scene, full_pose=False)
+    scene_def, scene, tuner, run, draw = tuning_run(robot, world, prior, "slot")
     checker = world.exact_checker()
-    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, False, [], 0.0)
     tuner.tune(run, float("inf"), draw, lambda q: world.verify(q, True, scene, checker), stop=lambda: run.iterations >= ITERATIONS)
     assert run.iterations == ITERATIONS
     before, after = oracle_share(prior, scene_def, world, robot), oracle_share(tuner.frozen(run), scene_def, world, robot)
@@ -152,14 +159,9 @@ def test_the_serving_margin_needs_evidence_even_where_both_shares_are_zero(n):
 def test_each_iteration_counts_its_fresh_draws_before_training_on_them(robot, world, prior):
     """Half of every iteration's samples from the model, half from the prior, for the same fresh targets:
     all of them counted, before the step on those targets."""
-    scene_def = load_scene("long_tunnel")
-    scene_def.install(world)
-    scene = world.scene
     config = SceneTuneConfig()
-    tuner = SceneTuner(robot, SolveOptions().refine_options(), config)
-    run = tuner.start(prior, prior, scene, full_pose=False)
+    _, scene, tuner, run, draw = tuning_run(robot, world, prior, "long_tunnel", config)
     checker = world.exact_checker()
-    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, False, [], 0.0)
     tuner.tune(run, float("inf"), draw, lambda q: world.verify(q, True, scene, checker), stop=lambda: run.iterations >= 6)
     rows = 6 * config.targets_per_iteration * (config.samples_per_target // 2)
     assert run.fresh.own_rows == run.fresh.prior_rows == rows
@@ -192,13 +194,8 @@ def test_where_the_validation_is_too_sparse_the_fresh_draws_decide(world, prior)
 def test_an_iteration_without_a_valid_answer_teaches_only_with_the_nearest_miss(robot, world, prior, elite, learns):
     """Where no sample refines into a valid answer (every check fails here), the "answers" elite is empty and
     the model stays as it was; the "best" elite trains on each target's nearest miss."""
-    scene_def = load_scene("long_tunnel")
-    scene_def.install(world)
-    scene = world.scene
-    tuner = SceneTuner(robot, SolveOptions().refine_options(), replace(SceneTuneConfig(), elite=elite))
-    run = tuner.start(prior, prior, scene, full_pose=False)
+    _, _, tuner, run, draw = tuning_run(robot, world, prior, "long_tunnel", replace(SceneTuneConfig(), elite=elite))
     before = [p.detach().clone() for p in run.model.parameters()]
-    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, False, [], 0.0)
     tuner.tune(run, float("inf"), draw, lambda q: np.zeros(len(q), dtype=bool), stop=lambda: run.iterations >= 2)
     moved = any(not torch.equal(a, b.detach()) for a, b in zip(before, run.model.parameters()))
     assert moved == learns and run.fresh.own_valid == 0
@@ -211,14 +208,9 @@ def test_full_pose_scene_tuning_trains_on_pose_misses_too(robot, world):
     from mace_ros.prior.checkpoint import load_prior
 
     pose_prior = load_prior(DEFAULT_POSE_PRIOR, robot.spec)
-    scene_def = load_scene("shelf")
-    scene_def.install(world)
-    scene = world.scene
     config = SceneTuneConfig()
-    tuner = SceneTuner(robot, SolveOptions().refine_options(), config)
-    run = tuner.start(pose_prior, pose_prior, scene, full_pose=True)
+    _, _, tuner, run, draw = tuning_run(robot, world, pose_prior, "shelf", config, full_pose=True)
     before = [p.detach().clone() for p in run.model.parameters()]
-    draw = mixed_targets(robot, scene, Region(*scene_def.regions[0]), None, True, [], 0.0)
     assert draw(4, torch.Generator().manual_seed(0)).rotations.shape == (4, 3, 3)
     tuner.tune(run, float("inf"), draw, lambda q: np.zeros(len(q), dtype=bool), stop=lambda: run.iterations >= 2)
     assert any(not torch.equal(a, b.detach()) for a, b in zip(before, run.model.parameters()))

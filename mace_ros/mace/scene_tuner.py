@@ -275,10 +275,9 @@ class SceneTuner:
         return copy.deepcopy(run.model).eval().requires_grad_(False)
 
     def raw_success(self, model: AutoregressiveGMM, targets: Targets, scene: Scene, verify: Verify, pause: Pause = lambda: None,
-                    generator: torch.Generator | None = None, samples: int | None = None) -> float:
-        """The share of `model`'s raw samples (`samples` per target, default `validation_samples`) that
-        refine into valid answers."""
-        k = samples or self.config.validation_samples
+                    generator: torch.Generator | None = None) -> float:
+        """The share of `model`'s raw samples (`validation_samples` per target) that refine into valid answers."""
+        k = self.config.validation_samples
         with torch.no_grad():
             samples = model.sample(model.condition(targets.positions, targets.rotations), k, generator=generator)
         return float(self._valid(samples.reshape(-1, self.robot.dof), targets, k, scene, verify, pause)[0].float().mean())
