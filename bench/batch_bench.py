@@ -89,11 +89,8 @@ def run(report_dir: str = "bench/reports") -> dict:
     world = CollisionWorld(RobotModel.from_config())  # the peer's
     results: dict = {"machine": f"{platform.machine()}, {torch.__version__}", "rows": []}
     try:
-        with running_server(list(POSITION_ONLY)) as (server, client):
-            try:
-                results["rows"] = [row for name in SCENES for row in _scene_rows(client, world, name)]
-            finally:
-                server.stop()
+        with running_server(list(POSITION_ONLY)) as (_, client):
+            results["rows"] = [row for name in SCENES for row in _scene_rows(client, world, name)]
     finally:
         world.close()
     return publish(report_dir, "batch", results, started, tables)

@@ -66,11 +66,8 @@ def _scene_row(client: IKClient, name: str, rounds: int, pause_s: float) -> dict
 
 def run(report_dir: str = "bench/reports", scenes: tuple[str, ...] = SCENES, rounds: int = ROUNDS, pause_s: float = PAUSE_S) -> dict:
     started = time.perf_counter()
-    with running_server(POSITION_ONLY) as (server, client):
-        try:
-            rows = [_scene_row(client, name, rounds, pause_s) for name in scenes]
-        finally:
-            server.stop()
+    with running_server(POSITION_ONLY) as (_, client):
+        rows = [_scene_row(client, name, rounds, pause_s) for name in scenes]
     results = {"machine": f"{platform.machine()}, {torch.__version__}", "rounds": rounds, "pause_s": pause_s, "rows": rows}
     return publish(report_dir, "scene_background", results, started, tables)
 

@@ -110,11 +110,8 @@ def run(report_dir: str = "bench/reports", scenes: tuple[str, ...] = SCENES) -> 
     world = CollisionWorld(RobotModel.from_config())  # the peer's
     results: dict = {"machine": f"{platform.machine()}, {torch.__version__}", "rows": []}
     try:
-        with running_server([*POSITION_ONLY, "-p", "scene_tuning:=false"]) as (server, client):
-            try:
-                results["rows"] = [_scene_row(client, world, name) for name in scenes]
-            finally:
-                server.stop()
+        with running_server([*POSITION_ONLY, "-p", "scene_tuning:=false"]) as (_, client):
+            results["rows"] = [_scene_row(client, world, name) for name in scenes]
     finally:
         world.close()
     return publish(report_dir, "scene_tune", results, started, tables)

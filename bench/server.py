@@ -59,7 +59,9 @@ class ServerProcess:
 @contextlib.contextmanager
 def running_server(args: Sequence[str] = (), prefix: Sequence[str] = ()) -> Iterator[tuple[ServerProcess, IKClient]]:
     """`ik_server` as a subprocess (behind `prefix`, see ServerProcess) and a client connected to it; if
-    the node does not come up, what it printed is shown. The caller stops the process (and may keep its log)."""
+    the node does not come up, what it printed is shown. The process is stopped on leaving, however the
+    block ends (a node left running on the domain answers the next run's calls); `proc.stop()` after that
+    still returns its log, and a caller may stop it sooner."""
     proc = ServerProcess(args, prefix=prefix)
     try:
         client = IKClient(timeout=90)
@@ -70,3 +72,4 @@ def running_server(args: Sequence[str] = (), prefix: Sequence[str] = ()) -> Iter
         yield proc, client
     finally:
         client.close()
+        proc.stop()

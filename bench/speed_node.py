@@ -202,25 +202,19 @@ def peers(names: Sequence[str], pose_names: Sequence[str], goals: int) -> dict:
 def run_node(s: NodeSpeedSettings) -> dict:
     """Everything above, one server per mode (position-only, full pose), then the peers."""
     results: dict = {"position": {}, "pose": {}, "batch": [], "closed_loop": []}
-    with running_server(list(POSITION_ONLY)) as (server, client):
-        try:
-            results["floor"] = floor(client)
-            for name in s.scenes:
-                results["position"][name] = position_round_trips(client, name, s.goals)
-                print(f"  node, position, {name}: {results['position'][name]['round_trip_ms']['p50']:.1f} ms median", flush=True)
-            if "free" in s.scenes:
-                results["idle_free"] = position_round_trips(client, "free", s.goals, idle_s=IDLE_S)
-            results["batch"] += batch(client, s.batch_sizes, s.batch_timeout_s, full_pose=False)
-            results["closed_loop"] = closed_loop(s.clients, s.loop_s)
-        finally:
-            server.stop()
-    with running_server() as (server, client):
-        try:
-            for name in s.pose_scenes:
-                results["pose"][name] = pose_round_trips(client, name, s.goals)
-                print(f"  node, full pose, {name}: {results['pose'][name]['round_trip_ms']['p50']:.1f} ms median", flush=True)
-            results["batch"] += batch(client, s.batch_sizes, s.batch_timeout_s, full_pose=True)
-        finally:
-            server.stop()
+    with running_server(list(POSITION_ONLY)) as (_, client):
+        results["floor"] = floor(client)
+        for name in s.scenes:
+            results["position"][name] = position_round_trips(client, name, s.goals)
+            print(f"  node, position, {name}: {results['position'][name]['round_trip_ms']['p50']:.1f} ms median", flush=True)
+        if "free" in s.scenes:
+            results["idle_free"] = position_round_trips(client, "free", s.goals, idle_s=IDLE_S)
+        results["batch"] += batch(client, s.batch_sizes, s.batch_timeout_s, full_pose=False)
+        results["closed_loop"] = closed_loop(s.clients, s.loop_s)
+    with running_server() as (_, client):
+        for name in s.pose_scenes:
+            results["pose"][name] = pose_round_trips(client, name, s.goals)
+            print(f"  node, full pose, {name}: {results['pose'][name]['round_trip_ms']['p50']:.1f} ms median", flush=True)
+        results["batch"] += batch(client, s.batch_sizes, s.batch_timeout_s, full_pose=True)
     results["peers"] = peers(s.scenes, s.pose_scenes, s.peer_goals)
     return results
