@@ -276,30 +276,32 @@ def _progress_line(progress: dict[str, list]) -> str:
             f"final success rate median {statistics.median(rates):.2f}")
 
 
+def _goals_back_to_back(send: Callable[[], tuple[bool, str, object]], stop: threading.Event, outcomes: list[str],
+                        on_accepted: Callable[[object], None] | None = None) -> None:
+    """Action goals back to back, `send()` one and wait for its (accepted, status, result): each one's
+    status:code in `outcomes`, and each accepted one's result to `on_accepted`."""
+    while not stop.is_set():
+        try:
+            accepted, status, result = send()
+        except TimeoutError:
+            outcomes.append("no result")
+            continue
+        outcomes.append(f"{status}:{result.error_code.val}" if accepted else "rejected")
+        if accepted and on_accepted is not None:
+            on_accepted(result)
+
+
 def _tune_loop(client: IKClient, target: Sequence[float], budget: float, stop: threading.Event, outcomes: list[str],
                progress: list[tuple[int, float]] | None = None) -> None:
     """Tune goals back to back: each one's status:code in `outcomes`, and (iterations, success rate)
     of each accepted one in `progress` (does tuning still advance under the load?)."""
-    while not stop.is_set():
-        try:
-            accepted, status, result = client.tune(target, time_budget=budget, timeout=budget + 30)
-        except TimeoutError:
-            outcomes.append("no result")
-            continue
-        outcomes.append(f"{status}:{result.error_code.val}" if accepted else "rejected")
-        if accepted and progress is not None:
-            progress.append((result.iterations, result.success_rate))
+    record = None if progress is None else (lambda result: progress.append((result.iterations, result.success_rate)))
+    _goals_back_to_back(lambda: client.tune(target, time_budget=budget, timeout=budget + 30), stop, outcomes, record)
 
 
 def _tune_scene_loop(client: IKClient, region, budget: float, stop: threading.Event, outcomes: list[str]) -> None:
     """`~/tune_scene` goals over the scene's region back to back: each one's status:code in `outcomes`."""
-    while not stop.is_set():
-        try:
-            accepted, status, result = client.tune_scene(*region, time_budget=budget, timeout=budget + 30)
-        except TimeoutError:
-            outcomes.append("no result")
-            continue
-        outcomes.append(f"{status}:{result.error_code.val}" if accepted else "rejected")
+    _goals_back_to_back(lambda: client.tune_scene(*region, time_budget=budget, timeout=budget + 30), stop, outcomes)
 
 
 def _phase(clients: Sequence[IKClient], judge: Judge | None, targets: np.ndarray, s: LoadSettings, seconds: float,
