@@ -1,6 +1,7 @@
 """The compiled sampling pass against the prior's torch path: each joint's net and mixture choice to float32 rounding (2e-5)
 on random inputs, and whole samples from the same seed, for the position and the pose prior, a
-three-component mixture and nets with frame features (whose frames the kernel walks as the torch path does)."""
+three-component mixture and nets with frame features (whose frames the kernel walks as the torch path does),
+untempered and tempered."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from mace_ros.errors import InvalidInputError
 from mace_ros.paths import DEFAULT_POSE_PRIOR, DEFAULT_PRIOR
 from mace_ros.prior import kernel
 from mace_ros.prior.checkpoint import load_prior
@@ -127,3 +129,38 @@ def test_small_bfloat16_passes_run_the_float32_kernel_whole(prior, robot):
     assert torch.equal(bfloat16[0], float32[0])
     assert not torch.equal(bfloat16[1], float32[1])
     assert (bfloat16[1] - float32[1]).abs().median() < 0.05  # the same draws but for bfloat16's rounding
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_tempered_samples_match_the_torch_path(prior, robot, precision):
+    """A temperature divides the mixture logits and multiplies the stds on both paths alike; at 1 the
+    draws are the untempered ones."""
+    conditions = _conditions(prior, robot, 2, seed=7)
+    try:
+        prior.set_precision(precision)
+        torch_path = prior.set_compiled(False).sample(conditions, 48, generator=torch.Generator().manual_seed(8), temperature=2.0)
+        compiled = prior.set_compiled(True).sample(conditions, 48, generator=torch.Generator().manual_seed(8), temperature=2.0)
+        plain = prior.sample(conditions, 48, generator=torch.Generator().manual_seed(8))
+        at_one = prior.sample(conditions, 48, generator=torch.Generator().manual_seed(8), temperature=1.0)
+    finally:
+        prior.set_precision("float32").set_compiled(True)
+    difference = (compiled - torch_path).abs()
+    assert difference.median() < 1e-5 and difference.max() < 1e-2
+    assert torch.equal(plain, at_one) and not torch.equal(plain, compiled)
+    assert bool(((compiled >= prior.lower) & (compiled <= prior.upper)).all())
+    with pytest.raises(InvalidInputError):
+        prior.sample(conditions, 4, temperature=0.0)
+
+
+@pytest.mark.parametrize("path", [DEFAULT_PRIOR, DEFAULT_POSE_PRIOR])
+def test_a_trained_prior_draws_farther_from_its_target_when_tempered(path, robot):
+    prior = load_prior(path, robot.spec)
+    misses = []
+    for seed in range(3):
+        target = robot.tip_pose(robot.uniform(1, generator=torch.Generator().manual_seed(seed)))[0]
+        condition = prior.condition(target[:3, 3], target[:3, :3])[0]
+        for temperature in (1.0, 2.0):
+            q = prior.sample(condition, 400, generator=torch.Generator().manual_seed(seed), temperature=temperature)
+            misses.append(float((robot.tip_position(q) - target[:3, 3]).norm(dim=1).median()))
+    sharp, wide = misses[0::2], misses[1::2]
+    assert all(w > 1.2 * s for s, w in zip(sharp, wide)), (sharp, wide)

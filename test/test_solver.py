@@ -252,6 +252,54 @@ def test_a_scene_models_one_answer_request_draws_its_first_round_from_it_alone(w
     assert many.result.ok and world.verify(many.result.solutions).all()
 
 
+def test_only_the_priors_draws_for_many_full_pose_answers_are_tempered(world, robot, prior):
+    """A full pose has few solutions, and a sharp prior's draws refine onto the same ones: a request for
+    many full-pose answers draws from the prior at `pose_answers_temperature`; one answer, a position, or a
+    scene model's share draw as trained."""
+    import copy
+
+    from mace_ros.ik.solver import BatchSolver, SceneModel, SolveOptions, SolveRequest
+    from mace_ros.paths import DEFAULT_POSE_PRIOR
+    from mace_ros.prior.checkpoint import load_prior
+
+    pose_prior = load_prior(DEFAULT_POSE_PRIOR, robot.spec)
+    scene_model = copy.deepcopy(pose_prior).eval().requires_grad_(False)
+    seen: list[tuple[str, float]] = []
+
+    def recording(model, key):
+        sample = model.sample
+
+        def wrapped(*args, temperature: float = 1.0, **kwargs):
+            seen.append((key, temperature))
+            return sample(*args, temperature=temperature, **kwargs)
+        model.sample = wrapped
+
+    for model, key in ((prior, "position"), (pose_prior, "pose"), (scene_model, "scene")):
+        recording(model, key)
+    tip = robot.tip_pose(robot.uniform(1, torch.Generator().manual_seed(6)))[0]
+
+    def first_draws(n: int, full_pose: bool, with_scene_model: bool = False) -> set[tuple[str, float]]:
+        solver = BatchSolver(world, prior, SolveOptions(pose_answers_temperature=3.0), torch.Generator().manual_seed(1),
+                             pose_prior=pose_prior)
+        if with_scene_model:
+            solver.set_scene_model(SceneModel(scene_model, world.version, True, "scene model"))
+        seen.clear()
+        job = solver.admit(SolveRequest(tip[:3, 3], time.monotonic() + 5.0, n, rotation=tip[:3, :3] if full_pose else None))
+        solver.step()
+        while solver.active:
+            solver.step()
+        assert job.result.ok and world.verify(job.result.solutions).all()
+        return set(seen)
+
+    try:
+        assert first_draws(8, full_pose=True) == {("pose", 3.0)}
+        assert first_draws(1, full_pose=True) == {("pose", 1.0)}
+        assert first_draws(8, full_pose=False) == {("position", 1.0)}
+        assert first_draws(8, full_pose=True, with_scene_model=True) == {("scene", 1.0), ("pose", 3.0)}
+    finally:
+        del prior.sample  # the session's prior
+
+
 def test_finished_rows_of_many_requests_are_ranked_per_request_clear_first(world, prior):
     """One ranking pass over a group's finished rows gives each request its own converged candidates,
     in the order they are checked: clear on the sphere model first (smallest error first), then the

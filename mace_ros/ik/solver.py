@@ -74,10 +74,19 @@ class SolveOptions:
     # draws and half the rows of `batch_size` and `refine_top_k` cost a free-space answer ~3 ms of a
     # core (8 closed-loop clients: 560 answers/s on two cores). Later rounds follow if these all fail.
     free_space_rows: int = 8
+    # The prior's draws for a request of many full-pose answers come from it broadened by this temperature
+    # (`AutoregressiveGMM.sample`): a full pose has few solutions (a 6-joint arm's branches; a 7-joint arm's
+    # self-motion about each), and a sharp prior's draws refine onto the same ones. In process, sample_ik(16)
+    # within 0.1 s at 2 against 1: UR5 answers +5-15 % (the same branches, more of their turns of its
+    # +-2 pi joints; branches found the same), Panda table and shelf +1-6 % and sooner. Not for positions:
+    # their answers form a continuum the prior covers, and broader draws only start farther from it.
+    pose_answers_temperature: float = 2.0
 
     def validate(self) -> None:
         if self.batch_size < 1 or self.refine_top_k < 1 or self.free_space_rows < 1 or self.refine.iterations < 0:
             raise InvalidInputError("batch_size, refine_top_k and free_space_rows must be positive")
+        if not self.pose_answers_temperature > 0:
+            raise InvalidInputError("pose_answers_temperature must be positive")
         if not 0 <= self.fallback_fraction < 1:
             raise InvalidInputError("fallback_fraction must be in [0, 1)")
         if not self.position_tolerance > 0 or not self.orientation_tolerance > 0 or not self.distinct_threshold >= 0:
@@ -644,8 +653,9 @@ class BatchSolver:
             sizes[id(job)], spare = job.batch, spare - job.batch
             needy.append((group, job, 0))
         drawn: dict[int, torch.Tensor] = {}
-        by_model: dict[int, tuple[AutoregressiveGMM, list[tuple[_Job, int]]]] = {}  # model -> (model, [(request, draws)])
-        shares: dict[int, list[AutoregressiveGMM]] = {}  # per request: the conditional models it draws from, in order
+        # (model, temperature) -> (model, temperature, [(request, draws)])
+        by_model: dict[tuple[int, float], tuple[AutoregressiveGMM, float, list[tuple[_Job, int]]]] = {}
+        shares: dict[int, list[tuple[int, float]]] = {}  # per request: the (model, temperature) keys it draws from, in order
         own: dict[int, torch.Tensor] = {}  # a tuned posterior's draws: it serves one target, so it samples alone
         started, sampled = time.monotonic(), 0
         for _, job, _ in needy:
@@ -660,21 +670,22 @@ class BatchSolver:
                 sampled += size - n_fallback
             split = [(m, n) for m, n in ((None if job.sampler is not None else job.prior, size - n_fallback), (job.fallback, n_fallback))
                      if m is not None and n > 0]
-            shares[id(job)] = [m for m, _ in split]
-            for model, n in split:
-                by_model.setdefault(id(model), (model, []))[1].append((job, n))
+            keys = [(id(m), self._temperature(job, m)) for m, _ in split]
+            shares[id(job)] = keys
+            for (model, n), key in zip(split, keys):
+                by_model.setdefault(key, (model, key[1], []))[2].append((job, n))
         parts: dict[tuple[int, int], torch.Tensor] = {}
         picks_of = {id(j): picks for _, j, picks in needy}
         until = started + DRAW_SHARE * soonest
-        for key, (model, wants) in by_model.items():  # a model batches over targets: one pass for every request it serves
+        for key, (model, temperature, wants) in by_model.items():  # a model batches over targets: one pass for every request it serves
             least = max(max(min(n, picks_of[id(job)]) for job, n in wants), 1)
             samples = self._sample_until(model, torch.stack([job.condition for job, _ in wants]),
-                                         max(n for _, n in wants), least, until)
+                                         max(n for _, n in wants), least, until, temperature)
             sampled += samples.shape[0] * samples.shape[1]
             for (job, n), q in zip(wants, samples):
                 parts[(id(job), key)] = q[:n]
-        for job_id, models in shares.items():
-            drawn[job_id] = torch.cat(([own[job_id]] if job_id in own else []) + [parts[(job_id, id(m))] for m in models])
+        for job_id, keys in shares.items():
+            drawn[job_id] = torch.cat(([own[job_id]] if job_id in own else []) + [parts[(job_id, key)] for key in keys])
         scale = self.options.refine.rotation_scale
         # Screen every request's draws by one forward pass: the tip pose (full-pose requests) or position.
         everything = torch.cat([drawn[id(job)] for _, job, _ in needy])
@@ -733,8 +744,15 @@ class BatchSolver:
                 if job.request.rows is not None and not job.stats.rounds and not len(job.reserve) and id(job) not in drawing
                 and job.request.seed_q is None and not job.request.raw_check and job.sampler is None and job.still_working()]
 
+    def _temperature(self, job: _Job, model: AutoregressiveGMM) -> float:
+        """The temperature `model` draws at for `job`: the options' for the prior's share of a request for
+        many full-pose answers, 1 otherwise (a tuned or scene model draws as tuned)."""
+        prior = job.fallback if job.fallback is not None else job.prior
+        many_poses = job.n > 1 and job.rotation is not None
+        return self.options.pose_answers_temperature if many_poses and model is prior else 1.0
+
     def _sample_until(self, model: AutoregressiveGMM, conditions: torch.Tensor, batch: int, least: int,
-                      until: float) -> torch.Tensor:
+                      until: float, temperature: float = 1.0) -> torch.Tensor:
         """`batch` draws per condition, (T, batch, dof), or fewer (`least` at the least) where this
         pass's own pace says the rest would end after `until`: the pass was sized by the measured cost,
         which follows a core that just became several times slower only over a few passes, and a pass
@@ -746,15 +764,15 @@ class BatchSolver:
         started = time.monotonic()
         cost, targets = self.costs.sample, len(conditions)
         if batch <= least or SPLIT_MARGIN * cost(batch * targets) <= until - started:
-            return model.sample(conditions, batch, generator=self.generator)
-        first = model.sample(conditions, least, generator=self.generator)
+            return model.sample(conditions, batch, generator=self.generator, temperature=temperature)
+        first = model.sample(conditions, least, generator=self.generator, temperature=temperature)
         pace = (time.monotonic() - started) / cost.shape(least * targets)  # this pass's scale
         more = batch - least
         if pace > 0:
             more = int(min(more, cost.units_in(until - time.monotonic(), pace) / targets))
         if more < 1:
             return first
-        return torch.cat([first, model.sample(conditions, more, generator=self.generator)], dim=1)
+        return torch.cat([first, model.sample(conditions, more, generator=self.generator, temperature=temperature)], dim=1)
 
     def _iterate(self, group: _Group) -> None:
         """One refinement step for a group's candidates; exact checks for those that finished."""

@@ -83,10 +83,12 @@ def net_arrays(model) -> NetArrays:
         model.feature_scale if config.frame_features else 1.0)
 
 
-def sample_rows(net: NetArrays, x: np.ndarray, uniforms: np.ndarray, targets: np.ndarray | None = None) -> np.ndarray:
+def sample_rows(net: NetArrays, x: np.ndarray, uniforms: np.ndarray, targets: np.ndarray | None = None,
+                temperature: float = 1.0) -> np.ndarray:
     """(R, dof) float32 samples; `x` (R, condition + dof - 1 + features) float32 holds the normalised
     conditions (its joint and feature columns are overwritten), `uniforms` (dof, R, 2) float64 the
-    draws, per joint; `targets` (R, condition) the raw conditions, for a model with frame features.
+    draws, per joint; `targets` (R, condition) the raw conditions, for a model with frame features;
+    `temperature` as in `AutoregressiveGMM.sample`.
 
     Per joint, the compiled net and mixture pick each row's component; the inverse-CDF draw is
     SciPy's, vectorised over the rows (the kernel cannot call it and still be cached on disk)."""
@@ -97,7 +99,7 @@ def sample_rows(net: NetArrays, x: np.ndarray, uniforms: np.ndarray, targets: np
         if walk is not None:
             walk.write(x, net.condition_dim + dof - 1)
         out = _net(x, i, net.w_in, net.b_in, net.w_hidden, net.b_hidden, net.w_out, net.b_out, net.slope)
-        q[:, i] = draw_joint(net, out, uniforms[i], i)
+        q[:, i] = draw_joint(net, out, uniforms[i], i, temperature)
         if i < dof - 1:
             x[:, net.condition_dim + i] = (q[:, i] - net.centre[i]) / net.half[i]
             if walk is not None:
@@ -168,12 +170,18 @@ def _product4(a, b, out):
             out[i, j] = a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j] + a[i, 3] * b[3, j]
 
 
-def draw_joint(net: NetArrays, out: np.ndarray, uniforms: np.ndarray, i: int) -> np.ndarray:
+def draw_joint(net: NetArrays, out: np.ndarray, uniforms: np.ndarray, i: int, temperature: float = 1.0) -> np.ndarray:
     """Joint i's draws (R,) float32 from its net's raw outputs `out` (R, 3K) float32 and `uniforms`
-    (R, 2) float64: the component by the first uniform, the truncated normal's inverse CDF by the second.
+    (R, 2) float64: the component by the first uniform, the truncated normal's inverse CDF by the second
+    (at `temperature`: the logits divided by it, the stds multiplied).
     A torch pass whose matmuls run in bfloat16 draws here too: the mixture's some twenty small torch
     operations per joint cost a third of a pass of 64 rows."""
+    if temperature != 1.0:
+        out = out.copy()
+        out[:, : net.components] /= np.float32(temperature)
     mean, std = _choose(out, uniforms[:, 0], i, net.centre, net.half, net.components, net.mean_range, net.min_std)
+    if temperature != 1.0:
+        std = std * temperature
     lo, hi = net.lower[i], net.upper[i]
     cdf_lo, cdf_hi = ndtr((lo - mean) / std), ndtr((hi - mean) / std)
     value = mean + std * ndtri(cdf_lo + uniforms[:, 1] * (cdf_hi - cdf_lo))

@@ -330,12 +330,18 @@ class AutoregressiveGMM(nn.Module):
 
     # ---- sampling ----------------------------------------------------------------------------
     @torch.no_grad()
-    def sample(self, target: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """n samples per target: (T, c) → (T, n, dof); a single (c,) target gives (n, dof)."""
+    def sample(self, target: torch.Tensor, n: int, generator: torch.Generator | None = None, temperature: float = 1.0) -> torch.Tensor:
+        """n samples per target: (T, c) → (T, n, dof); a single (c,) target gives (n, dof).
+
+        `temperature` > 1 draws from a broadened model: each joint's mixture logits divided by it and
+        its standard deviations multiplied by it. A request for many full-pose answers uses it: a
+        sharp prior's draws refine onto the same few solutions (see `SolveOptions`)."""
         single = torch.as_tensor(target).ndim == 1
         target = self.check_targets(target)
         if n < 1:
             raise InvalidInputError(f"number of samples must be positive, got {n}")
+        if not temperature > 0:
+            raise InvalidInputError(f"temperature must be positive, got {temperature}")
         t, c, device, dtype = target.shape[0], self.condition_dim, self.lower.device, self.compute_dtype
         compiled = self._compiled_pass()
         whole_pass_compiled = compiled and (dtype is torch.float32 or t * n < FLOAT32_PASS_BELOW)
@@ -346,7 +352,7 @@ class AutoregressiveGMM(nn.Module):
         if whole_pass_compiled:
             uniforms = torch.stack([torch.rand(t * n, 2, generator=generator, dtype=torch.float64) for _ in range(self.dof)])
             q = torch.from_numpy(kernel.sample_rows(self._net_arrays(), x.numpy(), uniforms.numpy(),
-                                                    None if rows_target is None else rows_target.numpy())).view(t, n, self.dof)
+                                                    None if rows_target is None else rows_target.numpy(), temperature)).view(t, n, self.dof)
             return q[0] if single else q
         layers = self._weights(dtype)  # cast once, not once per matmul as autocast would
         net = self._net_arrays() if compiled else None  # its cache key reads every parameter: once a pass, not a joint
@@ -370,9 +376,9 @@ class AutoregressiveGMM(nn.Module):
                     h = activation(h, slope)
             if net is not None:  # bfloat16 matmuls here, the mixture's draw compiled (the same uniforms, in the same order)
                 u = torch.rand(t * n, 2, generator=generator, dtype=torch.float64)
-                q[:, i] = torch.from_numpy(kernel.draw_joint(net, h.float().numpy(), u.numpy(), i))
+                q[:, i] = torch.from_numpy(kernel.draw_joint(net, h.float().numpy(), u.numpy(), i, temperature))
             else:
-                q[:, i] = self._sample_joint(h.float().unsqueeze(0), i, generator)
+                q[:, i] = self._sample_joint(h.float().unsqueeze(0), i, generator, temperature)
             if i < self.dof - 1:
                 x[:, c + i] = (q[:, i] - self.centre[i]) / self.half_range[i]
                 if walk is not None:
@@ -409,9 +415,11 @@ class AutoregressiveGMM(nn.Module):
             self.__dict__["_kernel_arrays"] = cached = (key, kernel.net_arrays(self))
         return cached[1]
 
-    def _sample_joint(self, out: torch.Tensor, i: int, generator: torch.Generator | None) -> torch.Tensor:
-        """Draw joint i from its truncated mixture, by inverse CDF of the chosen component."""
+    def _sample_joint(self, out: torch.Tensor, i: int, generator: torch.Generator | None, temperature: float = 1.0) -> torch.Tensor:
+        """Draw joint i from its truncated mixture (at `temperature`, see `sample`), by inverse CDF of the chosen component."""
         log_w, mean, std = (v[0] for v in self._mixture(out, slice(i, i + 1)))
+        if temperature != 1.0:
+            log_w, std = torch.log_softmax(log_w / temperature, dim=-1), std * temperature
         u = torch.rand(mean.shape[0], 2, generator=generator, dtype=torch.float64, device=out.device)
         component = (u[:, :1] > log_w.exp().cumsum(-1)[:, :-1].double()).sum(-1, keepdim=True)
         mean = mean.gather(-1, component)[:, 0].double()
