@@ -195,10 +195,10 @@ def test_a_sampling_pass_that_runs_slower_than_measured_stops_at_its_share_of_th
     model_sample = prior.sample
     calls = []
 
-    def slow_sample(conditions, n, generator=None):  # takes `slowdown` x what the cost model predicts
+    def slow_sample(conditions, n, generator=None, temperature=1.0):  # takes `slowdown` x what the cost model predicts
         calls.append(n)
         clock.now += slowdown * costs.sample(n * len(conditions))
-        return model_sample(conditions, n, generator=generator)
+        return model_sample(conditions, n, generator=generator, temperature=temperature)
 
     monkeypatch.setattr(prior, "sample", slow_sample)
     solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), costs=costs)
