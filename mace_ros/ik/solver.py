@@ -653,8 +653,8 @@ class BatchSolver:
             sizes[id(job)], spare = job.batch, spare - job.batch
             needy.append((group, job, 0))
         drawn: dict[int, torch.Tensor] = {}
-        # (model, temperature) -> (model, temperature, [(request, draws)])
-        by_model: dict[tuple[int, float], tuple[AutoregressiveGMM, float, list[tuple[_Job, int]]]] = {}
+        # (model, temperature) -> (model, [(request, draws)])
+        by_model: dict[tuple[int, float], tuple[AutoregressiveGMM, list[tuple[_Job, int]]]] = {}
         shares: dict[int, list[tuple[int, float]]] = {}  # per request: the (model, temperature) keys it draws from, in order
         own: dict[int, torch.Tensor] = {}  # a tuned posterior's draws: it serves one target, so it samples alone
         started, sampled = time.monotonic(), 0
@@ -673,14 +673,14 @@ class BatchSolver:
             keys = [(id(m), self._temperature(job, m)) for m, _ in split]
             shares[id(job)] = keys
             for (model, n), key in zip(split, keys):
-                by_model.setdefault(key, (model, key[1], []))[2].append((job, n))
+                by_model.setdefault(key, (model, []))[1].append((job, n))
         parts: dict[tuple[int, int], torch.Tensor] = {}
         picks_of = {id(j): picks for _, j, picks in needy}
         until = started + DRAW_SHARE * soonest
-        for key, (model, temperature, wants) in by_model.items():  # a model batches over targets: one pass for every request it serves
+        for key, (model, wants) in by_model.items():  # a model batches over targets: one pass for every request it serves
             least = max(max(min(n, picks_of[id(job)]) for job, n in wants), 1)
             samples = self._sample_until(model, torch.stack([job.condition for job, _ in wants]),
-                                         max(n for _, n in wants), least, until, temperature)
+                                         max(n for _, n in wants), least, until, temperature=key[1])
             sampled += samples.shape[0] * samples.shape[1]
             for (job, n), q in zip(wants, samples):
                 parts[(id(job), key)] = q[:n]
