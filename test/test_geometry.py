@@ -146,31 +146,78 @@ def test_a_world_that_only_serves_never_connects_pybullet(robot, home):
 
 
 def _fit_shapes() -> list:
-    """Random boxes and cylinders, and degenerate ones: a plate 1 mm thick, a needle, a part smaller than one spacing."""
+    """Random boxes and cylinders, and degenerate ones: a plate 1 mm thick, a needle, a part smaller than
+    one spacing, an open box (no closed surface) and a flat square (no volume)."""
     import trimesh
     shapes = [trimesh.creation.box(extents=RNG.uniform(0.01, 0.3, size=3)) for _ in range(6)]
     shapes += [trimesh.creation.cylinder(radius=RNG.uniform(0.01, 0.08), height=RNG.uniform(0.02, 0.3)) for _ in range(4)]
+    open_box = trimesh.creation.box(extents=(0.1, 0.06, 0.04))
+    open_box.update_faces(np.arange(len(open_box.faces)) > 1)
+    flat = trimesh.Trimesh([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0], [0, 0.1, 0]], [[0, 1, 2], [0, 2, 3]], process=False)
     return shapes + [trimesh.creation.box(extents=(0.2, 0.15, 0.001)), trimesh.creation.cylinder(radius=0.002, height=0.3),
-                     trimesh.creation.box(extents=(0.01, 0.01, 0.01))]
+                     trimesh.creation.box(extents=(0.01, 0.01, 0.01)), open_box, flat]
 
 
-@pytest.mark.parametrize("index", range(13))
-def test_fitted_spheres_reach_most_of_a_part_and_stay_near_it(index):
-    """The sphere model guides refinement, so it hugs the part: with full coverage it covers every
-    sampled surface point; by default each sphere is no larger than that, and together they still reach
-    at least COVERAGE of points drawn afresh."""
+def _protrusion(mesh, spheres: np.ndarray) -> float:
+    """How far the farthest point of any sphere lies outside the part (0: all inside)."""
     import trimesh
 
-    from mace_ros.world.spheres import COVERAGE, fit_spheres
+    from mace_ros.world.spheres import winding_numbers
+    directions, worst = trimesh.creation.icosphere(subdivisions=2).vertices, 0.0
+    for sphere in spheres:
+        points = sphere[:3] + sphere[3] * directions
+        outside = points[winding_numbers(mesh, points) < 0.5]
+        if len(outside):
+            worst = max(worst, float(trimesh.proximity.closest_point(mesh, outside)[1].max()))
+    return worst
+
+
+@pytest.mark.parametrize("index", range(15))
+def test_fitted_spheres_reach_most_of_a_part_and_little_beyond_it(index):
+    """The sphere model guides refinement, so it hugs the part: the spheres reach COVERAGE of surface points
+    drawn afresh, and none reaches farther beyond the part than the tolerance it was fitted with."""
+    import trimesh
+
+    from mace_ros.world.spheres import COVERAGE, SPHERE_TOLERANCE, _solid, fit_spheres
     mesh = _fit_shapes()[index]
-    full, fitted = fit_spheres(mesh, coverage=1.0), fit_spheres(mesh)
-    points, _ = trimesh.sample.sample_surface(mesh, 4000, seed=index + 100)
+    spheres, tolerance = fit_spheres(mesh)
+    solid = _solid(mesh)  # an open or flat part is fitted as a closed one around it
+    points, _ = trimesh.sample.sample_surface(solid, 4000, seed=index + 100)
+    gap = np.linalg.norm(points[:, None, :] - spheres[None, :, :3], axis=2) - spheres[None, :, 3]
+    assert np.isfinite(spheres).all() and (spheres[:, 3] > 0).all()
+    assert tolerance >= SPHERE_TOLERANCE
+    assert (gap.min(axis=1) <= 1e-3).mean() >= COVERAGE - 0.02
+    assert _protrusion(solid, spheres) <= tolerance + 1e-3
 
-    def reached(spheres: np.ndarray) -> np.ndarray:
-        gap = np.linalg.norm(points[:, None, :] - spheres[None, :, :3], axis=2) - spheres[None, :, 3]
-        return gap.min(axis=1) <= 1e-3
 
-    assert np.isfinite(fitted).all() and (fitted[:, 3] >= 0).all()
-    assert np.allclose(full[:, :3], fitted[:, :3]) and (fitted[:, 3] <= full[:, 3] + 1e-12).all()
-    assert reached(full).mean() >= 0.995
-    assert reached(fitted).mean() >= COVERAGE
+def test_the_pandas_spheres_reach_at_most_the_tolerance_beyond_its_links():
+    """Every link of the Panda (its base aside) gets spheres within SPHERE_TOLERANCE of it, not the
+    escalated tolerance of a part too thin for its spheres: refinement then reads a valid configuration
+    a few centimetres from a wall as clear."""
+    import trimesh
+
+    from mace_ros.world.robot import RobotModel
+    from mace_ros.world.spheres import SPHERE_TOLERANCE, _collision_mesh, fit_spheres
+    robot = RobotModel.from_config()
+    urdf_dir = robot.spec.urdf_path.parent
+    for link in robot.urdf.robot.links:
+        meshes = [m for m in (_collision_mesh(c, urdf_dir) for c in link.collisions) if m is not None]
+        if not meshes or link.name == robot.spec.base_link:
+            continue
+        mesh = trimesh.util.concatenate(meshes)
+        spheres, tolerance = fit_spheres(mesh)
+        assert tolerance == SPHERE_TOLERANCE, link.name
+        assert _protrusion(mesh, spheres) <= SPHERE_TOLERANCE + 1e-3, link.name
+
+
+def test_winding_numbers_tell_inside_from_outside_where_shells_overlap():
+    """Two overlapping boxes as one mesh (as a link's several collision shapes are concatenated): a ray's
+    parity reads their overlap as outside; the winding number counts it twice inside."""
+    import trimesh
+
+    from mace_ros.world.spheres import winding_numbers
+    a = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    b = trimesh.creation.box(extents=(0.1, 0.1, 0.1), transform=trimesh.transformations.translation_matrix((0.05, 0, 0)))
+    mesh = trimesh.util.concatenate([a, b])
+    w = winding_numbers(mesh, np.array([[-0.04, 0, 0], [0.025, 0, 0], [0.09, 0, 0], [0.2, 0, 0], [0, 0.2, 0]]))
+    assert np.allclose(w, [1, 2, 1, 0, 0], atol=1e-6)

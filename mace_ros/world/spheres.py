@@ -3,9 +3,10 @@
 The exact check (FCL on the meshes) decides whether an answer is valid; refinement needs something
 else: a clearance that is cheap for a whole batch and differentiable in the joints, so that a
 candidate can be pushed out of contact (cuRobo does the same). Each link's collision geometry is
-covered by a few spheres (k-means of points on its surface; each sphere reaches most of its
-cluster, `COVERAGE`, not its farthest corner: see `fit_spheres`), and obstacles become analytic signed distance functions:
-boxes, spheres and cylinders exactly, cones and meshes by their bounding box.
+covered by a few spheres inside it that reach at most `SPHERE_TOLERANCE` beyond its surface (see
+`fit_spheres`), so that a valid configuration near an obstacle reads as clear; obstacles become
+analytic signed distance functions: boxes, spheres and cylinders exactly, cones and meshes by their
+bounding box.
 """
 
 from __future__ import annotations
@@ -17,18 +18,24 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import trimesh
-from scipy.cluster.vq import kmeans2
+from scipy.spatial import cKDTree
 
 from mace_ros.world.robot import RobotModel, resolve_mesh_uri
 from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive, TriangleMesh, cone_mesh
 
-SPHERE_SPACING = 0.035  # m: about one sphere per 3.5 cm of a link's longest extent
+SPHERE_SPACING = 0.035  # m: a part gets at least one sphere per 3.5 cm of its longest extent (and 8 at the least)
 SURFACE_POINTS = 2000
-# Share of its cluster's surface points each sphere reaches. Reaching every one (1.0) made the Panda's
-# spheres 1-2 cm fatter than its links (the hand's 5 cm for a 3 cm half-thickness): in a 14 cm slot
-# every valid answer read as in contact, so none finished early and the checks went by error alone
-# (in-process, slot goals at 0.08 s: 91 % solved with 1.0, 96 % with 0.9; medians in the other
-# scenes 0.2-1.8 ms lower). The model guides refinement; the exact check on the meshes decides.
+CANDIDATES = 800  # surface points whose inscribed ball is a candidate sphere
+MIN_SPHERES, MAX_SPHERES = 8, 24  # per part
+# How far a sphere may reach beyond its part: the spheres are inscribed balls grown by this much (more
+# only where that many spheres would not reach COVERAGE of the part). Spheres fitted around surface
+# clusters reached 3.5-5.6 cm beyond the Panda's links, so that every valid answer in the tunnel, slot,
+# side_box and back_cubby read as in contact (its witnesses' spheres 1-4 cm deep in the walls): 1.5 cm
+# with 8 spheres a link (69 in all, 53 before), in process, 90 goals a scene: tunnel 79 -> 89 solved and
+# the paired median time x 0.65, slot 83 -> 90, side_box x 0.92, the free space, table and shelf within 3 %.
+SPHERE_TOLERANCE = 0.015
+# Share of a part's surface points its spheres must reach: the last corners cost the most spheres, and
+# the model only guides refinement; the exact check on the meshes decides.
 COVERAGE = 0.9
 
 
@@ -49,23 +56,106 @@ def _collision_mesh(collision, urdf_dir) -> trimesh.Trimesh | None:
     return mesh.apply_transform(origin)
 
 
-def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, seed: int = 0, coverage: float = COVERAGE) -> np.ndarray:
-    """(K, 4) spheres (centre, radius): each reaches `coverage` of the surface points nearest its centre
-    (1.0: the union covers every sampled point)."""
-    points, _ = trimesh.sample.sample_surface(mesh, SURFACE_POINTS, seed=seed)
-    points = np.vstack([points, mesh.vertices])
+def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, tolerance: float = SPHERE_TOLERANCE, seed: int = 0,
+                coverage: float = COVERAGE) -> tuple[np.ndarray, float]:
+    """(K, 4) spheres (centre, radius) inside the part, each reaching at most `tolerance` beyond it, that
+    together reach `coverage` of its surface points: balls inscribed in the part (the shrinking-ball
+    construction of the medial axis) grown by the tolerance, picked greedily by how many surface points
+    each newly reaches. Where `MIN_SPHERES`-`MAX_SPHERES` spheres (by `spacing`) would not reach the
+    coverage (a thin plate), the tolerance doubles until they do; it is returned beside the spheres. A
+    part that is not a closed surface is fitted as its convex hull."""
+    solid = _solid(mesh)
+    points, faces = trimesh.sample.sample_surface(solid, SURFACE_POINTS, seed=seed)
+    points = np.vstack([points, solid.vertices])
+    normals = np.vstack([solid.face_normals[faces], solid.vertex_normals])
     extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
-    k = int(np.clip(round(extent / spacing), 1, 16))
-    if k == 1:
-        centres, labels = points.mean(axis=0, keepdims=True), np.zeros(len(points), dtype=int)
-    else:
-        centres, labels = kmeans2(points, k, seed=seed, minit="++")
-    spheres = []
-    for c in range(len(centres)):
-        members = points[labels == c]
-        if len(members):
-            spheres.append([*centres[c], np.quantile(np.linalg.norm(members - centres[c], axis=1), coverage)])
-    return np.asarray(spheres)
+    cap = int(np.clip(round(extent / spacing), MIN_SPHERES, MAX_SPHERES))
+    centres, radii = _inscribed_balls(solid, points, normals, np.random.default_rng(seed), extent)
+    if not len(centres):  # no ball found inside (a sliver): one sphere around it all
+        centre = points.mean(axis=0)
+        radius = np.linalg.norm(points - centre, axis=1).max()
+        return np.array([[*centre, radius]]), radius
+    surface = points[:SURFACE_POINTS]  # area-uniform: the coverage counts these, not the vertices (dense on fine detail)
+    reach = np.linalg.norm(surface[None] - centres[:, None], axis=2) - radii[:, None]  # (C, P): how far outside each ball
+    while True:
+        chosen, reached = _greedy_cover(reach <= tolerance, cap)
+        if reached >= coverage or tolerance >= extent:
+            return np.column_stack([centres[chosen], radii[chosen] + tolerance]), tolerance
+        tolerance *= 2
+
+
+def _solid(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The part as a closed surface: itself, its convex hull, or (a flat one) its bounding box 1 mm thick."""
+    with np.errstate(invalid="ignore", divide="ignore"):  # a flat part's volume is 0 (its centre of mass 0 / 0)
+        if mesh.is_watertight and mesh.volume > 0:
+            return mesh
+        try:
+            hull = mesh.convex_hull
+            if hull.is_watertight and hull.volume > 0:
+                return hull
+        except Exception:  # qhull refuses flat point sets
+            pass
+    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
+    return trimesh.creation.box(extents=np.maximum(hi - lo, 1e-3), transform=trimesh.transformations.translation_matrix((lo + hi) / 2))
+
+
+def _inscribed_balls(solid: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, rng: np.random.Generator,
+                     extent: float, rounds: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (C, 3) and radii (C,) of the largest balls inside the part touching it at `CANDIDATES` of
+    its surface points: each ball starts as large as the part and shrinks to pass through the surface
+    point nearest its centre, until none is nearer than its radius."""
+    tree = cKDTree(points)
+    pick = rng.choice(len(points), min(CANDIDATES, len(points)), replace=False)
+    touch, inward = points[pick], -normals[pick]
+    radius = np.full(len(pick), extent)
+    moving = np.ones(len(pick), dtype=bool)
+    for _ in range(rounds):
+        rows = np.flatnonzero(moving)
+        if not len(rows):
+            break
+        distance, nearest = tree.query(touch[rows] + radius[rows, None] * inward[rows])
+        chord = points[nearest] - touch[rows]
+        along = 2 * np.einsum("ij,ij->i", inward[rows], chord)
+        shrunk = np.einsum("ij,ij->i", chord, chord) / np.maximum(along, 1e-12)
+        shrinks = (distance < radius[rows] * (1 - 1e-3)) & (nearest != pick[rows]) & (along > 1e-12) & (shrunk < radius[rows])
+        radius[rows[shrinks]] = shrunk[shrinks]
+        moving[rows[~shrinks]] = False
+    centres = touch + radius[:, None] * inward
+    centres = centres[winding_numbers(solid, centres) > 0.5]
+    if not len(centres):
+        return centres, np.zeros(0)
+    _, surface_distance, _ = trimesh.proximity.closest_point(solid, centres)
+    return centres, np.minimum(tree.query(centres)[0], surface_distance)
+
+
+def winding_numbers(mesh: trimesh.Trimesh, points: np.ndarray, block: int = 64) -> np.ndarray:
+    """(P,) how many times the surface winds around each point (1 inside, 0 outside): the sum of its
+    triangles' solid angles over 4 pi. Unlike a ray's parity (`mesh.contains`), it stays right on meshes
+    with inner shells or crossing faces (the UR5's disagree with their ray tests at 2-14 % of points)."""
+    triangles = mesh.triangles
+    out = np.empty(len(points))
+    for start in range(0, len(points), block):
+        a, b, c = (triangles[None, :, k] - points[start : start + block, None] for k in range(3))  # (p, F, 3) each
+        la, lb, lc = (np.linalg.norm(v, axis=2) for v in (a, b, c))
+        numerator = np.einsum("pfk,pfk->pf", a, np.cross(b, c))
+        denominator = la * lb * lc + np.einsum("pfk,pfk->pf", a, b) * lc + np.einsum("pfk,pfk->pf", a, c) * lb \
+            + np.einsum("pfk,pfk->pf", b, c) * la
+        out[start : start + block] = np.arctan2(numerator, denominator).sum(axis=1) / (2 * np.pi)
+    return out
+
+
+def _greedy_cover(reaches: np.ndarray, cap: int) -> tuple[list[int], float]:
+    """Up to `cap` rows of `reaches` (C, P), each reaching the most points not yet reached; and the share reached."""
+    unreached = np.ones(reaches.shape[1], dtype=bool)
+    chosen: list[int] = []
+    while unreached.any() and len(chosen) < cap:
+        gain = (reaches & unreached).sum(axis=1)
+        best = int(gain.argmax())
+        if not gain[best]:
+            break
+        chosen.append(best)
+        unreached &= ~reaches[best]
+    return chosen, 1 - unreached.mean()
 
 
 def _shape_mesh(shape: Primitive | TriangleMesh) -> trimesh.Trimesh:
@@ -99,7 +189,7 @@ class RobotSpheres:
             meshes = [m for m in (_collision_mesh(c, urdf_dir) for c in link.collisions) if m is not None]
             if meshes:
                 # Off the chain (the fingers): rigid on a chain link while their joints are held.
-                self._add_group(link.name, fit_spheres(trimesh.util.concatenate(meshes), spacing))
+                self._add_group(link.name, fit_spheres(trimesh.util.concatenate(meshes), spacing)[0])
         self._index()
 
     def _add_group(self, link: str, spheres: np.ndarray) -> None:
@@ -124,7 +214,7 @@ class RobotSpheres:
         out.groups = list(self.groups)
         for held in attached:
             meshes = [_shape_mesh(shape).apply_transform(pose.matrix()) for shape, pose in held.obstacle.shapes_in_base()]
-            out._add_group(held.link, fit_spheres(trimesh.util.concatenate(meshes), self.spacing))
+            out._add_group(held.link, fit_spheres(trimesh.util.concatenate(meshes), self.spacing)[0])
         out._index()
         return out
 
