@@ -184,7 +184,7 @@ def test_refinement_pushes_the_held_object_out_of_the_table(world, robot):
     target = robot.tip_position(HOME)[0]
 
     def held_contact(x: torch.Tensor) -> torch.Tensor:
-        return contact_cost(scene.spheres, scene.field, scene.spheres.centres(x), 0.005)
+        return contact_cost(scene.spheres, scene.field, scene.spheres.centres(x), RefineOptions().clearance)
 
     blind = refine(robot, q, target, RefineOptions(), bare.spheres, scene.field)
     aware = refine(robot, q, target, RefineOptions(), scene.spheres, scene.field)

@@ -40,13 +40,30 @@ def test_obstacle_aware_refinement_moves_candidates_out_of_contact(world, robot,
         q = prior.sample(target, 64, generator=gen)
         blind = refine(robot, q, target, RefineOptions(iterations=0, polish=12))
         aware = refine(robot, q, target, RefineOptions(), world.spheres, field)
-        assert (aware.contact.sum() < contact_cost(world.spheres, field, world.spheres.centres(blind.q), 0.005).sum())
+        assert (aware.contact.sum() < contact_cost(world.spheres, field, world.spheres.centres(blind.q), RefineOptions().clearance).sum())
         ok = aware.error <= 1e-3
         converged += int(ok.sum())
         blind_free += int(world.verify(blind.q[blind.error <= 1e-3]).sum())
         aware_free += int(world.verify(aware.q[ok]).sum())
     assert converged >= 0.9 * 3 * 64
     assert aware_free >= 2 * blind_free + 20, (blind_free, aware_free)
+
+
+def test_the_solver_keeps_the_spheres_the_worlds_padding_farther_from_obstacles(robot, prior, target):
+    """The exact check keeps `padding` from obstacles, so refinement aims its sphere margin that much farther:
+    without it, answers refined against the bare spheres failed the padded check (side_box at 2 cm: 12 of 30
+    solved at 0.1 s, 23 with it)."""
+    from mace_ros.world.collision import CollisionWorld
+    padded = CollisionWorld(robot, padding=0.03)
+    try:
+        padded.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
+        solver = BatchSolver(padded, prior, SolveOptions())
+        solver.admit(SolveRequest(target, deadline=time.monotonic() + 0.1))
+        (group,) = solver._groups.values()
+        assert group.options.clearance == pytest.approx(SolveOptions().refine.clearance + 0.03)
+        solver.abandon()
+    finally:
+        padded.close()
 
 
 def test_solutions_are_valid_distinct_and_ranked(world, robot, prior, target):

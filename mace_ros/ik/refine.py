@@ -37,7 +37,10 @@ class RefineOptions:
     iterations: int = 8  # with the collision term
     damping: float = 0.02  # damped least squares lambda
     max_step: float = 0.5  # rad, norm of one step
-    clearance: float = 0.005  # m: the sphere model's margin to obstacles that refinement aims for
+    # m: the margin to obstacles refinement aims for on the sphere model, beyond the world's padding (the
+    # solver adds it). 0: the spheres already reach up to 1.5 cm beyond the links (`spheres.SPHERE_TOLERANCE`);
+    # in process, 60 goals a scene, 0 against 5 mm: tunnel, slot, back_cubby, side_box x 0.91-0.95 in time.
+    clearance: float = 0.0
     max_null_step: float = 0.5  # rad, norm of one null-space (collision) step
     polish: int = 6  # final iterations on the task alone (no collision term)
     orientation_tolerance: float = 0.01  # rad: refine_pose's convergence on the rotation

@@ -92,10 +92,14 @@ class SolveOptions:
         if not self.position_tolerance > 0 or not self.orientation_tolerance > 0 or not self.distinct_threshold >= 0:
             raise InvalidInputError("position_tolerance and orientation_tolerance must be positive and distinct_threshold non-negative")
 
-    def refine_options(self, position_tolerance: float | None = None, orientation_tolerance: float | None = None) -> RefineOptions:
-        """Refinement as the solver runs it, converging to these tolerances (default: the options')."""
+    def refine_options(self, position_tolerance: float | None = None, orientation_tolerance: float | None = None,
+                       padding: float = 0.0) -> RefineOptions:
+        """Refinement as the solver runs it, converging to these tolerances (default: the options') and
+        keeping the spheres `padding` (the exact check's) farther from obstacles: with 2 cm of padding and
+        the margin left out, side_box goals at 0.1 s were 12 of 30 solved, 23 with it."""
         return replace(self.refine, position_tolerance=position_tolerance or self.position_tolerance,
-                       orientation_tolerance=orientation_tolerance or self.orientation_tolerance)
+                       orientation_tolerance=orientation_tolerance or self.orientation_tolerance,
+                       clearance=self.refine.clearance + padding)
 
 
 @dataclass
@@ -475,7 +479,7 @@ class BatchSolver:
             pose = job.rotation is not None
             key = (scene.version, request.avoid_collisions, pose, job.position_tolerance, job.orientation_tolerance)
             if key not in self._groups:
-                refine_options = self.options.refine_options(job.position_tolerance, job.orientation_tolerance)
+                refine_options = self.options.refine_options(job.position_tolerance, job.orientation_tolerance, self.world.padding)
                 self._groups[key] = _Group(scene, request.avoid_collisions, pose, refine_options, robot.spec.tip_link)
             group = self._groups[key]
             group.jobs.append(job)

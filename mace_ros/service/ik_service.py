@@ -133,7 +133,7 @@ class IKService:
         self._process = solver_process
         self._solver = solver_process or BatchSolver(world, prior, config.solve, pose_prior=pose_prior)
         self._tuning_checker = world.exact_checker()  # the tuner's exact checks never wait for the solver's
-        self.scene_models = SceneModels(world, prior, pose_prior, self._solver.set_scene_model, config.solve.refine_options(),
+        self.scene_models = SceneModels(world, prior, pose_prior, self._solver.set_scene_model, config.solve.refine_options(padding=world.padding),
                                         self._tuning_checker, config.scene_tuning)
         self._in_flight: list[Ticket] = []  # admitted to the solver, not yet answered (worker thread only)
         self.scheduler = DeadlineScheduler(self._step, self._expired, max_batch=config.max_batch,
@@ -143,7 +143,8 @@ class IKService:
 
     def set_padding(self, padding: float) -> None:
         """A new clearance from obstacles; cached posteriors were tuned for the old one and are dropped."""
-        self._tuning_checker.padding = self.scene.set_padding(padding)
+        self._tuning_checker.padding = padding = self.scene.set_padding(padding)
+        self.scene_models.tuner.refine_options = self.config.solve.refine_options(padding=padding)
         self.posteriors.clear()
 
     def reconfigure(self, config: ServiceConfig) -> None:
@@ -359,7 +360,8 @@ class IKService:
 
         # Small chunks: between two pauses the tuner holds the interpreter for one chunk's refinement.
         # The refined score refines as the solver does (`refine.advance`), to the server's tolerances.
-        extra = {"pause": pause, "checker": self._tuning_checker, "chunk": 8, "refine_options": self.config.solve.refine_options()} \
+        refine_options = self.config.solve.refine_options(padding=self.world.padding)
+        extra = {"pause": pause, "checker": self._tuning_checker, "chunk": 8, "refine_options": refine_options} \
             if self.config.tuning_score == "refined" else {}
         score = tuning_score(self.config.tuning_score, self.robot, self.world, job.target, job.rotation, **extra)
         result = tuner.tune(model, score, job.on_progress, pause=pause)
