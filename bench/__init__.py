@@ -13,10 +13,23 @@ from pathlib import Path
 def publish(report_dir: str | os.PathLike, name: str, results: dict, started: float, tables: Callable[[dict], str]) -> dict:
     """Stamp `results` with the seconds since `started` (perf_counter), print its tables and write the report."""
     results["elapsed_s"] = time.perf_counter() - started
-    markdown = tables(results)
+    results["pace_s"] = machine_pace_s()
+    markdown = tables(results) + (f"\n\nThe machine's pace at the end of this run: `sum(range(10**7))` in {results['pace_s']:.2f} s "
+                                  "(0.13-0.14 s in this project's fast hours, 0.23-0.26 s in its slow ones).\n")
     print(markdown)
     write_report(report_dir, name, results, markdown)
     return results
+
+
+def machine_pace_s() -> float:
+    """Seconds for one core to run `sum(range(10**7))`: the same machine runs 1.5-2x slower in some hours
+    than in others, so each report says which hour it ran in (best of three)."""
+    times = []
+    for _ in range(3):
+        start = time.perf_counter()
+        sum(range(10**7))
+        times.append(time.perf_counter() - start)
+    return min(times)
 
 
 def write_report(report_dir: str | os.PathLike, name: str, data: dict, markdown: str) -> Path:
