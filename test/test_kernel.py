@@ -12,9 +12,10 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from bench.scenes import SCENE_NAMES, load_scene
+from mace_ros.ik import kernel
 from mace_ros.ik.refine import RefineOptions, pose_task, position_task, probe
 from mace_ros.world.robot import DEFAULT_ROBOT_CONFIG, RobotModel, RobotSpec
-from mace_ros.world.shapes import Obstacle, Pose, Primitive
+from mace_ros.world.shapes import AttachedObject, Obstacle, Pose, Primitive
 from mace_ros.world.spheres import ObstacleField, RobotSpheres
 
 TOL = 1e-6
@@ -105,10 +106,30 @@ def test_the_kernel_matches_torch_in_every_bench_scene(robot64, spheres64, scene
 
 def test_the_kernel_matches_torch_among_every_kind_of_shape(robot64, spheres64):
     field = ObstacleField.build(MIXED, robot64.device, torch.float64)
-    held = spheres64.holding([])  # a copy: the cache is per sphere model
+    # Holding a carton: a part of its own on the hand, skipped or not apart from the hand's spheres.
+    held = spheres64.holding([AttachedObject("panda_hand", Obstacle("carton", Pose((0.0, 0.0, 0.17)), (Primitive("box", (0.08, 0.12, 0.1)),)))])
     for seed in range(5):
         _compare(robot64, held, field, _position(robot64), 100 + seed, rows=64)
         _compare(robot64, held, field, _pose(robot64), 200 + seed, rows=64)
+
+
+def test_parts_far_from_every_obstacle_are_skipped_without_changing_the_answer(robot64, spheres64):
+    """The per-part bounding sphere skips whole links: with a clearance that reaches some shapes from some
+    parts and not others, the kernel still matches torch, and each part's bound holds all its spheres."""
+    arrays = kernel.sphere_arrays(spheres64)
+    for part in range(len(arrays.part_radius)):
+        spheres = slice(arrays.part_start[part], arrays.part_start[part + 1])
+        assert (arrays.frame[spheres] == arrays.part_frame[part]).all()
+        reach = np.linalg.norm(arrays.centre[spheres] - arrays.part_centre[part], axis=1) + arrays.radius[spheres]
+        assert (reach <= arrays.part_radius[part] + 1e-12).all()
+    field = ObstacleField.build(MIXED, robot64.device, torch.float64)
+    for clearance in (0.0, 0.02, 0.1):
+        options = replace(REFERENCE, clearance=clearance)
+        q = _batch(robot64, 64, 7)
+        task = position_task(_targets(robot64, q, 7), options)
+        aware = torch.ones(64, dtype=torch.bool)
+        _same(probe(robot64, q, task, options, spheres64, field, aware),
+              probe(robot64, q, task, replace(options, compiled=True), spheres64, field, aware))
 
 
 def test_one_target_for_every_row_and_other_options(robot64, spheres64):

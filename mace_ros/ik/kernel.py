@@ -28,12 +28,18 @@ NEAR_PI = 0.1
 @dataclass(frozen=True)
 class SphereArrays:
     """The robot's spheres: the chain frame each rides on, its centre in that frame, its radius and
-    how many of the first joints move it."""
+    how many of the first joints move it; and per part (a link or held object, its spheres
+    `part_start[i]:part_start[i + 1]`) one sphere around all of them, so that a part far from an
+    obstacle skips it in one test instead of one per sphere."""
 
     frame: np.ndarray  # (S,) int64
     centre: np.ndarray  # (S, 3)
     radius: np.ndarray  # (S,)
     joints: np.ndarray  # (S,) int64
+    part_start: np.ndarray  # (P + 1,) int64
+    part_frame: np.ndarray  # (P,) int64
+    part_centre: np.ndarray  # (P, 3)
+    part_radius: np.ndarray  # (P,)
 
 
 @dataclass(frozen=True)
@@ -82,15 +88,23 @@ def sphere_arrays(spheres) -> SphereArrays:
     index = {link: i for i, link in enumerate(robot.chain_links)}
     moving = robot.joints_moving
     frame, centre, radius, joints = [], [], [], []
+    part_start, part_frame, part_centre, part_radius = [0], [], [], []
     for parent, offset, balls in spheres.groups:
         offset, balls = as_f64(offset), as_f64(balls)
-        for x, y, z, r in balls:
-            frame.append(index[parent])
-            centre.append(offset[:3, :3] @ np.array([x, y, z]) + offset[:3, 3])
-            radius.append(r)
-            joints.append(moving[parent])
+        centres = balls[:, :3] @ offset[:3, :3].T + offset[:3, 3]
+        frame += [index[parent]] * len(balls)
+        centre += list(centres)
+        radius += list(balls[:, 3])
+        joints += [moving[parent]] * len(balls)
+        middle = (centres.min(axis=0) + centres.max(axis=0)) / 2
+        part_start.append(len(radius))
+        part_frame.append(index[parent])
+        part_centre.append(middle)
+        part_radius.append(float(np.max(np.linalg.norm(centres - middle, axis=1) + balls[:, 3])))
     return SphereArrays(np.array(frame, dtype=np.int64), np.array(centre, dtype=np.float64).reshape(-1, 3),
-                        np.array(radius, dtype=np.float64), np.array(joints, dtype=np.int64))
+                        np.array(radius, dtype=np.float64), np.array(joints, dtype=np.int64), np.array(part_start, dtype=np.int64),
+                        np.array(part_frame, dtype=np.int64), np.array(part_centre, dtype=np.float64).reshape(-1, 3),
+                        np.array(part_radius, dtype=np.float64))
 
 
 def _bounds(inverse: np.ndarray, radius: np.ndarray) -> np.ndarray:
@@ -108,7 +122,8 @@ def field_arrays(field) -> FieldArrays:
 
 EMPTY_FIELD = FieldArrays(np.zeros((0, 4, 4)), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, 4, 4)), np.zeros((0, 2)),
                           np.zeros((0, 4)), np.zeros((0, 4)))
-NO_SPHERES = SphereArrays(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64))
+NO_SPHERES = SphereArrays(np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(1, dtype=np.int64),
+                          np.zeros(0, dtype=np.int64), np.zeros((0, 3)), np.zeros(0))
 
 
 def probe_rows(chain: ChainArrays, q: np.ndarray, target: np.ndarray, rotation: np.ndarray | None, settings: StepSettings,
@@ -135,7 +150,7 @@ def probe_rows(chain: ChainArrays, q: np.ndarray, target: np.ndarray, rotation: 
 
 
 def _spheres(s: SphereArrays) -> tuple:
-    return s.frame, s.centre, s.radius, s.joints
+    return s.frame, s.centre, s.radius, s.joints, s.part_start, s.part_frame, s.part_centre, s.part_radius
 
 
 def _field(f: FieldArrays) -> tuple:
@@ -200,15 +215,17 @@ def _far(p: np.ndarray, bound: np.ndarray, k: int, limit: float) -> bool:
 
 
 @_inline
-def _nearest(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound, cyl_bound,
+def _nearest(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound, cyl_bound, near: np.ndarray,
              normal: np.ndarray, g: np.ndarray, local: np.ndarray) -> float:
     """ObstacleField.distance_and_gradient for one point, where it is below `limit`: the signed distance
     to the nearest shape (boxes, then spheres, then cylinders; the first of equals) and its unit
-    gradient in `normal`. Shapes whose bounding sphere is `limit` away are skipped: the result is the
-    same whenever the distance is below `limit` (inf otherwise). `g` and `local` are scratch space."""
+    gradient in `normal`. Shapes not `near` (boxes, spheres, cylinders in that order), or whose bounding
+    sphere is `limit` away, are skipped: the result is the same whenever the distance is below `limit`
+    (inf otherwise). `g` and `local` are scratch space."""
     best = np.inf
-    for k in range(box_half.shape[0]):
-        if _far(p, box_bound, k, limit):
+    boxes, spheres = box_half.shape[0], sphere.shape[0]
+    for k in range(boxes):
+        if not near[k] or _far(p, box_bound, k, limit):
             continue
         for i in range(3):
             local[i] = box_inv[k, i, 0] * p[0] + box_inv[k, i, 1] * p[1] + box_inv[k, i, 2] * p[2] + box_inv[k, i, 3]
@@ -218,7 +235,9 @@ def _nearest(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cy
             best = d
             for i in range(3):
                 normal[i] = box_inv[k, 0, i] * g[0] + box_inv[k, 1, i] * g[1] + box_inv[k, 2, i] * g[2]
-    for k in range(sphere.shape[0]):
+    for k in range(spheres):
+        if not near[boxes + k]:
+            continue
         o0, o1, o2 = p[0] - sphere[k, 0], p[1] - sphere[k, 1], p[2] - sphere[k, 2]
         norm = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2)
         d = norm - sphere[k, 3]
@@ -227,7 +246,7 @@ def _nearest(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cy
             norm = max(norm, 1e-9)
             normal[0], normal[1], normal[2] = o0 / norm, o1 / norm, o2 / norm
     for k in range(cyl_size.shape[0]):
-        if _far(p, cyl_bound, k, limit):
+        if not near[boxes + spheres + k] or _far(p, cyl_bound, k, limit):
             continue
         for i in range(3):
             local[i] = cyl_inv[k, i, 0] * p[0] + cyl_inv[k, i, 1] * p[1] + cyl_inv[k, i, 2] * p[2] + cyl_inv[k, i, 3]
@@ -242,10 +261,44 @@ def _nearest(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cy
     return best
 
 
+@_inline
+def _mark_near(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound, cyl_bound, near: np.ndarray,
+               g: np.ndarray, local: np.ndarray) -> bool:
+    """Which shapes come closer than `limit` to p (into `near`, boxes then spheres then cylinders), and
+    whether any does. With p a part's bounding centre and `limit` its radius plus the clearance, a shape
+    not near is at least the clearance from every sphere of the part: the signed distance moves no
+    faster than the point, so it is skipped for all of them and nothing they compute changes."""
+    boxes, spheres = box_half.shape[0], sphere.shape[0]
+    any_near = False
+    for k in range(boxes):
+        near[k] = False
+        if _far(p, box_bound, k, limit):
+            continue
+        for i in range(3):
+            local[i] = box_inv[k, i, 0] * p[0] + box_inv[k, i, 1] * p[1] + box_inv[k, i, 2] * p[2] + box_inv[k, i, 3]
+        near[k] = _box_like(abs(local[0]) - box_half[k, 0], abs(local[1]) - box_half[k, 1], abs(local[2]) - box_half[k, 2], 3,
+                            1.0, 1.0, 1.0, g) < limit
+        any_near = any_near or near[k]
+    for k in range(spheres):
+        o0, o1, o2 = p[0] - sphere[k, 0], p[1] - sphere[k, 1], p[2] - sphere[k, 2]
+        near[boxes + k] = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2) - sphere[k, 3] < limit
+        any_near = any_near or near[boxes + k]
+    for k in range(cyl_size.shape[0]):
+        near[boxes + spheres + k] = False
+        if _far(p, cyl_bound, k, limit):
+            continue
+        for i in range(3):
+            local[i] = cyl_inv[k, i, 0] * p[0] + cyl_inv[k, i, 1] * p[1] + cyl_inv[k, i, 2] * p[2] + cyl_inv[k, i, 3]
+        radial = math.sqrt(local[0] * local[0] + local[1] * local[1])
+        near[boxes + spheres + k] = _box_like(radial - cyl_size[k, 1], abs(local[2]) - cyl_size[k, 0], 0.0, 2, 1.0, 1.0, 1.0, g) < limit
+        any_near = any_near or near[boxes + spheres + k]
+    return any_near
+
+
 @_jit
 def _probe(q, offsets, axes, joint, lower, upper, target, rotation, pose, scale, tol, angle_tol, damping, max_step,
-           s_frame, s_centre, s_radius, s_joints, box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound, cyl_bound,
-           aware, contact_on, clearance, max_null_step, residual, converged, contact, stepped):
+           s_frame, s_centre, s_radius, s_joints, part_start, part_frame, part_centre, part_radius, box_inv, box_half, sphere, cyl_inv,
+           cyl_size, box_bound, cyl_bound, aware, contact_on, clearance, max_null_step, residual, converged, contact, stepped):
     rows, dof = q.shape
     frames = offsets.shape[0]
     m = 6 if pose else 3
@@ -268,6 +321,7 @@ def _probe(q, offsets, axes, joint, lower, upper, target, rotation, pose, scale,
     step = np.empty(dof)
     null = np.empty(dof)
     jg = np.empty(m)
+    near = np.empty(box_half.shape[0] + sphere.shape[0] + cyl_size.shape[0], dtype=np.bool_)
     for b in range(rows):
         walk_chain(q, b, offsets, axes, joint, t, links, origins, world_axes, fk_scratch, rot)
         # The task: residual, Jacobian, converged.
@@ -331,22 +385,30 @@ def _probe(q, offsets, axes, joint, lower, upper, target, rotation, pose, scale,
             cost = 0.0
             for c in range(dof):
                 gradient[c] = 0.0
-            for s in range(s_radius.shape[0]):
-                f = s_frame[s]
+            for part in range(part_radius.shape[0]):
+                f = part_frame[part]
                 for i in range(3):
-                    centre[i] = (links[f, i, 0] * s_centre[s, 0] + links[f, i, 1] * s_centre[s, 1] + links[f, i, 2] * s_centre[s, 2]
-                                 + links[f, i, 3])
-                distance = _nearest(centre, clearance + s_radius[s], box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound, cyl_bound,
-                                    normal, g_scratch, local_scratch)
-                depth = max(clearance - (distance - s_radius[s]), 0.0)
-                if depth <= 0.0:
+                    centre[i] = (links[f, i, 0] * part_centre[part, 0] + links[f, i, 1] * part_centre[part, 1]
+                                 + links[f, i, 2] * part_centre[part, 2] + links[f, i, 3])
+                if not _mark_near(centre, clearance + part_radius[part], box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound,
+                                  cyl_bound, near, g_scratch, local_scratch):
                     continue
-                cost += depth * depth
-                g0, g1, g2 = -2.0 * depth * normal[0], -2.0 * depth * normal[1], -2.0 * depth * normal[2]
-                for j in range(s_joints[s]):
-                    d0, d1, d2 = centre[0] - origins[j, 0], centre[1] - origins[j, 1], centre[2] - origins[j, 2]
-                    gradient[j] += (world_axes[j, 0] * (d1 * g2 - d2 * g1) + world_axes[j, 1] * (d2 * g0 - d0 * g2)
-                                    + world_axes[j, 2] * (d0 * g1 - d1 * g0))
+                for s in range(part_start[part], part_start[part + 1]):
+                    f = s_frame[s]
+                    for i in range(3):
+                        centre[i] = (links[f, i, 0] * s_centre[s, 0] + links[f, i, 1] * s_centre[s, 1] + links[f, i, 2] * s_centre[s, 2]
+                                     + links[f, i, 3])
+                    distance = _nearest(centre, clearance + s_radius[s], box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound,
+                                        cyl_bound, near, normal, g_scratch, local_scratch)
+                    depth = max(clearance - (distance - s_radius[s]), 0.0)
+                    if depth <= 0.0:
+                        continue
+                    cost += depth * depth
+                    g0, g1, g2 = -2.0 * depth * normal[0], -2.0 * depth * normal[1], -2.0 * depth * normal[2]
+                    for j in range(s_joints[s]):
+                        d0, d1, d2 = centre[0] - origins[j, 0], centre[1] - origins[j, 1], centre[2] - origins[j, 2]
+                        gradient[j] += (world_axes[j, 0] * (d1 * g2 - d2 * g1) + world_axes[j, 1] * (d2 * g0 - d0 * g2)
+                                        + world_axes[j, 2] * (d0 * g1 - d1 * g0))
             contact[b] = cost
             # Null-space descent: (I - x^T J) gradient, a Gauss-Newton length, norm-capped; only on aware rows.
             for i in range(m):
@@ -379,7 +441,8 @@ def _compile() -> None:
     chain = ChainArrays(np.eye(4)[None].repeat(2, axis=0), np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]]), np.array([0, -1]),
                         np.array([-1.0]), np.array([1.0]))
     q, target, settings = np.zeros((1, 1)), np.zeros((1, 3)), StepSettings(1e-3, 1e-2, 0.02, 0.5, 0.005, 0.5, 0.1)
-    spheres = SphereArrays(np.array([1]), np.zeros((1, 3)), np.array([0.05]), np.array([1]))
+    spheres = SphereArrays(np.array([1]), np.zeros((1, 3)), np.array([0.05]), np.array([1]), np.array([0, 1]), np.array([1]),
+                           np.zeros((1, 3)), np.array([0.05]))
     for rotation in (None, np.eye(3)[None]):
         probe_rows(chain, q, target, rotation, settings, None, None, None)
         probe_rows(chain, q, target, rotation, settings, spheres, EMPTY_FIELD, np.ones(1, dtype=np.bool_))
