@@ -13,9 +13,7 @@ from pathlib import Path
 def publish(report_dir: str | os.PathLike, name: str, results: dict, started: float, tables: Callable[[dict], str]) -> dict:
     """Stamp `results` with the seconds since `started` (perf_counter), print its tables and write the report."""
     results["elapsed_s"] = time.perf_counter() - started
-    results["pace_s"] = machine_pace_s()
-    markdown = tables(results) + (f"\n\nThe machine's pace at the end of this run: `sum(range(10**7))` in {results['pace_s']:.2f} s "
-                                  "(0.13-0.14 s in this project's fast hours, 0.23-0.26 s in its slow ones).\n")
+    markdown = tables(results)
     print(markdown)
     write_report(report_dir, name, results, markdown)
     return results
@@ -33,6 +31,10 @@ def machine_pace_s() -> float:
 
 
 def write_report(report_dir: str | os.PathLike, name: str, data: dict, markdown: str) -> Path:
+    """`<name>.json` and `<name>.md`, each ending with the machine's pace at the end of the run."""
+    data["pace_s"] = machine_pace_s()
+    markdown = markdown.rstrip("\n") + (f"\n\nThe machine's pace at the end of this run: `sum(range(10**7))` in {data['pace_s']:.2f} s "
+                                         "(0.13-0.14 s in this project's fast hours, 0.23-0.26 s in its slow ones).\n")
     out = Path(report_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(data, indent=2))
