@@ -26,6 +26,9 @@ from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive, TriangleM
 SPHERE_SPACING = 0.035  # m: a part gets at least one sphere per 3.5 cm of its longest extent (and 8 at the least)
 SURFACE_POINTS = 2000
 CANDIDATES = 800  # surface points whose inscribed ball is a candidate sphere
+# A held object is fitted on every scene version that holds it, so with fewer points: 100 ms a fit
+# with the link's counts, a few ms with these.
+HELD_SURFACE_POINTS, HELD_CANDIDATES = 600, 200
 MIN_SPHERES, MAX_SPHERES = 8, 24  # per part
 # How far a sphere may reach beyond its part: the spheres are inscribed balls grown by this much (more
 # only where that many spheres would not reach COVERAGE of the part). Spheres fitted around surface
@@ -57,7 +60,7 @@ def _collision_mesh(collision, urdf_dir) -> trimesh.Trimesh | None:
 
 
 def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, tolerance: float = SPHERE_TOLERANCE, seed: int = 0,
-                coverage: float = COVERAGE) -> tuple[np.ndarray, float]:
+                coverage: float = COVERAGE, surface_points: int = SURFACE_POINTS, candidates: int = CANDIDATES) -> tuple[np.ndarray, float]:
     """(K, 4) spheres (centre, radius) inside the part, each reaching at most `tolerance` beyond it, that
     together reach `coverage` of its surface points: balls inscribed in the part (the shrinking-ball
     construction of the medial axis) grown by the tolerance, picked greedily by how many surface points
@@ -65,18 +68,19 @@ def fit_spheres(mesh: trimesh.Trimesh, spacing: float = SPHERE_SPACING, toleranc
     coverage (a thin plate), the tolerance doubles until they do; it is returned beside the spheres. A
     part that is not a closed surface is fitted as its convex hull."""
     solid = _solid(mesh)
-    points, faces = trimesh.sample.sample_surface(solid, SURFACE_POINTS, seed=seed)
+    points, faces = trimesh.sample.sample_surface(solid, surface_points, seed=seed)
     points = np.vstack([points, solid.vertices])
     normals = np.vstack([solid.face_normals[faces], solid.vertex_normals])
     extent = float(np.max(points.max(axis=0) - points.min(axis=0)))
     cap = int(np.clip(round(extent / spacing), MIN_SPHERES, MAX_SPHERES))
-    centres, radii = _inscribed_balls(solid, points, normals, np.random.default_rng(seed), extent)
+    centres, radii = _inscribed_balls(solid, points, normals, np.random.default_rng(seed), extent, candidates)
     if not len(centres):  # no ball found inside (a sliver): one sphere around it all
         centre = points.mean(axis=0)
         radius = np.linalg.norm(points - centre, axis=1).max()
         return np.array([[*centre, radius]]), radius
-    surface = points[:SURFACE_POINTS]  # area-uniform: the coverage counts these, not the vertices (dense on fine detail)
-    reach = np.linalg.norm(surface[None] - centres[:, None], axis=2) - radii[:, None]  # (C, P): how far outside each ball
+    surface = points[:surface_points]  # area-uniform: the coverage counts these, not the vertices (dense on fine detail)
+    square = (surface**2).sum(axis=1)[None] + (centres**2).sum(axis=1)[:, None] - 2 * centres @ surface.T
+    reach = np.sqrt(np.maximum(square, 0)) - radii[:, None]  # (C, P): how far outside each ball
     while True:
         chosen, reached = _greedy_cover(reach <= tolerance, cap)
         if reached >= coverage or tolerance >= extent:
@@ -100,12 +104,12 @@ def _solid(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def _inscribed_balls(solid: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, rng: np.random.Generator,
-                     extent: float, rounds: int = 30) -> tuple[np.ndarray, np.ndarray]:
-    """Centres (C, 3) and radii (C,) of the largest balls inside the part touching it at `CANDIDATES` of
+                     extent: float, candidates: int, rounds: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """Centres (C, 3) and radii (C,) of the largest balls inside the part touching it at `candidates` of
     its surface points: each ball starts as large as the part and shrinks to pass through the surface
     point nearest its centre, until none is nearer than its radius."""
     tree = cKDTree(points)
-    pick = rng.choice(len(points), min(CANDIDATES, len(points)), replace=False)
+    pick = rng.choice(len(points), min(candidates, len(points)), replace=False)
     touch, inward = points[pick], -normals[pick]
     radius = np.full(len(pick), extent)
     moving = np.ones(len(pick), dtype=bool)
@@ -214,7 +218,8 @@ class RobotSpheres:
         out.groups = list(self.groups)
         for held in attached:
             meshes = [_shape_mesh(shape).apply_transform(pose.matrix()) for shape, pose in held.obstacle.shapes_in_base()]
-            out._add_group(held.link, fit_spheres(trimesh.util.concatenate(meshes), self.spacing)[0])
+            out._add_group(held.link, fit_spheres(trimesh.util.concatenate(meshes), self.spacing, surface_points=HELD_SURFACE_POINTS,
+                                                  candidates=HELD_CANDIDATES)[0])
         out._index()
         return out
 
