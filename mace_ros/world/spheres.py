@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import trimesh
-from scipy.spatial import cKDTree
+from scipy.spatial import QhullError, cKDTree
 
 from mace_ros.world.robot import RobotModel, resolve_mesh_uri
 from mace_ros.world.shapes import AttachedObject, Obstacle, Primitive, TriangleMesh, cone_mesh
@@ -33,9 +33,10 @@ MIN_SPHERES, MAX_SPHERES = 8, 24  # per part
 # How far a sphere may reach beyond its part: the spheres are inscribed balls grown by this much (more
 # only where that many spheres would not reach COVERAGE of the part). Spheres fitted around surface
 # clusters reached 3.5-5.6 cm beyond the Panda's links, so that every valid answer in the tunnel, slot,
-# side_box and back_cubby read as in contact (its witnesses' spheres 1-4 cm deep in the walls): 1.5 cm
-# with 8 spheres a link (69 in all, 53 before), in process, 90 goals a scene: tunnel 79 -> 89 solved and
-# the paired median time x 0.65, slot 83 -> 90, side_box x 0.92, the free space, table and shelf within 3 %.
+# side_box and back_cubby read as in contact (its witnesses' spheres 1-4 cm deep in the walls). With
+# 1.5 cm (71 spheres on the Panda, 53 before), in process, 60 goals a scene, goals alternating between
+# the two models: tunnel 47 -> 57 solved within 0.1 s and the paired median time x 0.78, slot 57 -> 60,
+# back_cubby x 0.84, shelf3 x 0.88, side_box x 0.91; free space, table, shelf and the UR5's within 4 %.
 SPHERE_TOLERANCE = 0.015
 # Share of a part's surface points its spheres must reach: the last corners cost the most spheres, and
 # the model only guides refinement; the exact check on the meshes decides.
@@ -97,7 +98,7 @@ def _solid(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
             hull = mesh.convex_hull
             if hull.is_watertight and hull.volume > 0:
                 return hull
-        except Exception:  # qhull refuses flat point sets
+        except QhullError:  # qhull refuses points on a line
             pass
     lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
     return trimesh.creation.box(extents=np.maximum(hi - lo, 1e-3), transform=trimesh.transformations.translation_matrix((lo + hi) / 2))
