@@ -138,10 +138,11 @@ def test_apply_service_is_atomic(client):
 
 
 def test_tune_action_feedback_cancel_and_tuned_sampling(client):
-    # A slot goal: few of the prior's draws refine into valid answers there (about a quarter).
+    # A slot goal where few of the prior's draws refine into valid answers: 5-6 % through the node, 0.6-0.8
+    # after the tune below (the first goal's, 91 % since the spheres hug the links, left tuning no room).
     scene = load_scene("slot")
     assert client.apply(scene_objects(scene.obstacles)).success
-    target = scene.targets[0].tolist()
+    target = scene.targets[3].tolist()
     before = client.sample_ik(target, num_solutions=1, timeout=0.5, use_tuned=True)
     assert "from the prior" in before.error_code.message
     feedback = []
