@@ -150,7 +150,7 @@ def probe_rows(chain: ChainArrays, q: np.ndarray, target: np.ndarray, rotation: 
 
 
 def _spheres(s: SphereArrays) -> tuple:
-    return s.frame, s.centre, s.radius, s.joints, s.part_start, s.part_frame, s.part_centre, s.part_radius
+    return s.centre, s.radius, s.joints, s.part_start, s.part_frame, s.part_centre, s.part_radius  # a sphere's frame: its part's
 
 
 def _field(f: FieldArrays) -> tuple:
@@ -215,6 +215,24 @@ def _far(p: np.ndarray, bound: np.ndarray, k: int, limit: float) -> bool:
 
 
 @_inline
+def _box_distance(p: np.ndarray, k: int, box_inv, box_half, g: np.ndarray, local: np.ndarray) -> float:
+    """Signed distance from p to box k; its gradient in the box's frame into g, p in that frame into `local`."""
+    for i in range(3):
+        local[i] = box_inv[k, i, 0] * p[0] + box_inv[k, i, 1] * p[1] + box_inv[k, i, 2] * p[2] + box_inv[k, i, 3]
+    return _box_like(abs(local[0]) - box_half[k, 0], abs(local[1]) - box_half[k, 1], abs(local[2]) - box_half[k, 2], 3,
+                     -1.0 if local[0] < 0 else 1.0, -1.0 if local[1] < 0 else 1.0, -1.0 if local[2] < 0 else 1.0, g)
+
+
+@_inline
+def _cylinder_distance(p: np.ndarray, k: int, cyl_inv, cyl_size, g: np.ndarray, local: np.ndarray) -> float:
+    """Signed distance from p to cylinder k; its (radial, axial) gradient into g[:2], p in its frame into `local`."""
+    for i in range(3):
+        local[i] = cyl_inv[k, i, 0] * p[0] + cyl_inv[k, i, 1] * p[1] + cyl_inv[k, i, 2] * p[2] + cyl_inv[k, i, 3]
+    radial = math.sqrt(local[0] * local[0] + local[1] * local[1])
+    return _box_like(radial - cyl_size[k, 1], abs(local[2]) - cyl_size[k, 0], 0.0, 2, 1.0, -1.0 if local[2] < 0 else 1.0, 1.0, g)
+
+
+@_inline
 def _nearest(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound, cyl_bound, near: np.ndarray,
              normal: np.ndarray, g: np.ndarray, local: np.ndarray) -> float:
     """ObstacleField.distance_and_gradient for one point, where it is below `limit`: the signed distance
@@ -227,10 +245,7 @@ def _nearest(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cy
     for k in range(boxes):
         if not near[k] or _far(p, box_bound, k, limit):
             continue
-        for i in range(3):
-            local[i] = box_inv[k, i, 0] * p[0] + box_inv[k, i, 1] * p[1] + box_inv[k, i, 2] * p[2] + box_inv[k, i, 3]
-        d = _box_like(abs(local[0]) - box_half[k, 0], abs(local[1]) - box_half[k, 1], abs(local[2]) - box_half[k, 2], 3,
-                      -1.0 if local[0] < 0 else 1.0, -1.0 if local[1] < 0 else 1.0, -1.0 if local[2] < 0 else 1.0, g)
+        d = _box_distance(p, k, box_inv, box_half, g, local)
         if d < best:
             best = d
             for i in range(3):
@@ -248,13 +263,10 @@ def _nearest(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, cy
     for k in range(cyl_size.shape[0]):
         if not near[boxes + spheres + k] or _far(p, cyl_bound, k, limit):
             continue
-        for i in range(3):
-            local[i] = cyl_inv[k, i, 0] * p[0] + cyl_inv[k, i, 1] * p[1] + cyl_inv[k, i, 2] * p[2] + cyl_inv[k, i, 3]
-        radial = math.sqrt(local[0] * local[0] + local[1] * local[1])
-        d = _box_like(radial - cyl_size[k, 1], abs(local[2]) - cyl_size[k, 0], 0.0, 2, 1.0, -1.0 if local[2] < 0 else 1.0, 1.0, g)
+        d = _cylinder_distance(p, k, cyl_inv, cyl_size, g, local)
         if d < best:
             best = d
-            r = max(radial, 1e-9)
+            r = max(math.sqrt(local[0] * local[0] + local[1] * local[1]), 1e-9)
             l0, l1, l2 = local[0] / r * g[0], local[1] / r * g[0], g[1]
             for i in range(3):
                 normal[i] = cyl_inv[k, 0, i] * l0 + cyl_inv[k, 1, i] * l1 + cyl_inv[k, 2, i] * l2
@@ -271,33 +283,21 @@ def _mark_near(p: np.ndarray, limit: float, box_inv, box_half, sphere, cyl_inv, 
     boxes, spheres = box_half.shape[0], sphere.shape[0]
     any_near = False
     for k in range(boxes):
-        near[k] = False
-        if _far(p, box_bound, k, limit):
-            continue
-        for i in range(3):
-            local[i] = box_inv[k, i, 0] * p[0] + box_inv[k, i, 1] * p[1] + box_inv[k, i, 2] * p[2] + box_inv[k, i, 3]
-        near[k] = _box_like(abs(local[0]) - box_half[k, 0], abs(local[1]) - box_half[k, 1], abs(local[2]) - box_half[k, 2], 3,
-                            1.0, 1.0, 1.0, g) < limit
+        near[k] = not _far(p, box_bound, k, limit) and _box_distance(p, k, box_inv, box_half, g, local) < limit
         any_near = any_near or near[k]
     for k in range(spheres):
         o0, o1, o2 = p[0] - sphere[k, 0], p[1] - sphere[k, 1], p[2] - sphere[k, 2]
         near[boxes + k] = math.sqrt(o0 * o0 + o1 * o1 + o2 * o2) - sphere[k, 3] < limit
         any_near = any_near or near[boxes + k]
     for k in range(cyl_size.shape[0]):
-        near[boxes + spheres + k] = False
-        if _far(p, cyl_bound, k, limit):
-            continue
-        for i in range(3):
-            local[i] = cyl_inv[k, i, 0] * p[0] + cyl_inv[k, i, 1] * p[1] + cyl_inv[k, i, 2] * p[2] + cyl_inv[k, i, 3]
-        radial = math.sqrt(local[0] * local[0] + local[1] * local[1])
-        near[boxes + spheres + k] = _box_like(radial - cyl_size[k, 1], abs(local[2]) - cyl_size[k, 0], 0.0, 2, 1.0, 1.0, 1.0, g) < limit
+        near[boxes + spheres + k] = not _far(p, cyl_bound, k, limit) and _cylinder_distance(p, k, cyl_inv, cyl_size, g, local) < limit
         any_near = any_near or near[boxes + spheres + k]
     return any_near
 
 
 @_jit
 def _probe(q, offsets, axes, joint, lower, upper, target, rotation, pose, scale, tol, angle_tol, damping, max_step,
-           s_frame, s_centre, s_radius, s_joints, part_start, part_frame, part_centre, part_radius, box_inv, box_half, sphere, cyl_inv,
+           s_centre, s_radius, s_joints, part_start, part_frame, part_centre, part_radius, box_inv, box_half, sphere, cyl_inv,
            cyl_size, box_bound, cyl_bound, aware, contact_on, clearance, max_null_step, residual, converged, contact, stepped):
     rows, dof = q.shape
     frames = offsets.shape[0]
@@ -393,8 +393,7 @@ def _probe(q, offsets, axes, joint, lower, upper, target, rotation, pose, scale,
                 if not _mark_near(centre, clearance + part_radius[part], box_inv, box_half, sphere, cyl_inv, cyl_size, box_bound,
                                   cyl_bound, near, g_scratch, local_scratch):
                     continue
-                for s in range(part_start[part], part_start[part + 1]):
-                    f = s_frame[s]
+                for s in range(part_start[part], part_start[part + 1]):  # on the part's frame f
                     for i in range(3):
                         centre[i] = (links[f, i, 0] * s_centre[s, 0] + links[f, i, 1] * s_centre[s, 1] + links[f, i, 2] * s_centre[s, 2]
                                      + links[f, i, 3])
