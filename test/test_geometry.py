@@ -221,3 +221,26 @@ def test_winding_numbers_tell_inside_from_outside_where_shells_overlap():
     mesh = trimesh.util.concatenate([a, b])
     w = winding_numbers(mesh, np.array([[-0.04, 0, 0], [0.025, 0, 0], [0.09, 0, 0], [0.2, 0, 0], [0, 0.2, 0]]))
     assert np.allclose(w, [1, 2, 1, 0, 0], atol=1e-6)
+
+
+def test_a_held_object_is_fitted_once_while_the_world_around_it_changes(robot, monkeypatch):
+    """Every edit of a world that holds an object publishes a new scene; the held object's spheres are
+    the same (fitted once per link and object), and a different object, or the same on another link, is
+    fitted anew."""
+    from mace_ros.world import spheres as sphere_module
+    from mace_ros.world.shapes import AttachedObject
+    fits = []
+    fit = sphere_module.fit_spheres
+    monkeypatch.setattr(sphere_module, "fit_spheres", lambda *a, **k: fits.append(1) or fit(*a, **k))
+    model = sphere_module.RobotSpheres(robot)
+    fits.clear()
+    carton = AttachedObject("panda_hand", Obstacle("carton", Pose((0.0, 0.0, 0.17)), (Primitive("box", (0.08, 0.12, 0.1)),)))
+    first, again = model.holding([carton]), model.holding([carton])
+    assert len(fits) == 1
+    assert torch.equal(first.groups[-1][2], again.groups[-1][2]) and first.count == again.count == model.count + len(first.groups[-1][2])
+    bigger = AttachedObject("panda_hand", Obstacle("carton", Pose((0.0, 0.0, 0.17)), (Primitive("box", (0.08, 0.12, 0.2)),)))
+    other_link = AttachedObject("panda_link7", carton.obstacle)
+    model.holding([bigger])
+    assert len(fits) == 2
+    model.holding([other_link])
+    assert len(fits) == 3

@@ -12,6 +12,8 @@ bounding box.
 from __future__ import annotations
 
 import copy
+import threading
+from collections import OrderedDict
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -29,6 +31,9 @@ CANDIDATES = 800  # surface points whose inscribed ball is a candidate sphere
 # A held object is fitted on every scene version that holds it, so with fewer points: 100 ms a fit
 # with the link's counts, a few ms with these.
 HELD_SURFACE_POINTS, HELD_CANDIDATES = 600, 200
+# Held objects whose fits are kept: a scene holding an object publishes a new version on every edit of
+# the world, the object unchanged, and each refitted it (~10 ms an object and version).
+HELD_FITS_KEPT = 32
 MIN_SPHERES, MAX_SPHERES = 8, 24  # per part
 # How far a sphere may reach beyond its part: the spheres are inscribed balls grown by this much (more
 # only where that many spheres would not reach COVERAGE of the part). Spheres fitted around surface
@@ -183,6 +188,8 @@ class RobotSpheres:
     def __init__(self, robot: RobotModel, skip_links: tuple[str, ...] | None = None, spacing: float = SPHERE_SPACING):
         self.robot = robot
         self.spacing = spacing
+        self._held_fits: OrderedDict[tuple[str, Obstacle], np.ndarray] = OrderedDict()  # (link, object) -> spheres
+        self._held_lock = threading.Lock()
         base = robot.spec.base_link
         # The base never moves: a sphere on it adds cost no joint can lower.
         skip = set(skip_links if skip_links is not None else (base,))
@@ -218,11 +225,26 @@ class RobotSpheres:
         out = copy.copy(self)
         out.groups = list(self.groups)
         for held in attached:
-            meshes = [_shape_mesh(shape).apply_transform(pose.matrix()) for shape, pose in held.obstacle.shapes_in_base()]
-            out._add_group(held.link, fit_spheres(trimesh.util.concatenate(meshes), self.spacing, surface_points=HELD_SURFACE_POINTS,
-                                                  candidates=HELD_CANDIDATES)[0])
+            out._add_group(held.link, self._held_fit(held))
         out._index()
         return out
+
+    def _held_fit(self, held: AttachedObject) -> np.ndarray:
+        """The spheres of a held object in its link's frame, fitted once per (link, object) while it is kept."""
+        key = (held.link, held.obstacle)
+        with self._held_lock:
+            spheres = self._held_fits.get(key)
+            if spheres is not None:
+                self._held_fits.move_to_end(key)
+                return spheres
+        meshes = [_shape_mesh(shape).apply_transform(pose.matrix()) for shape, pose in held.obstacle.shapes_in_base()]
+        spheres = fit_spheres(trimesh.util.concatenate(meshes), self.spacing, surface_points=HELD_SURFACE_POINTS,
+                              candidates=HELD_CANDIDATES)[0]
+        with self._held_lock:
+            self._held_fits[key] = spheres
+            while len(self._held_fits) > HELD_FITS_KEPT:
+                self._held_fits.popitem(last=False)
+        return spheres
 
     @property
     def count(self) -> int:
