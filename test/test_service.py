@@ -362,6 +362,7 @@ def test_reconfigure_applies_to_later_requests(service):
     service.reconfigure(ServiceConfig(solve=SolveOptions(position_tolerance=1e-4)))
     answer = service.solve(TARGET, 4, 0.5)
     assert answer.ok and float(answer.result.errors.max()) <= 1e-4
+    assert service.scene_models.tuner.refine_options.position_tolerance == 1e-4  # the scene tuner refines as the solver does
 
 
 @pytest.mark.parametrize("setting, available, expected", [
@@ -495,3 +496,14 @@ def test_no_hedge_for_a_batch_goal_a_busy_pool_or_a_short_deadline():
     pool.admit_many([(lone, delivered.append)])  # hedged, but the pool is busy when it is due
     pool._send_hedges(now + 1.0)
     assert len(first.sent) + len(second.sent) == 3 and pool._hedges == []
+
+
+def test_the_scene_tuner_refines_with_the_padding_in_force(service):
+    """Padding widens the spheres' margin in refinement: the solver's and the scene tuner's alike."""
+    base = service.config.solve.refine.clearance
+    try:
+        service.set_padding(0.02)
+        assert service.scene_models.tuner.refine_options.clearance == pytest.approx(base + 0.02)
+    finally:
+        service.set_padding(0.0)
+    assert service.scene_models.tuner.refine_options.clearance == pytest.approx(base)

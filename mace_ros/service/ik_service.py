@@ -143,8 +143,8 @@ class IKService:
 
     def set_padding(self, padding: float) -> None:
         """A new clearance from obstacles; cached posteriors were tuned for the old one and are dropped."""
-        self._tuning_checker.padding = padding = self.scene.set_padding(padding)
-        self.scene_models.tuner.refine_options = self.config.solve.refine_options(padding=padding)
+        self._tuning_checker.padding = self.scene.set_padding(padding)
+        self._scene_tuning_follows_the_settings()
         self.posteriors.clear()
 
     def reconfigure(self, config: ServiceConfig) -> None:
@@ -154,7 +154,12 @@ class IKService:
         self._solver.options = config.solve
         self.scheduler.max_batch = config.max_batch
         self.scene_models.config = config.scene_tuning
+        self._scene_tuning_follows_the_settings()
         self.posteriors.resize(config.cache_size, config.target_resolution)
+
+    def _scene_tuning_follows_the_settings(self) -> None:
+        """The scene tuner refines its samples as the solver does: to the tolerances and padding in force."""
+        self.scene_models.tuner.refine_options = self.config.solve.refine_options(padding=self.world.padding)
 
     # ---- scene -------------------------------------------------------------------------------
     @property
