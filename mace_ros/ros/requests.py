@@ -130,7 +130,7 @@ class RequestReader:
             read.append(fields)
             if orientation is not None:
                 orientations.append((k, orientation))
-        for (k, _), rotation in zip(orientations, self.rotations([o for _, o in orientations])):
+        for (k, _), rotation in zip(orientations, self.rotations([o for _, o in orientations]) if orientations else ()):
             if isinstance(rotation, RequestError):
                 read[k] = rotation
             else:
