@@ -160,7 +160,8 @@ def tables(results: dict) -> str:
 
 def _p(row: dict) -> str:
     ms = row["round_trip_ms"]
-    return f"{ms['p50']:.1f} / {ms['p90']:.1f}"
+    solving = f" ({row['solve_ms']['p50']:.1f})" if "solve_ms" in row else ""
+    return f"{ms['p50']:.1f} / {ms['p90']:.1f}{solving}"
 
 
 def node_tables(node: dict) -> list[str]:
@@ -169,7 +170,9 @@ def node_tables(node: dict) -> list[str]:
         "",
         "`ik_server` as a subprocess, each call a round trip through rclpy from this process, back to back; 0.1 s timeouts.",
         "Success: an oracle-valid answer (Pinocchio + Coal, zero padding; full pose: 1 mm and 0.01 rad) within 0.1 s;",
-        "ms: median / p90 round trip of those. Peers in this process on the same goals, to their first valid answer:",
+        "ms: median / p90 round trip of those, and in brackets the median time the solver itself reports in the answer's message",
+        "(the rest is the node's edge, the pipe to the solver process and back, rclpy and DDS both ways, and this client).",
+        "Peers in this process on the same goals, to their first valid answer:",
         "random-restart DLS in torch with the node's exact check, and random-restart DLS on Pinocchio's kinematics with",
         "Coal (the certifier's method: KDL's and TRAC-IK's restarts on native kinematics; no native IK solver installs from PyPI here).",
         "",

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,7 @@ SUCCESS = MoveItErrorCodes.SUCCESS
 TIMEOUT_S = 0.1
 IDLE_S = 0.1  # the pause before each call of the idle row
 FLOOR_CALLS = 50
+SOLVE_TIME = re.compile(r"solutions in ([0-9.]+) s")
 POSE_SCENES = ("free", "table", "shelf", "shelf3", "side_box")
 
 
@@ -57,8 +59,17 @@ def _ms(seconds: Sequence[float]) -> dict:
     return {f"p{q}": _percentile(seconds, q) * 1e3 for q in (50, 90)}
 
 
-def _row(valid_times: list[float], calls: int) -> dict:
-    return {"calls": calls, "success": len(valid_times) / max(calls, 1), "round_trip_ms": _ms(valid_times)}
+def _row(valid_times: list[float], calls: int, solve_times: list[float] = ()) -> dict:
+    row = {"calls": calls, "success": len(valid_times) / max(calls, 1), "round_trip_ms": _ms(valid_times)}
+    if solve_times:
+        row["solve_ms"] = _ms(solve_times)
+    return row
+
+
+def _solve_s(answer) -> float | None:
+    """The time the solver itself took, as its answer's message reports it ("... solutions in 0.0042 s ...")."""
+    found = SOLVE_TIME.search(answer.error_code.message)
+    return float(found.group(1)) if found else None
 
 
 def floor(client: IKClient) -> dict:
@@ -82,7 +93,7 @@ def position_round_trips(client: IKClient, name: str, goals: int, idle_s: float 
     oracle, targets = Oracle(scene.obstacles), scene.targets.double().numpy()[:goals]
     for goal in targets[:3]:  # warm-up: the node's cost model learns this scene
         client.compute_ik(goal.tolist(), TIMEOUT_S)
-    times = []
+    times, solving = [], []
     for goal in targets:
         if idle_s:
             time.sleep(idle_s)
@@ -91,7 +102,8 @@ def position_round_trips(client: IKClient, name: str, goals: int, idle_s: float 
         elapsed = time.perf_counter() - start
         if answer.error_code.val == SUCCESS and elapsed <= TIMEOUT_S and oracle.valid_one(arm_config(answer.solution.joint_state), goal):
             times.append(elapsed)
-    return _row(times, len(targets))
+            solving.append(_solve_s(answer))
+    return _row(times, len(targets), [s for s in solving if s is not None])
 
 
 def pose_round_trips(client: IKClient, name: str, goals: int) -> dict:
@@ -101,14 +113,15 @@ def pose_round_trips(client: IKClient, name: str, goals: int) -> dict:
     positions, orientations = pose.positions[:goals], pose.orientations[:goals]
     for p, o in list(zip(positions, orientations))[:3]:
         client.compute_ik(p.tolist(), TIMEOUT_S, orientation=o.tolist())
-    times = []
+    times, solving = [], []
     for p, o in zip(positions, orientations):
         start = time.perf_counter()
         answer = client.compute_ik(p.tolist(), TIMEOUT_S, orientation=o.tolist())
         elapsed = time.perf_counter() - start
         if answer.error_code.val == SUCCESS and elapsed <= TIMEOUT_S and judge(oracle, arm_config(answer.solution.joint_state), p, o):
             times.append(elapsed)
-    return _row(times, len(positions))
+            solving.append(_solve_s(answer))
+    return _row(times, len(positions), [s for s in solving if s is not None])
 
 
 def free_space_poses(n: int, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:

@@ -21,6 +21,7 @@ def test_the_speed_bench_puts_the_node_beside_its_peers(tmp_path, monkeypatch):
     assert set(results["floor"]) == {"edge (unknown frame)", "solver admission (beyond reach)"}
     for row in [*results["position"].values(), *results["pose"].values(), results["idle_free"]]:
         assert row["calls"] == 4 and row["success"] > 0  # counted only when the oracle found the answer valid in time
+        assert 0 < row["solve_ms"]["p50"] <= row["round_trip_ms"]["p50"]  # the solver's own time, read from each answer
     assert set(results["peers"]["position"]) == {"free", "wall"} and set(results["peers"]["pose"]) == {"free"}
     assert [(r["goals"], r["full_pose"]) for r in results["batch"]] == [(5, False), (20, False), (5, True), (20, True)]
     assert all(r["valid"] >= 0.9 * r["goals"] for r in results["batch"])

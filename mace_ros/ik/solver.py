@@ -264,7 +264,7 @@ class _Job:
         s, elapsed, version = self.stats, time.monotonic() - self.start, self.scene_version
         stopped = "deadline" if self.needs_answers else "enough"
         if self.found:
-            return self.answer(Status.SUCCESS, f"{min(len(self.found), self.n)} of {self.n} solutions in {elapsed:.3f} s "
+            return self.answer(Status.SUCCESS, f"{min(len(self.found), self.n)} of {self.n} solutions in {elapsed:.4f} s "
                                f"(stopped: {stopped}; scene {version})", stopped, dof, device)
         if s.converged == 0:
             angle = f" and {self.orientation_tolerance:.3f} rad" if self.rotation is not None else ""
@@ -272,9 +272,9 @@ class _Job:
         else:
             why = f"all {s.checked} checked of {s.converged} converged candidates collide on the robot's meshes"
             if s.checked >= EVIDENCE_CHECKS:
-                return self.answer(Status.NO_COLLISION_FREE, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s.sampled} "
+                return self.answer(Status.NO_COLLISION_FREE, f"0 of {self.n} solutions in {elapsed:.4f} s: {why} ({s.sampled} "
                                    f"sampled; scene {version})", "collisions", dof, device)
-        return self.answer(Status.TIMED_OUT, f"0 of {self.n} solutions in {elapsed:.3f} s: {why} ({s.sampled} sampled; "
+        return self.answer(Status.TIMED_OUT, f"0 of {self.n} solutions in {elapsed:.4f} s: {why} ({s.sampled} sampled; "
                            f"stopped: deadline; scene {version})", "deadline", dof, device)
 
 
