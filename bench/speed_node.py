@@ -15,9 +15,9 @@ native kinematics), each to its first valid answer. Every answer is judged by th
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Sequence
-import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,8 +59,10 @@ def _ms(seconds: Sequence[float]) -> dict:
     return {f"p{q}": _percentile(seconds, q) * 1e3 for q in (50, 90)}
 
 
-def _row(valid_times: list[float], calls: int, solve_times: list[float] = ()) -> dict:
+def _row(valid_times: list[float], calls: int, solve_times: Sequence[float | None] = ()) -> dict:
+    """Success and round trips of the valid answers, and the solver's own times where their messages gave one."""
     row = {"calls": calls, "success": len(valid_times) / max(calls, 1), "round_trip_ms": _ms(valid_times)}
+    solve_times = [s for s in solve_times if s is not None]
     if solve_times:
         row["solve_ms"] = _ms(solve_times)
     return row
@@ -103,7 +105,7 @@ def position_round_trips(client: IKClient, name: str, goals: int, idle_s: float 
         if answer.error_code.val == SUCCESS and elapsed <= TIMEOUT_S and oracle.valid_one(arm_config(answer.solution.joint_state), goal):
             times.append(elapsed)
             solving.append(_solve_s(answer))
-    return _row(times, len(targets), [s for s in solving if s is not None])
+    return _row(times, len(targets), solving)
 
 
 def pose_round_trips(client: IKClient, name: str, goals: int) -> dict:
@@ -121,7 +123,7 @@ def pose_round_trips(client: IKClient, name: str, goals: int) -> dict:
         if answer.error_code.val == SUCCESS and elapsed <= TIMEOUT_S and judge(oracle, arm_config(answer.solution.joint_state), p, o):
             times.append(elapsed)
             solving.append(_solve_s(answer))
-    return _row(times, len(positions), [s for s in solving if s is not None])
+    return _row(times, len(positions), solving)
 
 
 def free_space_poses(n: int, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
