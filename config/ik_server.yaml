@@ -28,7 +28,7 @@ mace_ik_server:
     max_solutions: 256
     cache_size: 16              # tuned posteriors kept (LRU), keyed by (scene version, target)
     tune_queue_size: 2          # tune goals that may wait behind the running one; more are refused
-    max_batch: 32               # IK requests in the solver at once (rows go to them by deadline; what cannot finish is shed; a batch goal counts a quarter)
+    max_batch: 32               # IK requests in the solver at once (rows go to them by deadline; what cannot finish is shed; a batch goal counts a sixteenth)
     static_frames: [""]         # "name x y z": a frame whose origin is at (x, y, z) in the base frame
     mace:
       n_samples: 256

@@ -134,7 +134,8 @@ def test_overload_is_shed_before_its_work_runs_and_the_admitted_are_served(world
     world.add(box("wall", (0.02, 1.0, 0.40), (0.45, 0.0, 0.2)))
     costs = StageCosts.defaults()
     costs.solve = SolveTime(mean_s=0.5, deviation_s=0.1)
-    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), costs=costs)
+    # Rows for four: a one-answer request near an obstacle refines refine_top_k // 2 = 32 rows.
+    solver = BatchSolver(world, prior, generator=torch.Generator().manual_seed(0), costs=costs, max_rows=4 * 32)
     deadline = clock.now + 1.0
     targets = [torch.tensor([0.55, -0.15 + 0.05 * k, 0.38]) for k in range(8)]
     jobs = [solver.admit(SolveRequest(t, deadline)) for t in targets]

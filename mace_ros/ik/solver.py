@@ -422,14 +422,17 @@ class BatchSolver:
     """
 
     def __init__(self, world: CollisionWorld, prior: AutoregressiveGMM, options: SolveOptions = SolveOptions(),
-                 generator: torch.Generator | None = None, max_rows: int = 128, pose_prior: AutoregressiveGMM | None = None,
+                 generator: torch.Generator | None = None, max_rows: int = 512, pose_prior: AutoregressiveGMM | None = None,
                  costs: StageCosts | None = None, answered: Callable[[], None] | None = None):
         """`answered()` is called after each round of answers (each request's `on_done` first): a
         caller that sends answers elsewhere sends that round's together."""
         options.validate()
         self.world, self.prior, self.options, self.generator = world, prior, options, generator
         self.pose_prior = pose_prior  # draws full-pose requests' candidates; None: the position prior does
-        self.max_rows = max_rows  # candidates in refinement, over all requests: bounds a step's time
+        # Candidates in refinement, over all requests: bounds a step's time. A compiled iteration costs
+        # ~1 us a row, so a step's fixed cost is the solver's own bookkeeping: 1,000 full-pose goals in
+        # process took 0.59 s at 128 rows (163 steps), 0.48 s at 256 and 0.40 s at 512.
+        self.max_rows = max_rows
         self.costs = costs or StageCosts.defaults()  # what each stage, and a request's solve, takes here: measured as it runs
         self._answered = answered
         self._jobs: list[tuple[_Job, Callable[[SolveResult], None] | None]] = []

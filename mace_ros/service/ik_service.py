@@ -43,10 +43,11 @@ log = logging.getLogger(__name__)
 
 
 TUNING_NICE = 10  # the tuning thread's nice value (the node's threads run at 0)
-# A batch's goal takes a quarter of a place in the solver (`max_batch`): its rows are few, and the
+# A batch's goal takes a sixteenth of a place in the solver (`max_batch`): its rows are few, and the
 # solver draws for the goals waiting for rows in the pass it makes anyway (1,000 full-pose goals, one
-# solver in process: 1.25 s with 32 goals in it at once, 0.80 s with 64).
-BATCH_GOAL_WEIGHT = 0.25
+# solver in process: 1.25 s with 32 goals in it at once, 0.80 s with 64; through the service with two
+# solver processes, alternating in one process: 0.61 s with 128 goals in them, 0.49 s with 512).
+BATCH_GOAL_WEIGHT = 0.0625
 
 
 class UnreachableTargetError(MaceError):
