@@ -14,7 +14,7 @@ mace_ik_server:
     prior_precision: auto       # float32 | bfloat16 (hidden layers) | auto: bfloat16 where the CPU/GPU has it natively
     device: cpu                 # or cuda
     torch_threads: 2
-    executor_threads: 16        # IK requests wait for their answers in these (more concurrent requests queue in DDS)
+    executor_threads: 16        # compute_ik_batch and sample_ik requests wait for their answers in these (more wait, stamped, for one); compute_ik holds none
     solver_process: true        # solve in a child process with its own interpreter lock (false: a thread of this one)
     solver_cpus: auto           # CPUs of the solver process: auto (with 2 or more, the highest is its alone) | none | "2,3"
     solver_processes: 2         # the first on solver_cpus; the others on the node's CPUs take the overflow under load (1 CPU: one)

@@ -14,7 +14,6 @@ import gc
 import math
 import os
 import sys
-import threading
 import time
 from typing import Any
 
@@ -23,7 +22,6 @@ import torch
 from moveit_msgs.msg import MoveItErrorCodes, RobotState
 from moveit_msgs.srv import GetPositionIK
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
@@ -35,12 +33,12 @@ from visualization_msgs.msg import MarkerArray
 
 from mace_ros.errors import InvalidInputError, MaceError
 from mace_ros.ik.budget import ReplyCost
-from mace_ros.ros.arrival import ArrivalExecutor, request_arrival
 from mace_ros.ros.conversions import joint_state
 from mace_ros.ros.markers import SceneMarkers
 from mace_ros.ros.parameters import PARAMETERS, Settings, launch_settings, settings_from
 from mace_ros.ros.requests import RequestError, RequestReader, answer_code, error_code
 from mace_ros.ros.scene_bridge import SceneBridge
+from mace_ros.ros.service_loop import Reply, ServiceLoop
 from mace_ros.ros.tune_bridge import TuneBridge
 from mace_ros.service.engine import build_service, warm_up
 from mace_ros.service.ik_service import Answer
@@ -82,19 +80,22 @@ class IKServerNode(Node):
         self.markers = SceneMarkers(self.create_publisher(MarkerArray, "~/markers", latched), self.robot)
         self.scene = SceneBridge(self, self.service, lambda frame: self.reader.to_base(frame), p["follow_move_group"])
         self.tuning = TuneBridge(self, self.service, lambda: self.reader, lambda: self.scene_tune_default_s, self.markers)
-        # The IK services live on a node of their own, spun by an executor of their own (`main`): an
-        # rclpy executor rebuilds its wait set from every entity of its nodes on each wake, and this
-        # node's ~40 entities cost a quarter of a core at 80 requests/s. Same names: /compute_ik, ~/sample_ik.
+        # The IK services live on a node of their own that no executor spins: one thread takes their
+        # requests and sends their answers (`ServiceLoop`); a compute_ik request holds no thread while it
+        # is solved. Same names: /compute_ik, ~/sample_ik, ~/compute_ik_batch.
         self.requests_node = Node(f"{self.get_name()}_requests", namespace=self.get_namespace(), context=self.context,
-                                  start_parameter_services=False)
-        requests, here = ReentrantCallbackGroup(), self.get_fully_qualified_name()
-        self.requests_node.create_service(GetPositionIK, "compute_ik", self._compute_ik, callback_group=requests)
-        self.requests_node.create_service(SampleIK, f"{here}/sample_ik", self._sample_ik, callback_group=requests)
-        self.requests_node.create_service(GetPositionIKBatch, f"{here}/compute_ik_batch", self._compute_ik_batch, callback_group=requests)
+                                  start_parameter_services=False,
+                                  parameter_overrides=[Parameter("start_type_description_service", value=False)])
+        self.requests = ServiceLoop(self.requests_node, blocking_threads=p["executor_threads"])
+        here = self.get_fully_qualified_name()
+        self.requests.serve(GetPositionIK, "compute_ik", self._compute_ik)
+        self.requests.serve_blocking(SampleIK, f"{here}/sample_ik", self._sample_ik)
+        self.requests.serve_blocking(GetPositionIKBatch, f"{here}/compute_ik_batch", self._compute_ik_batch)
         self.add_on_set_parameters_callback(self._check_parameters)
         self.add_post_set_parameters_callback(lambda _: self._apply(settings_from(self._values(), self.robot.spec.base_link)))
         self.service.scene_listeners.append(lambda version: self._publish_markers())
         self._publish_markers()
+        self.requests.start()
         self.get_logger().info(f"ready: {engine.describe(self.robot)} ({self.service.prior.compute_dtype}), "
                                f"{'position-only' if settings.position_only_ik else 'full-pose'} compute_ik")
 
@@ -188,32 +189,37 @@ class IKServerNode(Node):
             raise RequestError.from_query(error) from None
 
     def _solve(self, query: IKQuery) -> Answer:
-        """Queue the request and wait for its answer in this executor thread. Blocking, not awaiting:
-        rclpy runs every pending coroutine again on each executor wake, which under load cost the solver
-        as much interpreter time as it used itself; a blocked thread costs nothing. The scheduler
+        """Queue the request and wait for its answer in this (blocking pool's) thread. The scheduler
         answers every ticket by its deadline."""
         return self.service.submit_query(query).wait(query.budget.timeout_s + 10.0)
 
-    def _compute_ik(self, request: GetPositionIK.Request, response: GetPositionIK.Response) -> GetPositionIK.Response:
-        received, ik = request_arrival(), request.ik_request
+    def _compute_ik(self, request: GetPositionIK.Request, received: float, reply: Reply) -> None:
+        """Read and queue the request, and return: its answer is replied when the solver gives it."""
+        ik = request.ik_request
         try:
             reader = self.reader
             fields = reader.position_ik(ik)
-            answer = self._solve(self._query(fields.pop("target"), 1, reader.timeout(ik.timeout), received, **fields))
-            response.error_code = answer_code(answer)
-            if answer.ok:
-                response.solution.joint_state = joint_state(self.robot.spec.joint_names, answer.result.solutions[0],
-                                                            self.get_clock().now().to_msg())
+            ticket = self.service.submit_query(self._query(fields.pop("target"), 1, reader.timeout(ik.timeout), received, **fields))
         except RequestError as error:
-            response.error_code = error.as_code()
+            code = error.as_code()
         except MaceError as error:
-            response.error_code = error_code(MoveItErrorCodes.FAILURE, str(error))
+            code = error_code(MoveItErrorCodes.FAILURE, str(error))
+        else:
+            ticket.add_done_callback(lambda answer: reply(lambda: self._ik_response(answer)))
+            return
+        reply(lambda: GetPositionIK.Response(error_code=code))
+
+    def _ik_response(self, answer: Answer) -> GetPositionIK.Response:
+        response = GetPositionIK.Response(error_code=answer_code(answer))
+        if answer.ok:
+            response.solution.joint_state = joint_state(self.robot.spec.joint_names, answer.result.solutions[0],
+                                                        self.get_clock().now().to_msg())
         return response
 
-    def _compute_ik_batch(self, request: GetPositionIKBatch.Request, response: GetPositionIKBatch.Response) -> GetPositionIKBatch.Response:
+    def _compute_ik_batch(self, request: GetPositionIKBatch.Request, received: float) -> GetPositionIKBatch.Response:
         """Every goal as compute_ik takes it, queued together under one budget (the solver shares its
         sampling and refinement passes among them); each gets its own answer or error code."""
-        received, goals, reader = request_arrival(), request.ik_requests, self.reader
+        response, goals, reader = GetPositionIKBatch.Response(), request.ik_requests, self.reader
         codes: list[MoveItErrorCodes | None] = [None] * len(goals)
         queries: list[tuple[int, IKQuery]] = []  # (goal, its query)
         waiting: list[tuple[int, IKQuery, Any]] = []  # (goal, query, its ticket)
@@ -260,8 +266,8 @@ class IKServerNode(Node):
         self._batch_reply.observe(len(goals), time.monotonic() - building)
         return response
 
-    def _sample_ik(self, request: SampleIK.Request, response: SampleIK.Response) -> SampleIK.Response:
-        received, reader = request_arrival(), self.reader
+    def _sample_ik(self, request: SampleIK.Request, received: float) -> SampleIK.Response:
+        response, reader = SampleIK.Response(), self.reader
         try:
             target = reader.target(request.target.header.frame_id, request.target.point)
             rotation = reader.rotation(request.orientation) if request.full_pose else None
@@ -290,6 +296,7 @@ class IKServerNode(Node):
         self.markers.publish(list(self.service.world.obstacles().values()))
 
     def destroy_node(self) -> None:
+        self.requests.stop()
         self.service.shutdown()
         self.requests_node.destroy_node()
         super().destroy_node()
@@ -323,20 +330,15 @@ def main(args: list[str] | None = None) -> int:
     # The solver thread computes while executor threads take requests and send answers: with the
     # default 5 ms switch interval each hand-over of the interpreter lock can cost an answer 5 ms.
     sys.setswitchinterval(0.001)
-    # IK requests wait for their answers in threads of their own executor; everything else (scene
-    # edits, parameters, tune goals, one thread blocked while a tune runs) shares a small one.
-    requests = ArrivalExecutor(num_threads=node.get_parameter("executor_threads").value)
-    requests.add_node(node.requests_node)
+    # The IK requests have a thread of their own (`ServiceLoop`, started by the node); everything else
+    # (scene edits, parameters, tune goals, one thread blocked while a tune runs) shares a small executor.
     executor = MultiThreadedExecutor(num_threads=OTHER_THREADS)
     executor.add_node(node)
-    serving = threading.Thread(target=_spin_until_shutdown, args=(requests,), name="mace-ik-requests", daemon=True)
-    serving.start()
     try:
         _spin_until_shutdown(executor)
     except KeyboardInterrupt:
         pass
     finally:
-        requests.shutdown()
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()

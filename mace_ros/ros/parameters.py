@@ -36,7 +36,7 @@ PARAMETERS: dict[str, tuple[Any, str]] = {
     "prior_precision": ("auto", "the prior's layers are cast once"),
     "device": ("cpu", "every tensor and model lives on it"),
     "follow_move_group": (False, "the scene's topics and services are chosen at launch"),
-    "executor_threads": (16, "the executor is made at launch"),
+    "executor_threads": (16, "the threads are made at launch"),
     "solver_process": (True, "the solver is started at launch"),
     "solver_cpus": ("auto", "the solver process is pinned at launch"),
     "solver_processes": (2, "the solver processes are started at launch"),
@@ -84,7 +84,7 @@ class Settings:
 def launch_settings(p: dict[str, Any]) -> EngineParameters:
     """What the engine is built from, read once at launch; InvalidInputError names the first bad value."""
     checks = [
-        (p["executor_threads"] >= 4, "executor_threads must be >= 4 (IK requests wait in them)"),
+        (p["executor_threads"] >= 4, "executor_threads must be >= 4 (batch and sample requests wait in them)"),
         (p["device"] == "cpu" or p["device"].startswith("cuda"), "device must be 'cpu' or 'cuda[:N]'"),
         (p["prior_precision"] in ("auto", "float32", "bfloat16"), "prior_precision must be auto, float32 or bfloat16"),
         (1 <= p["solver_processes"] <= 8, "solver_processes must be between 1 and 8"),
