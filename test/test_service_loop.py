@@ -1,6 +1,7 @@
 """ServiceLoop: services answered by one thread without an executor. A handler that returns at once
 answers later from any thread; a blocking one waits in a pool, and a request that waited there is
-budgeted from when it reached the process, not from when a thread got to it."""
+budgeted from when it reached the process, not from when a thread got to it. ResponseLoop: the
+clients' side."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from std_srvs.srv import SetBool, Trigger
 
+from mace_ros.ros.response_loop import ResponseLoop
 from mace_ros.ros.service_loop import ServiceLoop, arrival_time
 
 pytestmark = pytest.mark.node
@@ -141,3 +143,29 @@ def test_a_middleware_stamp_becomes_the_monotonic_instant_it_stands_for():
     before = time.monotonic()
     assert before <= arrival_time(0) <= time.monotonic()  # no stamp: now
     assert before <= arrival_time(time.time_ns() + 10**9) <= time.monotonic()  # from the future: now
+
+
+def test_a_response_loop_completes_each_callers_future_and_skips_one_given_up(context):
+    """The client's side: responses taken by the loop's thread reach their callers' futures; a caller
+    that gave up (its pending request removed) costs nothing, and the next call is answered."""
+    server = Node("loop_server", context=context)
+    loop = ServiceLoop(server, blocking_threads=1)
+    loop.serve(SetBool, "loop_echo", lambda request, arrival, reply: reply(lambda: SetBool.Response(success=request.data)))
+    loop.start()
+    responses = ResponseLoop(context, "loop_responses")
+    client = responses.create_client(SetBool, "loop_echo")
+    responses.start()
+    try:
+        assert client.wait_for_service(timeout_sec=10)
+        abandoned = client.call_async(SetBool.Request(data=True))
+        client.remove_pending_request(abandoned)
+        futures = [client.call_async(SetBool.Request(data=k % 2 == 0)) for k in range(30)]
+        deadline = time.monotonic() + 10
+        while not all(f.done() for f in futures) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert [f.result().success for f in futures] == [k % 2 == 0 for k in range(30)]
+        assert not abandoned.done()
+    finally:
+        responses.stop()
+        loop.stop()
+        server.destroy_node()

@@ -23,6 +23,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from mace_ros.ros.action_client import LockedActionClient
+from mace_ros.ros.response_loop import ResponseLoop
 from mace_ros_interfaces.action import Tune, TuneScene
 from mace_ros_interfaces.msg import IKSolutions
 from mace_ros_interfaces.srv import ApplyCollisionObjects, GetPositionIKBatch, SampleIK
@@ -137,9 +138,12 @@ class IKClient(SpinningNode):
         super().__init__("mace_ik_client")
         self.server = server
         prefix = f"/{server}"
-        self.compute_ik_client = self.node.create_client(GetPositionIK, "/compute_ik")
-        self.sample_ik_client = self.node.create_client(SampleIK, f"{prefix}/sample_ik")
-        self.batch_client = self.node.create_client(GetPositionIKBatch, f"{prefix}/compute_ik_batch")
+        # The IK calls' responses are taken by a thread of their own, not this node's executor (`ResponseLoop`).
+        self.ik_responses = ResponseLoop(self.context, "mace_ik_client_requests")
+        self.compute_ik_client = self.ik_responses.create_client(GetPositionIK, "/compute_ik")
+        self.sample_ik_client = self.ik_responses.create_client(SampleIK, f"{prefix}/sample_ik")
+        self.batch_client = self.ik_responses.create_client(GetPositionIKBatch, f"{prefix}/compute_ik_batch")
+        self.ik_responses.start()
         self.apply_client = self.node.create_client(ApplyCollisionObjects, f"{prefix}/apply_collision_objects")
         self.clear_client = self.node.create_client(Trigger, f"{prefix}/clear_scene")
         self.tune_client = LockedActionClient(self.node, Tune, f"{prefix}/tune")
@@ -153,6 +157,10 @@ class IKClient(SpinningNode):
         self.solutions: list[IKSolutions] = []
         self.node.create_subscription(IKSolutions, f"{prefix}/solutions", self.solutions.append, latched)
         self.wait_ready(timeout)
+
+    def close(self) -> None:
+        self.ik_responses.stop()
+        super().close()
 
     def wait_ready(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout
