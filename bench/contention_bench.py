@@ -32,11 +32,10 @@ from bench.oracle import Oracle, arm_config
 from bench.scenes import SCENE_NAMES, Scene, load_scene
 from bench.server import POSITION_ONLY, running_server
 from mace_ros.ros.client import IKClient, compute_ik_request, scene_objects
+from mace_ros.ros.response_loop import ResponseLoop
 from moveit_msgs.msg import MoveItErrorCodes
 from moveit_msgs.srv import GetPositionIK
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 
 SUCCESS = MoveItErrorCodes.SUCCESS
 CODE_NAMES = {v: k for k, v in vars(MoveItErrorCodes).items() if k.isupper() and isinstance(v, int)}
@@ -229,23 +228,21 @@ def many_answers(client: IKClient, scene: Scene, oracle: Oracle, s: ContentionSe
 
 
 class ClosedLoopClients:
-    """`count` compute_ik clients (each its own ROS service client) on one node, spun by one executor
-    thread: each sends again from its reply's callback. A load generator that costs a fraction of a
-    millisecond per call, so the CPU goes to the node under test: eight `IKClient`s, each with a context,
-    ~15 entities and an executor of its own, took most of a core themselves on 2 cores."""
+    """`count` compute_ik clients (each its own ROS service client) on one node, whose responses one
+    thread takes (`ResponseLoop`, as `IKClient`'s): each sends again from its reply's callback. A load
+    generator that costs a fraction of a millisecond per call, so the CPU goes to the node under test:
+    eight `IKClient`s, each with a context, ~15 entities and an executor of its own, took most of a core
+    themselves on 2 cores."""
 
     def __init__(self, count: int, timeout: float = 60.0):
         self.context = Context()
         rclpy.init(context=self.context)
-        self.node = Node("mace_closed_loop", context=self.context)
-        self.clients = [self.node.create_client(GetPositionIK, "/compute_ik") for _ in range(count)]
+        self.responses = ResponseLoop(self.context, "mace_closed_loop")
+        self.clients = [self.responses.create_client(GetPositionIK, "/compute_ik") for _ in range(count)]
+        self.responses.start()
         for client in self.clients:
             if not client.wait_for_service(timeout_sec=timeout):
                 raise TimeoutError(f"service {client.srv_name} not available after {timeout} s")
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
-        self._spin.start()
 
     def run(self, k: int, targets: np.ndarray, timeout_s: float, seconds: float) -> tuple[list[tuple], float, float]:
         """The first `k` clients in closed loop for `seconds`: (round trip or None, response or None,
@@ -285,10 +282,8 @@ class ClosedLoopClients:
         return records, elapsed, (used.user + used.system) - (cpu.user + cpu.system)
 
     def close(self) -> None:
-        self.executor.shutdown()
-        self.node.destroy_node()
+        self.responses.stop()
         rclpy.try_shutdown(context=self.context)
-        self._spin.join(timeout=5)
 
 
 def closed_loop(scene: Scene, s: ContentionSettings) -> dict[int, dict]:
