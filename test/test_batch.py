@@ -57,6 +57,16 @@ def test_each_goal_is_checked_at_the_edge_and_one_bad_goal_spoils_nothing(server
     assert [c.val for c in response.error_codes] == [MoveItErrorCodes.FAILURE] and "negative" in response.error_codes[0].message
     empty = client.compute_ik_batch([], timeout=0.5)
     assert list(empty.error_codes) == [] and list(empty.solutions) == []
+    # Goals are read and queued a chunk at a time: a bad goal in any chunk is its own, each answer at its place.
+    free = load_scene("free").targets[:10].tolist()
+    goals = free * 25
+    for k in (0, 120, 249):
+        goals[k] = (math.nan, 0.1, 0.4)
+    response = client.compute_ik_batch(goals, timeout=5.0)
+    codes = [c.val for c in response.error_codes]
+    assert len(codes) == 250 and [k for k, c in enumerate(codes) if c != MoveItErrorCodes.SUCCESS] == [0, 120, 249]
+    oracle = Oracle([])
+    assert all(oracle.valid(arm_config(response.solutions[k].joint_state), goals[k]) for k in (1, 99, 100, 121, 248))
     after = client.compute_ik(good, timeout=0.5)  # the node still serves
     assert after.error_code.val == MoveItErrorCodes.SUCCESS
     assert Oracle([]).valid(np.array(after.solution.joint_state.position), good)
