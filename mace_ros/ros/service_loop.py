@@ -142,7 +142,8 @@ class ServiceLoop:
                         self._take(service, dispatch)
 
     def _take(self, service: Any, dispatch: Callable[[Any, Any], None]) -> None:
-        """Every request waiting on `service`, each to its handler."""
+        """Every request waiting on `service`, each to its handler; the answers that came meanwhile are sent
+        between them (a burst of requests does not hold back the answers of those before it)."""
         while True:
             request, header = service.handle.service_take_request(service.srv_type.Request)
             if header is None:
@@ -151,6 +152,7 @@ class ServiceLoop:
                 dispatch(request, header)
             except Exception:  # a handler's bug must not stop the loop: that request goes unanswered, the others do not
                 log.exception("an IK request's handler failed")
+            self._send_replies()
 
     def _send_replies(self) -> None:
         while self._replies:
