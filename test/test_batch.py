@@ -57,7 +57,7 @@ def test_each_goal_is_checked_at_the_edge_and_one_bad_goal_spoils_nothing(server
     assert [c.val for c in response.error_codes] == [MoveItErrorCodes.FAILURE] and "negative" in response.error_codes[0].message
     empty = client.compute_ik_batch([], timeout=0.5)
     assert list(empty.error_codes) == [] and list(empty.solutions) == []
-    # Goals are read and queued a chunk at a time: a bad goal in any chunk is its own, each answer at its place.
+    # Among 250 goals, bad ones at the start, the middle and the end: each answered at its place.
     free = load_scene("free").targets[:10].tolist()
     goals = free * 25
     for k in (0, 120, 249):

@@ -57,7 +57,6 @@ MAX_BATCH_GOALS = 4096  # goals in one compute_ik_batch call; more are refused (
 # Candidate rows per goal of a batch (draws: twice that): 1,000 full-pose goals 0.60-0.70 s against
 # 0.77-0.84 s with 8, 300 shelf goals 0.25 against 0.30 s, all valid.
 BATCH_GOAL_ROWS = 4
-BATCH_SUBMIT_CHUNK = 100  # a batch's goals queued this many at a time, as they are read
 SAMPLE_RAW_CHECKS = 16  # sample_ik's first draws followed unscreened: how many become answers measures the model
 
 
@@ -222,6 +221,7 @@ class IKServerNode(Node):
         sampling and refinement passes among them); each gets its own answer or error code."""
         response, goals, reader = GetPositionIKBatch.Response(), request.ik_requests, self.reader
         codes: list[MoveItErrorCodes | None] = [None] * len(goals)
+        queries: list[tuple[int, IKQuery]] = []  # (goal, its query)
         waiting: list[tuple[int, IKQuery, Any]] = []  # (goal, query, its ticket)
         try:
             timeout = reader.timeout(request.timeout)
@@ -231,31 +231,26 @@ class IKServerNode(Node):
             codes = [error.as_code()] * len(goals)
         else:
             reserve = self._batch_reply.reserve_s(len(goals), self.service.config.reply_reserve_s)
-            # Queued a chunk at a time as they are read: the solver processes start on the first goals
-            # while this thread reads the rest.
-            for start in range(0, len(goals), BATCH_SUBMIT_CHUNK):
-                queries = []
-                for i, fields in enumerate(reader.position_iks(goals[start : start + BATCH_SUBMIT_CHUNK]), start):
-                    if isinstance(fields, RequestError):
-                        codes[i] = fields.as_code()
-                        continue
-                    try:
-                        queries.append((i, self._query(fields.pop("target"), 1, timeout, received, rows=BATCH_GOAL_ROWS,
-                                                       reply_reserve_s=reserve, **fields)))
-                    except RequestError as error:
-                        codes[i] = error.as_code()
-                    except MaceError as error:
-                        codes[i] = error_code(MoveItErrorCodes.FAILURE, str(error))
-                tickets = self.service.submit_queries([query for _, query in queries])  # a chunk together: one wake of the solver's worker
-                waiting += [(i, query, ticket) for (i, query), ticket in zip(queries, tickets)]
+            for i, fields in enumerate(reader.position_iks(goals)):
+                if isinstance(fields, RequestError):
+                    codes[i] = fields.as_code()
+                    continue
+                try:
+                    queries.append((i, self._query(fields.pop("target"), 1, timeout, received, rows=BATCH_GOAL_ROWS,
+                                                   reply_reserve_s=reserve, **fields)))
+                except RequestError as error:
+                    codes[i] = error.as_code()
+                except MaceError as error:
+                    codes[i] = error_code(MoveItErrorCodes.FAILURE, str(error))
+            tickets = self.service.submit_queries([query for _, query in queries])  # queued together: the solver takes them at once
+            waiting = [(i, query, ticket) for (i, query), ticket in zip(queries, tickets)]
         solutions: list[RobotState | None] = [None] * len(goals)
         position_errors, orientation_errors = [math.nan] * len(goals), [math.nan] * len(goals)
         stamp, names = self.get_clock().now().to_msg(), self.robot.spec.joint_names
         versions = []
-        building_s = 0.0  # this reply's building, goal by goal as each answer comes (overlapping the solve of the others)
-        for i, query, ticket in waiting:
-            answer = ticket.wait(query.budget.timeout_s + 10.0)
-            building = time.monotonic()
+        answers = [(i, ticket.wait(query.budget.timeout_s + 10.0)) for i, query, ticket in waiting]
+        building = time.monotonic()  # from the last answer on, this reply is the edge's to build
+        for i, answer in answers:
             codes[i] = answer_code(answer)
             if answer.ok:
                 result = answer.result
@@ -264,13 +259,11 @@ class IKServerNode(Node):
                 if result.orientation_errors is not None:
                     orientation_errors[i] = float(result.orientation_errors[0])
                 versions.append(answer.scene_version)
-            building_s += time.monotonic() - building
-        building = time.monotonic()
         response.solutions = [solution or RobotState() for solution in solutions]
         response.error_codes = codes
         response.position_errors, response.orientation_errors = position_errors, orientation_errors
         response.scene_version = max(versions, default=self.service.scene_version)
-        self._batch_reply.observe(len(goals), building_s + time.monotonic() - building)
+        self._batch_reply.observe(len(goals), time.monotonic() - building)
         return response
 
     def _sample_ik(self, request: SampleIK.Request, received: float) -> SampleIK.Response:
