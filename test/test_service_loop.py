@@ -44,6 +44,16 @@ def caller(context):
     node.destroy_node()
 
 
+@pytest.fixture()
+def loop(context):
+    """A server node's loop (one blocking thread), stopped and the node destroyed after the test."""
+    server = Node("loop_server", context=context)
+    serving = ServiceLoop(server, blocking_threads=1)
+    yield serving
+    serving.stop()
+    server.destroy_node()
+
+
 def _call(client, request, timeout_s: float = 10.0):
     done = threading.Event()
     future = client.call_async(request)
@@ -52,11 +62,9 @@ def _call(client, request, timeout_s: float = 10.0):
     return future.result()
 
 
-def test_a_handler_that_returns_at_once_answers_later_from_another_thread(context, caller):
+def test_a_handler_that_returns_at_once_answers_later_from_another_thread(loop, caller):
     """Many requests in flight at once, none holding a thread: each is answered, by its own reply, in
     the order the answering threads finish, not the order of arrival."""
-    server = Node("loop_server", context=context)
-    loop = ServiceLoop(server, blocking_threads=1)
 
     def later(request, arrival, reply):
         delay = 0.2 if request.data else 0.0  # the first asked answers last
@@ -64,28 +72,22 @@ def test_a_handler_that_returns_at_once_answers_later_from_another_thread(contex
 
     loop.serve(SetBool, "loop_later", later)
     loop.start()
-    try:
-        client = caller.create_client(SetBool, "loop_later", qos_profile=QoSProfile(depth=100))  # 19 answers come at once
-        assert client.wait_for_service(timeout_sec=10)
-        sent = time.monotonic()
-        futures = [client.call_async(SetBool.Request(data=k == 0)) for k in range(20)]
-        finished: list[int] = []
-        for k, future in enumerate(futures):
-            future.add_done_callback(lambda _, k=k: finished.append(k))
-        deadline = time.monotonic() + 10
-        while len(finished) < 20 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert sorted(finished) == list(range(20)) and finished[-1] == 0, finished
-        assert [f.result().success for f in futures] == [True] + [False] * 19
-        assert all(sent - 0.05 <= float(f.result().message) <= time.monotonic() for f in futures)
-    finally:
-        loop.stop()
-        server.destroy_node()
+    client = caller.create_client(SetBool, "loop_later", qos_profile=QoSProfile(depth=100))  # 19 answers come at once
+    assert client.wait_for_service(timeout_sec=10)
+    sent = time.monotonic()
+    futures = [client.call_async(SetBool.Request(data=k == 0)) for k in range(20)]
+    finished: list[int] = []
+    for k, future in enumerate(futures):
+        future.add_done_callback(lambda _, k=k: finished.append(k))
+    deadline = time.monotonic() + 10
+    while len(finished) < 20 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert sorted(finished) == list(range(20)) and finished[-1] == 0, finished
+    assert [f.result().success for f in futures] == [True] + [False] * 19
+    assert all(sent - 0.05 <= float(f.result().message) <= time.monotonic() for f in futures)
 
 
-def test_a_request_that_waited_for_a_blocking_thread_is_stamped_when_it_arrived(context, caller):
-    server = Node("loop_server", context=context)
-    loop = ServiceLoop(server, blocking_threads=1)
+def test_a_request_that_waited_for_a_blocking_thread_is_stamped_when_it_arrived(loop, caller):
     seen: list[tuple[float, float]] = []  # (arrival, handler start)
     first_running = threading.Event()
 
@@ -98,26 +100,20 @@ def test_a_request_that_waited_for_a_blocking_thread_is_stamped_when_it_arrived(
 
     loop.serve_blocking(Trigger, "loop_probe", serve)
     loop.start()
-    try:
-        probe = caller.create_client(Trigger, "loop_probe")
-        assert probe.wait_for_service(timeout_sec=10)
-        first = threading.Thread(target=lambda: _call(probe, Trigger.Request()))
-        first.start()
-        assert first_running.wait(10)
-        sent = time.monotonic()
-        assert _call(probe, Trigger.Request()).success
-        first.join(10)
-        arrival, started = seen[1]
-        assert sent - 0.05 <= arrival <= started - 0.5 * HOLD_S  # stamped on arrival, served after the hold
-    finally:
-        loop.stop()
-        server.destroy_node()
+    probe = caller.create_client(Trigger, "loop_probe")
+    assert probe.wait_for_service(timeout_sec=10)
+    first = threading.Thread(target=lambda: _call(probe, Trigger.Request()))
+    first.start()
+    assert first_running.wait(10)
+    sent = time.monotonic()
+    assert _call(probe, Trigger.Request()).success
+    first.join(10)
+    arrival, started = seen[1]
+    assert sent - 0.05 <= arrival <= started - 0.5 * HOLD_S  # stamped on arrival, served after the hold
 
 
-def test_a_failing_handler_leaves_the_loop_serving(context, caller):
+def test_a_failing_handler_leaves_the_loop_serving(loop, caller):
     """A handler's bug costs its own request only (that caller times out); the next is answered."""
-    server = Node("loop_server", context=context)
-    loop = ServiceLoop(server, blocking_threads=1)
 
     def fragile(request, arrival, reply):
         if request.data:
@@ -126,15 +122,11 @@ def test_a_failing_handler_leaves_the_loop_serving(context, caller):
 
     loop.serve(SetBool, "loop_fragile", fragile)
     loop.start()
-    try:
-        client = caller.create_client(SetBool, "loop_fragile")
-        assert client.wait_for_service(timeout_sec=10)
-        unanswered = client.call_async(SetBool.Request(data=True))
-        assert _call(client, SetBool.Request(data=False)).success
-        assert not unanswered.done()
-    finally:
-        loop.stop()
-        server.destroy_node()
+    client = caller.create_client(SetBool, "loop_fragile")
+    assert client.wait_for_service(timeout_sec=10)
+    unanswered = client.call_async(SetBool.Request(data=True))
+    assert _call(client, SetBool.Request(data=False)).success
+    assert not unanswered.done()
 
 
 def test_a_middleware_stamp_becomes_the_monotonic_instant_it_stands_for():
@@ -145,11 +137,9 @@ def test_a_middleware_stamp_becomes_the_monotonic_instant_it_stands_for():
     assert before <= arrival_time(time.time_ns() + 10**9) <= time.monotonic()  # from the future: now
 
 
-def test_a_response_loop_completes_each_callers_future_and_skips_one_given_up(context):
+def test_a_response_loop_completes_each_callers_future_and_skips_one_given_up(context, loop):
     """The client's side: responses taken by the loop's thread reach their callers' futures; a caller
     that gave up (its pending request removed) costs nothing, and the next call is answered."""
-    server = Node("loop_server", context=context)
-    loop = ServiceLoop(server, blocking_threads=1)
     loop.serve(SetBool, "loop_echo", lambda request, arrival, reply: reply(lambda: SetBool.Response(success=request.data)))
     loop.start()
     responses = ResponseLoop(context, "loop_responses")
@@ -167,5 +157,3 @@ def test_a_response_loop_completes_each_callers_future_and_skips_one_given_up(co
         assert not abandoned.done()
     finally:
         responses.stop()
-        loop.stop()
-        server.destroy_node()

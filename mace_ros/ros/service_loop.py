@@ -28,6 +28,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from typing import Any
 
+from rclpy.context import Context
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -53,19 +54,71 @@ def arrival_time(received_ns: int) -> float:
     return now - waited_s if waited_s >= 0.0 else now
 
 
-class ServiceLoop:
+class WaitLoop:
+    """A thread of its own waiting on services' or clients' handles (one wait set, built once), woken by
+    a guard condition to stop or for work other threads hand it. `ServiceLoop` and
+    `response_loop.ResponseLoop` are its two kinds: they say what it waits on and what it does when woken."""
+
+    def __init__(self, context: Context, thread_name: str):
+        self._context = context
+        self._wake = GuardCondition(None, None, context=context)
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name=thread_name, daemon=True)
+        context.on_shutdown(self._on_shutdown)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _end_thread(self) -> None:
+        """Stop the thread and wait for it: then the handles it held may be destroyed."""
+        self._on_shutdown()
+        if self._thread.is_alive():
+            self._thread.join(timeout=10)
+
+    def _on_shutdown(self) -> None:
+        self._stopping = True
+        try:
+            self._wake.trigger()
+        except _rclpy.InvalidHandle:  # stopped already
+            pass
+
+    def _waited_on(self) -> tuple[list[Any], list[Any]]:
+        """The (services, clients) the thread waits on."""
+        raise NotImplementedError
+
+    def _woken(self, wait_set: Any) -> None:
+        """What the thread does each time its wait returns."""
+        raise NotImplementedError
+
+    def _run(self) -> None:
+        services, clients = self._waited_on()
+        with ExitStack() as handles:  # held while the loop runs: the middleware objects cannot go away under it
+            handles.enter_context(self._context.handle)
+            for entity in (*services, *clients):
+                handles.enter_context(entity.handle)
+            handles.enter_context(self._wake.handle)
+            wait_set = _rclpy.WaitSet(0, 1, 0, len(clients), len(services), 0, self._context.handle)
+            while not self._stopping and self._context.ok():
+                wait_set.clear_entities()
+                for service in services:
+                    wait_set.add_service(service.handle)
+                for client in clients:
+                    wait_set.add_client(client.handle)
+                wait_set.add_guard_condition(self._wake.handle)
+                wait_set.wait(-1)
+                self._woken(wait_set)
+
+
+class ServiceLoop(WaitLoop):
     """The services of one node, served by one thread (see the module's docstring). No executor may
     spin `node`: it would take the same requests."""
 
     def __init__(self, node: Node, blocking_threads: int):
+        super().__init__(node.context, "mace-ik-requests")
         self._node = node
-        self._services: list[tuple[Any, Callable[[Any, float], None]]] = []  # (rclpy Service, dispatch)
+        self._services: list[tuple[Any, Callable[[Any, Any], None]]] = []  # (rclpy Service, dispatch)
         self._replies: collections.deque[tuple[Any, Any, Callable[[], Any]]] = collections.deque()  # (service, header, build)
-        self._wake = GuardCondition(None, None, context=node.context)
         self._blocking = ThreadPoolExecutor(blocking_threads, thread_name_prefix="mace-ik-blocking")
-        self._stopping = False
-        self._thread = threading.Thread(target=self._run, name="mace-ik-requests", daemon=True)
-        node.context.on_shutdown(self._on_shutdown)
 
     def serve(self, srv_type: Any, name: str, handler: Handler) -> None:
         """Answer `name` with `handler(request, arrival, reply)`, which must not block."""
@@ -90,56 +143,34 @@ class ServiceLoop:
         service = self._create(srv_type, name)
         self._services.append((service, dispatch))
 
-    def _create(self, srv_type: Any, name: str) -> Any:
-        # The callback is never called: no executor takes this node's requests.
-        return self._node.create_service(srv_type, name, lambda request, response: response, qos_profile=QoSProfile(depth=REQUEST_QUEUE))
-
-    def _on_shutdown(self) -> None:
-        self._stopping = True
-        try:
-            self._wake.trigger()
-        except _rclpy.InvalidHandle:  # stopped already
-            pass
-
-    def start(self) -> None:
-        self._thread.start()
-
     def stop(self) -> None:
         """Stop taking requests (those in the blocking pool finish first); then the node may be destroyed."""
-        self._stopping = True
-        self._wake.trigger()
-        if self._thread.is_alive():
-            self._thread.join(timeout=10)
+        self._end_thread()
         self._blocking.shutdown(wait=True, cancel_futures=True)
         self._send_replies()
         self._wake.destroy()
 
-    # ---- the loop's thread ----------------------------------------------------------------------
+    def _create(self, srv_type: Any, name: str) -> Any:
+        assert not self._thread.is_alive(), "services are made before the loop starts"
+        # The callback is never called: no executor takes this node's requests.
+        return self._node.create_service(srv_type, name, lambda request, response: response, qos_profile=QoSProfile(depth=REQUEST_QUEUE))
+
     def _reply_to(self, service: Any, header: Any) -> Reply:
         def reply(build: Callable[[], Any]) -> None:
             self._replies.append((service, header, build))
             self._wake.trigger()
         return reply
 
-    def _run(self) -> None:
-        context = self._node.context
-        with ExitStack() as handles:  # held while the loop runs: the middleware objects cannot go away under it
-            handles.enter_context(context.handle)
-            for service, _ in self._services:
-                handles.enter_context(service.handle)
-            handles.enter_context(self._wake.handle)
-            wait_set = _rclpy.WaitSet(0, 1, 0, 0, len(self._services), 0, context.handle)
-            while not self._stopping and context.ok():
-                wait_set.clear_entities()
-                for service, _ in self._services:
-                    wait_set.add_service(service.handle)
-                wait_set.add_guard_condition(self._wake.handle)
-                wait_set.wait(-1)
-                self._send_replies()
-                ready = wait_set.get_ready_entities("service")
-                for service, dispatch in self._services:
-                    if service.handle.pointer in ready:
-                        self._take(service, dispatch)
+    # ---- the loop's thread ----------------------------------------------------------------------
+    def _waited_on(self) -> tuple[list[Any], list[Any]]:
+        return [service for service, _ in self._services], []
+
+    def _woken(self, wait_set: Any) -> None:
+        self._send_replies()
+        ready = wait_set.get_ready_entities("service")
+        for service, dispatch in self._services:
+            if service.handle.pointer in ready:
+                self._take(service, dispatch)
 
     def _take(self, service: Any, dispatch: Callable[[Any, Any], None]) -> None:
         """Every request waiting on `service`, each to its handler; the answers that came meanwhile are sent
