@@ -327,7 +327,7 @@ def main(args: list[str] | None = None) -> int:
     # long as the node; a full collection walked them all: 200-225 ms pauses, one every few batches of
     # 1,000 goals. Frozen, that collection takes ~8 ms.
     gc.freeze()
-    # The solver thread computes while executor threads take requests and send answers: with the
+    # The solver thread computes while other threads take requests and send answers: with the
     # default 5 ms switch interval each hand-over of the interpreter lock can cost an answer 5 ms.
     sys.setswitchinterval(0.001)
     # The IK requests have a thread of their own (`ServiceLoop`, started by the node); everything else
