@@ -38,7 +38,7 @@ from mace_ros.ros.markers import SceneMarkers
 from mace_ros.ros.parameters import PARAMETERS, Settings, launch_settings, settings_from
 from mace_ros.ros.requests import RequestError, RequestReader, answer_code, error_code
 from mace_ros.ros.scene_bridge import SceneBridge
-from mace_ros.ros.service_loop import Reply, ServiceLoop
+from mace_ros.ros.service_loop import Reply, ServiceLoop, unspun_node
 from mace_ros.ros.tune_bridge import TuneBridge
 from mace_ros.service.engine import build_service, warm_up
 from mace_ros.service.ik_service import Answer
@@ -83,9 +83,7 @@ class IKServerNode(Node):
         # The IK services live on a node of their own that no executor spins: one thread takes their
         # requests and sends their answers (`ServiceLoop`); a compute_ik request holds no thread while it
         # is solved. Same names: /compute_ik, ~/sample_ik, ~/compute_ik_batch.
-        self.requests_node = Node(f"{self.get_name()}_requests", namespace=self.get_namespace(), context=self.context,
-                                  start_parameter_services=False,
-                                  parameter_overrides=[Parameter("start_type_description_service", value=False)])
+        self.requests_node = unspun_node(f"{self.get_name()}_requests", self.context, namespace=self.get_namespace())
         self.requests = ServiceLoop(self.requests_node, blocking_threads=p["executor_threads"])
         here = self.get_fully_qualified_name()
         self.requests.serve(GetPositionIK, "compute_ik", self._compute_ik)

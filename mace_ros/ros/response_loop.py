@@ -15,11 +15,9 @@ from typing import Any
 
 from rclpy.client import Client
 from rclpy.context import Context
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 
-from mace_ros.ros.service_loop import WaitLoop
+from mace_ros.ros.service_loop import WaitLoop, unspun_node
 
 log = logging.getLogger(__name__)
 
@@ -31,8 +29,7 @@ class ResponseLoop(WaitLoop):
 
     def __init__(self, context: Context, node_name: str):
         super().__init__(context, f"{node_name}-responses")
-        self.node = Node(node_name, context=context, start_parameter_services=False,
-                         parameter_overrides=[Parameter("start_type_description_service", value=False)])
+        self.node = unspun_node(node_name, context)
         self._clients: list[Client] = []
 
     def create_client(self, srv_type: Any, name: str) -> Client:

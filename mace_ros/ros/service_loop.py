@@ -32,6 +32,7 @@ from rclpy.context import Context
 from rclpy.guard_condition import GuardCondition
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 
 log = logging.getLogger(__name__)
@@ -52,6 +53,13 @@ def arrival_time(received_ns: int) -> float:
         return now
     waited_s = (time.time_ns() - received_ns) * 1e-9
     return now - waited_s if waited_s >= 0.0 else now
+
+
+def unspun_node(name: str, context: Context, namespace: str | None = None) -> Node:
+    """A node for a loop's services or clients, which no executor spins: without the parameter and
+    type-description services it would otherwise offer, since nothing would answer them."""
+    return Node(name, context=context, namespace=namespace, start_parameter_services=False,
+                parameter_overrides=[Parameter("start_type_description_service", value=False)])
 
 
 class WaitLoop:
